@@ -1,0 +1,291 @@
+"""The protocol YAML: one file declares a whole run (environments, data, models, adaptation).
+
+``load_protocol(path)`` returns a frozen, validated :class:`Protocol`. Every error names the
+file, the key path and the bad value; unknown keys are errors. ``docs/protocols.md`` lists
+every key with its default; keep the two in step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from tem_continual.errors import InvalidNameError, ProtocolError
+from tem_continual.names import check_name
+from tem_continual.typed import field, from_mapping, to_mapping
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """How one variant looks: a texture map (wall texture or flat -> another) and a light level."""
+
+    textures: dict[str, str] = field({})
+    light: int | None = field(None, min=0, max=255)
+
+
+@dataclass(frozen=True)
+class SequenceEntry:
+    name: str = field()
+    appearance: Appearance = field(Appearance())
+
+    def __post_init__(self) -> None:
+        try:
+            check_name(self.name)
+        except InvalidNameError as exc:
+            raise ProtocolError(f"name: {exc}") from None
+
+
+@dataclass(frozen=True)
+class ExploreConfig:
+    """The exploring policy: persistent random actions from the scenario's random spawn spots."""
+
+    persistence: int = field(4, min=1, max=100, help="mean number of steps an action is repeated")
+    forward_bias: float = field(0.5, min=0.0, max=1.0, help="probability a new action is forward")
+    episode_steps: int = field(200, min=1, help="steps before a fresh spawn")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    transitions: int = field(5000, min=1, help="|D_T| per environment")
+    observations: int | None = field(None, min=1, help="|D_O|; default: every o_t of D_T")
+    test_trajectories: int = field(10, min=1)
+    horizon: int = field(50, min=1, help="K on the source")
+    target_horizon: int = field(30, min=1, help="K on the targets")
+    frame_size: int = field(64, min=16, max=256)
+    frame_skip: int = field(6, min=1, max=64, help="tics a move key is held per step")
+    turn_degrees: float = field(30.0, min=1.0, max=180.0)
+    explore: ExploreConfig = field(ExploreConfig())
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """TEM's sizes: the head (individual encoder/decoder) and the core (shared parts, predictor)."""
+
+    latent_dim: int = field(64, min=1)
+    head_channels: int = field(32, min=1, help="width of f_X and g_X")
+    core_channels: list[int] = field([64, 128, 256], min_items=1)
+    predictor_hidden: int = field(512, min=1)
+    predictor_factors: int = field(512, min=1)
+
+
+@dataclass(frozen=True)
+class Phase1Config:
+    epochs: int = field(20, min=1)
+    batch_size: int = field(64, min=1)
+    lr: float = field(1e-3, min=0.0)
+    kl_weight: float = field(0.1, min=0.0)
+    free_nats: float = field(0.0, min=0.0)
+
+
+@dataclass(frozen=True)
+class Phase2Config:
+    epochs: int = field(20, min=1)
+    batch_size: int = field(64, min=1)
+    lr: float = field(1e-3, min=0.0)
+    beta: float = field(0.1, min=0.0, help="weight of L_raw in eq. 7")
+    unroll: int = field(1, min=1, help="steps unrolled in latent space per sample")
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    phase1: Phase1Config = field(Phase1Config())
+    phase2: Phase2Config = field(Phase2Config())
+
+
+@dataclass(frozen=True)
+class CurriculumStage:
+    steps: int = field(min=1)
+    epochs: int = field(min=0)
+    lr: float = field(min=0.0)
+    batch_size: int = field(min=1)
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """Oh et al. 2015 feed-forward model; the defaults are the paper-scale widths."""
+
+    channels: list[int] = field([64, 128, 128, 128], min_items=1)
+    hidden: int = field(2048, min=1)
+    factors: int = field(2048, min=1)
+    curriculum: list[CurriculumStage] = dataclasses.field(
+        default_factory=lambda: [
+            CurriculumStage(steps=1, epochs=10, lr=1e-4, batch_size=32),
+            CurriculumStage(steps=3, epochs=2, lr=1e-5, batch_size=8),
+            CurriculumStage(steps=5, epochs=2, lr=1e-5, batch_size=8),
+        ],
+        metadata={"min_items": 1},
+    )
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    method: str = field("paper", choices=("paper",))
+    init: Literal["clone", "random"] = field("clone")
+    target_observations: int = field(1, min=1)
+    transitions: int = field(0, min=0)
+    epochs: int = field(5, min=1)
+    batch_size: int = field(32, min=1)
+    lr: float = field(1e-3, min=0.0)
+    lambda_x: float = field(1.0, min=0.0, help="weight of L^Y_recons in eq. 11")
+    lambda_y: float = field(1.0, min=0.0, help="weight of L^X_recons in eq. 11")
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    unroll: Literal["pixel", "latent"] = field("pixel")
+    strips: int = field(3, min=0)
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """Everything ``make_env`` needs to re-create one environment; stored with each head."""
+
+    name: str = field()
+    scenario: str = field("my_way_home")
+    appearance: Appearance = field(Appearance())
+    frame_size: int = field(64, min=16, max=256)
+    frame_skip: int = field(6, min=1, max=64)
+    turn_degrees: float = field(30.0, min=1.0, max=180.0)
+
+    def __post_init__(self) -> None:
+        try:
+            check_name(self.name)
+        except InvalidNameError as exc:
+            raise ProtocolError(f"name: {exc}") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_mapping(self)
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str = "env spec") -> EnvSpec:
+        return from_mapping(cls, data, source=source)
+
+    def spec_hash(self) -> str:
+        """sha256 of what decides the frames (the name is not part of it)."""
+        d = self.to_dict()
+        d.pop("name")
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class ProtocolFile:
+    """The YAML's top level, exactly as written."""
+
+    name: str = field()
+    sequence: list[SequenceEntry] = field(min_items=1)
+    seed: int = field(0, min=0, max=2**31 - 1)
+    scenario: str = field("my_way_home")
+    data: DataConfig = field(DataConfig())
+    model: ModelConfig = field(ModelConfig())
+    training: TrainingConfig = field(TrainingConfig())
+    baseline: BaselineConfig = field(BaselineConfig())
+    adapt: AdaptConfig = field(AdaptConfig())
+    evaluation: EvaluationConfig = field(EvaluationConfig())
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """A validated protocol; ``sequence`` lists EnvSpecs in order, the first is the source."""
+
+    name: str
+    seed: int
+    scenario: str
+    sequence: tuple[EnvSpec, ...]
+    data: DataConfig
+    model: ModelConfig
+    training: TrainingConfig
+    baseline: BaselineConfig
+    adapt: AdaptConfig
+    evaluation: EvaluationConfig
+    source_file: str = ""
+
+    @property
+    def source(self) -> EnvSpec:
+        return self.sequence[0]
+
+    @property
+    def targets(self) -> tuple[EnvSpec, ...]:
+        return self.sequence[1:]
+
+    def env(self, name: str) -> EnvSpec:
+        for spec in self.sequence:
+            if spec.name == name:
+                return spec
+        known = ", ".join(s.name for s in self.sequence)
+        raise ProtocolError(
+            f"{self.source_file or self.name}: no environment {name!r} (known: {known})"
+        )
+
+    def horizon(self, name: str) -> int:
+        return self.data.horizon if name == self.source.name else self.data.target_horizon
+
+    def to_dict(self) -> dict[str, Any]:
+        d = to_mapping(self)
+        d.pop("source_file")
+        return d
+
+    def settings_hash(self, *sections: str) -> str:
+        """sha256 over the named sections (and the seed): what decides a trained component."""
+        d = self.to_dict()
+        chosen = {k: d[k] for k in ("seed", *sections)}
+        return hashlib.sha256(json.dumps(chosen, sort_keys=True).encode()).hexdigest()
+
+    def with_changes(self, **changes: Any) -> Protocol:
+        return replace(self, **changes)
+
+
+def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
+    """Validate a parsed YAML mapping into a :class:`Protocol`."""
+    raw = from_mapping(ProtocolFile, data, source=source)
+    names = [e.name for e in raw.sequence]
+    for i, n in enumerate(names):
+        if names.index(n) != i:
+            raise ProtocolError(f"{source}: sequence[{i}].name: duplicate environment name {n!r}")
+    specs = tuple(
+        EnvSpec(
+            name=e.name,
+            scenario=raw.scenario,
+            appearance=e.appearance,
+            frame_size=raw.data.frame_size,
+            frame_skip=raw.data.frame_skip,
+            turn_degrees=raw.data.turn_degrees,
+        )
+        for e in raw.sequence
+    )
+    return Protocol(
+        name=raw.name,
+        seed=raw.seed,
+        scenario=raw.scenario,
+        sequence=specs,
+        data=raw.data,
+        model=raw.model,
+        training=raw.training,
+        baseline=raw.baseline,
+        adapt=raw.adapt,
+        evaluation=raw.evaluation,
+        source_file=source,
+    )
+
+
+def load_protocol(path: str | Path) -> Protocol:
+    """Read, parse and validate a protocol YAML file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ProtocolError(f"{path}: no such protocol file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProtocolError(f"{path}: cannot read protocol file ({exc})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ProtocolError(f"{path}: not valid YAML ({exc})") from None
+    if not isinstance(data, dict):
+        raise ProtocolError(f"{path}: <top level>: expected a mapping, got {data!r}")
+    return protocol_from_mapping(data, source=str(path))

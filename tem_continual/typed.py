@@ -1,0 +1,187 @@
+"""Typed, validated loading of plain mappings (parsed YAML or stored JSON) into dataclasses.
+
+One mechanism serves the protocol file, the model configuration stored with each head and
+every config section, so every path reports errors the same way: the source (file), the key
+path (``training.phase1.epochs``) and the bad value. Unknown keys are errors, never ignored.
+
+Constraints live in field metadata: ``min``, ``max`` (inclusive) and ``choices``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
+
+from tem_continual.errors import ProtocolError
+
+T = TypeVar("T")
+
+_MISSING = object()
+
+
+def _fail(source: str, path: str, message: str) -> ProtocolError:
+    where = f"{source}: " if source else ""
+    key = path or "<top level>"
+    return ProtocolError(f"{where}{key}: {message}")
+
+
+def _type_name(tp: Any) -> str:
+    origin = get_origin(tp)
+    if origin is Literal:
+        return " | ".join(repr(a) for a in get_args(tp))
+    if origin in (Union, types.UnionType):
+        return " | ".join(_type_name(a) for a in get_args(tp))
+    if tp is type(None):
+        return "null"
+    if dataclasses.is_dataclass(tp):
+        return "mapping"
+    if origin in (list, tuple):
+        return "list"
+    if origin is dict:
+        return "mapping"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(value: Any, tp: Any, source: str, path: str, meta: dict[str, Any]) -> Any:
+    origin = get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (Union, types.UnionType):
+        args = get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _convert(value, arg, source, path, meta)
+            except ProtocolError as exc:
+                errors.append(str(exc))
+        raise _fail(source, path, f"expected {_type_name(tp)}, got {value!r}")
+    if origin is Literal:
+        choices = get_args(tp)
+        if value not in choices or isinstance(value, bool) != any(
+            isinstance(c, bool) for c in choices if c == value
+        ):
+            raise _fail(source, path, f"expected one of {list(choices)}, got {value!r}")
+        return value
+    if dataclasses.is_dataclass(tp):
+        return from_mapping(tp, value, source=source, path=path)
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise _fail(source, path, f"expected a list, got {value!r}")
+        args = get_args(tp)
+        item_tp = args[0] if args else Any
+        items = [_convert(v, item_tp, source, f"{path}[{i}]", {}) for i, v in enumerate(value)]
+        _check_bounds(len(items), source, path, {"min": meta.get("min_items")}, what="length")
+        return tuple(items) if origin is tuple else items
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise _fail(source, path, f"expected a mapping, got {value!r}")
+        key_tp, val_tp = get_args(tp) or (Any, Any)
+        out = {}
+        for k, v in value.items():
+            kk = _convert(k, key_tp, source, f"{path}.<key {k!r}>", {})
+            out[kk] = _convert(v, val_tp, source, f"{path}.{k}", {})
+        return out
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise _fail(source, path, f"expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _fail(source, path, f"expected an integer, got {value!r}")
+        _check_bounds(value, source, path, meta)
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _fail(source, path, f"expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise _fail(source, path, f"expected a finite number, got {value!r}")
+        _check_bounds(value, source, path, meta)
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise _fail(source, path, f"expected a string, got {value!r}")
+        choices = meta.get("choices")
+        if choices is not None and value not in choices:
+            raise _fail(source, path, f"expected one of {list(choices)}, got {value!r}")
+        return value
+    raise TypeError(f"typed: unsupported field type {tp!r} at {path}")
+
+
+def _check_bounds(
+    value: float, source: str, path: str, meta: dict[str, Any], what: str = ""
+) -> None:
+    lo, hi = meta.get("min"), meta.get("max")
+    label = f"{what} " if what else ""
+    if lo is not None and value < lo:
+        raise _fail(source, path, f"{label}must be at least {lo}, got {value!r}")
+    if hi is not None and value > hi:
+        raise _fail(source, path, f"{label}must be at most {hi}, got {value!r}")
+
+
+def from_mapping(cls: type[T], data: Any, source: str = "", path: str = "") -> T:
+    """Build dataclass ``cls`` from ``data``, refusing unknown keys and wrongly typed values."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise _fail(source, path, f"expected a mapping, got {data!r}")
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        bad = unknown[0]
+        prefix = f"{path}." if path else ""
+        raise _fail(
+            source,
+            f"{prefix}{bad}",
+            f"unknown key (known keys here: {', '.join(sorted(fields))})",
+        )
+    kwargs = {}
+    for name, f in fields.items():
+        sub = f"{path}.{name}" if path else name
+        if name in data:
+            kwargs[name] = _convert(data[name], hints[name], source, sub, dict(f.metadata))
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise _fail(source, sub, "required key is missing")
+    try:
+        obj = cls(**kwargs)
+    except ProtocolError as exc:
+        raise _fail(source, path, str(exc)) from None
+    return obj
+
+
+def to_mapping(obj: Any) -> Any:
+    """The plain-JSON form of a config dataclass (lists, not tuples), inverse of from_mapping."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_mapping(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_mapping(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_mapping(v) for k, v in obj.items()}
+    return obj
+
+
+def field(default: Any = _MISSING, **meta: Any) -> Any:
+    """A dataclass field with validation metadata (``min``, ``max``, ``choices``, ``help``)."""
+    if default is _MISSING:
+        return dataclasses.field(metadata=meta)
+    if isinstance(default, (list, dict)):
+        return dataclasses.field(
+            default_factory=lambda d=default: typing.cast(Any, _copy(d)), metadata=meta
+        )
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def _copy(value: Any) -> Any:
+    if isinstance(value, list):
+        return [_copy(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _copy(v) for k, v in value.items()}
+    return value
