@@ -1,0 +1,102 @@
+"""The abstractor (paper section II-A, Fig. 5): a VAE split into individual and shared parts.
+
+    o --f_X--> h --f_S--> z --g_S--> h' --g_X--> o'
+
+f_X / g_X (the *individual* encoder and decoder) form an environment's head Θ_X: two
+convolution layers each, working at 32x32 feature maps, enough to re-map colours, lighting and
+texture statistics of a variant. f_S / g_S (the *shared* encoder and decoder) carry the layout
+and geometry and belong to the frozen core with the predictor.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+def _act() -> nn.Module:
+    return nn.SiLU()
+
+
+class IndividualEncoder(nn.Module):
+    """f_X: pixels (3, S, S) -> individual features h (C_h, S/2, S/2)."""
+
+    def __init__(self, head_channels: int) -> None:
+        super().__init__()
+        c = head_channels
+        self.net = nn.Sequential(
+            nn.Conv2d(3, c, 3, padding=1), _act(), nn.Conv2d(c, c, 4, stride=2, padding=1), _act()
+        )
+
+    def forward(self, o: torch.Tensor) -> torch.Tensor:
+        return self.net(o)
+
+
+class IndividualDecoder(nn.Module):
+    """g_X: features h (C_h, S/2, S/2) -> pixels (3, S, S) in [0, 1]."""
+
+    def __init__(self, head_channels: int) -> None:
+        super().__init__()
+        c = head_channels
+        self.net = nn.Sequential(
+            nn.ConvTranspose2d(c, c, 4, stride=2, padding=1), _act(), nn.Conv2d(c, 3, 3, padding=1)
+        )
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.net(h))
+
+
+class SharedEncoder(nn.Module):
+    """f_S: h -> the Gaussian posterior over z, as (mean, log-variance)."""
+
+    def __init__(self, head_channels: int, channels: list[int], latent_dim: int, frame_size: int):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = head_channels
+        for c in channels:
+            layers += [nn.Conv2d(c_in, c, 4, stride=2, padding=1), _act()]
+            c_in = c
+        self.convs = nn.Sequential(*layers)
+        self.side = frame_size // 2 ** (len(channels) + 1)
+        if self.side < 1:
+            raise ValueError(f"frame size {frame_size} too small for {len(channels)} shared convs")
+        self.fc = nn.Linear(c_in * self.side * self.side, 2 * latent_dim)
+
+    def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        stats = self.fc(self.convs(h).flatten(1))
+        mean, logvar = stats.chunk(2, dim=1)
+        return mean, logvar.clamp(-12.0, 8.0)
+
+
+class SharedDecoder(nn.Module):
+    """g_S: z -> individual features h' (C_h, S/2, S/2) for the head's decoder."""
+
+    def __init__(self, head_channels: int, channels: list[int], latent_dim: int, frame_size: int):
+        super().__init__()
+        rev = list(reversed(channels))
+        self.side = frame_size // 2 ** (len(channels) + 1)
+        self.first = rev[0]
+        self.fc = nn.Linear(latent_dim, rev[0] * self.side * self.side)
+        layers: list[nn.Module] = []
+        outs = [*rev[1:], head_channels]
+        c_in = rev[0]
+        for c in outs:
+            layers += [_act(), nn.ConvTranspose2d(c_in, c, 4, stride=2, padding=1)]
+            c_in = c
+        layers.append(_act())
+        self.deconvs = nn.Sequential(*layers)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        x = self.fc(z).view(z.shape[0], self.first, self.side, self.side)
+        return self.deconvs(x)
+
+
+def kl_to_standard_normal(mean: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """KL(N(mean, exp(logvar)) || N(0, I)) per sample, summed over latent dimensions (eq. 4)."""
+    return 0.5 * (mean.pow(2) + logvar.exp() - 1.0 - logvar).sum(dim=1)
+
+
+def reconstruction_error(recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """||o' - o||^2 per sample, summed over pixels and channels (eq. 4's first term)."""
+    return F.mse_loss(recon, target, reduction="none").flatten(1).sum(dim=1)
