@@ -53,14 +53,14 @@ def _convert(value: Any, tp: Any, source: str, path: str, meta: dict[str, Any]) 
         args = get_args(tp)
         if value is None and type(None) in args:
             return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
+        options = [a for a in args if a is not type(None)]
+        if len(options) == 1:
+            return _convert(value, options[0], source, path, meta)
+        for arg in options:
             try:
                 return _convert(value, arg, source, path, meta)
-            except ProtocolError as exc:
-                errors.append(str(exc))
+            except ProtocolError:
+                continue
         raise _fail(source, path, f"expected {_type_name(tp)}, got {value!r}")
     if origin is Literal:
         choices = get_args(tp)

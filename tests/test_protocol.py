@@ -1,0 +1,163 @@
+"""The protocol YAML: what loads, and that anything else raises a ProtocolError saying where."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tem_continual import load_protocol
+from tem_continual.errors import InvalidNameError, ProtocolError, TemContinualError
+from tem_continual.names import check_name
+from tem_continual.protocol import EnvSpec, protocol_from_mapping
+
+ROOT = Path(__file__).resolve().parents[1]
+MINIMAL = {"name": "t", "sequence": [{"name": "source"}]}
+
+
+@pytest.mark.parametrize("name", ["paper", "quick"])
+def test_shipped_protocols_load_with_the_four_named_environments(name: str) -> None:
+    p = load_protocol(ROOT / "protocols" / f"{name}.yaml")
+    assert [s.name for s in p.sequence] == ["source", "target1", "target2", "target3"]
+    assert p.source.name == "source"
+    assert p.env("target2").appearance.textures
+
+
+def test_paper_protocol_has_the_papers_data_sizes() -> None:
+    p = load_protocol(ROOT / "protocols" / "paper.yaml")
+    assert p.data.transitions == 5000
+    assert p.horizon("source") == 50
+    assert p.horizon("target1") == 30
+
+
+def test_unknown_key_is_an_error_naming_file_and_key_path(tmp_path: Path) -> None:
+    f = tmp_path / "p.yaml"
+    f.write_text(yaml.safe_dump({**MINIMAL, "data": {"transitons": 5}}))
+    with pytest.raises(ProtocolError, match=r"p\.yaml: data\.transitons: unknown key"):
+        load_protocol(f)
+
+
+def test_bad_value_names_key_path_and_value(tmp_path: Path) -> None:
+    f = tmp_path / "p.yaml"
+    bad = {**MINIMAL, "sequence": [{"name": "s", "appearance": {"light": 999}}]}
+    f.write_text(yaml.safe_dump(bad))
+    with pytest.raises(
+        ProtocolError, match=r"sequence\[0\]\.appearance\.light: must be at most 255"
+    ):
+        load_protocol(f)
+
+
+def test_environment_names_that_could_escape_the_store_are_refused() -> None:
+    for bad in ["../x", "a/b", ".hidden", "", "x" * 65, "a b"]:
+        with pytest.raises(ProtocolError, match="not a valid environment name"):
+            protocol_from_mapping({"name": "t", "sequence": [{"name": bad}]}, "f.yaml")
+
+
+def test_duplicate_environment_names_are_refused() -> None:
+    with pytest.raises(ProtocolError, match="duplicate environment name 'a'"):
+        protocol_from_mapping({"name": "t", "sequence": [{"name": "a"}, {"name": "a"}]}, "f")
+
+
+def test_missing_file_and_broken_yaml_are_protocol_errors(tmp_path: Path) -> None:
+    with pytest.raises(ProtocolError, match="no such protocol file"):
+        load_protocol(tmp_path / "nope.yaml")
+    f = tmp_path / "broken.yaml"
+    f.write_text("name: [unclosed\n")
+    with pytest.raises(ProtocolError, match="not valid YAML"):
+        load_protocol(f)
+
+
+def test_env_spec_round_trips_through_its_dict_and_hash_ignores_the_name() -> None:
+    p = protocol_from_mapping(MINIMAL, "f")
+    spec = p.source
+    assert EnvSpec.from_dict(spec.to_dict()) == spec
+    renamed = EnvSpec.from_dict({**spec.to_dict(), "name": "other"})
+    assert renamed.spec_hash() == spec.spec_hash()
+
+
+def test_settings_hash_changes_with_the_named_section_only() -> None:
+    a = protocol_from_mapping(MINIMAL, "f")
+    b = protocol_from_mapping({**MINIMAL, "adapt": {"lr": 0.5}}, "f")
+    assert a.settings_hash("data", "model") == b.settings_hash("data", "model")
+    assert a.settings_hash("adapt") != b.settings_hash("adapt")
+
+
+yaml_scalars = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(10**6), 10**6),
+    st.floats(allow_nan=True),
+    st.text(max_size=8),
+)
+yaml_values = st.recursive(
+    yaml_scalars,
+    lambda kids: st.one_of(
+        st.lists(kids, max_size=4), st.dictionaries(st.text(max_size=12), kids, max_size=4)
+    ),
+    max_leaves=20,
+)
+keys = st.sampled_from(
+    [
+        "name",
+        "seed",
+        "scenario",
+        "sequence",
+        "data",
+        "model",
+        "training",
+        "baseline",
+        "adapt",
+        "evaluation",
+        "appearance",
+        "textures",
+        "light",
+        "transitions",
+        "horizon",
+        "phase1",
+        "epochs",
+        "method",
+        "curriculum",
+        "steps",
+        "lr",
+        "batch_size",
+    ]
+)
+protocol_like = st.recursive(
+    yaml_scalars,
+    lambda kids: st.one_of(st.lists(kids, max_size=3), st.dictionaries(keys, kids, max_size=5)),
+    max_leaves=25,
+)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.one_of(yaml_values, protocol_like))
+def test_any_mapping_either_loads_or_raises_a_protocol_error(data: object) -> None:
+    try:
+        protocol_from_mapping(data, "fuzz.yaml")
+    except ProtocolError as exc:
+        assert str(exc).startswith("fuzz.yaml: ")
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.text(max_size=200))
+def test_any_yaml_text_either_loads_or_raises_a_protocol_error(tmp_path_factory, text: str) -> None:
+    f = tmp_path_factory.mktemp("p") / "p.yaml"
+    f.write_text(text, encoding="utf-8")
+    try:
+        load_protocol(f)
+    except ProtocolError as exc:
+        assert str(f) in str(exc)
+
+
+@given(st.text(max_size=80))
+def test_check_name_accepts_exactly_the_documented_pattern(name: str) -> None:
+    import re
+
+    ok = re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", name) is not None
+    try:
+        assert check_name(name) == name and ok
+    except InvalidNameError as exc:
+        assert not ok and isinstance(exc, TemContinualError)
