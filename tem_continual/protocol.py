@@ -63,31 +63,42 @@ class DataConfig:
     explore: ExploreConfig = field(ExploreConfig())
 
 
+Schedule = Literal["onecycle", "constant"]
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """TEM's sizes: the head (individual encoder/decoder) and the core (shared parts, predictor)."""
 
-    latent_dim: int = field(64, min=1)
+    latent_dim: int = field(64, min=1, help="d, the size of z")
     head_channels: int = field(32, min=1, help="width of f_X and g_X")
-    core_channels: list[int] = field([64, 128, 256], min_items=1)
-    predictor_hidden: int = field(512, min=1)
-    predictor_factors: int = field(512, min=1)
+    core_channels: list[int] = field(
+        [64, 128, 256], min_items=1, help="widths of f_S's stride-2 convs (g_S mirrors them)"
+    )
+    predictor_hidden: int = field(512, min=1, help="width of the predictor's MLP")
+    predictor_factors: int = field(512, min=1, help="factors of (W_z z) * (W_a a)")
 
 
 @dataclass(frozen=True)
 class Phase1Config:
+    """Phase I (eq. 4): the abstractor alone on D_O."""
+
     epochs: int = field(20, min=1)
     batch_size: int = field(64, min=1)
-    lr: float = field(1e-3, min=0.0)
-    kl_weight: float = field(0.1, min=0.0)
-    free_nats: float = field(0.0, min=0.0)
+    lr: float = field(1e-3, min=0.0, help="peak learning rate (Adam)")
+    schedule: Schedule = field("onecycle")
+    kl_weight: float = field(0.1, min=0.0, help="weight of the KL term of eq. 4")
+    free_nats: float = field(0.0, min=0.0, help="per-image KL floor below which KL is not pushed")
 
 
 @dataclass(frozen=True)
 class Phase2Config:
+    """Phase II (eq. 5-7): the predictor on D_T, the abstractor frozen."""
+
     epochs: int = field(20, min=1)
     batch_size: int = field(64, min=1)
-    lr: float = field(1e-3, min=0.0)
+    lr: float = field(1e-3, min=0.0, help="peak learning rate (Adam)")
+    schedule: Schedule = field("onecycle")
     beta: float = field(0.1, min=0.0, help="weight of L_raw in eq. 7")
     unroll: int = field(1, min=1, help="steps unrolled in latent space per sample")
 
@@ -100,31 +111,57 @@ class TrainingConfig:
 
 @dataclass(frozen=True)
 class CurriculumStage:
+    """One stage of the Oh et al. curriculum: a k-step objective, own predictions fed back."""
+
     steps: int = field(min=1)
     epochs: int = field(min=0)
     lr: float = field(min=0.0)
     batch_size: int = field(min=1)
+    schedule: Schedule = field("constant")
+
+
+def _oh_curriculum() -> list[CurriculumStage]:
+    return [
+        CurriculumStage(steps=1, epochs=10, lr=1e-4, batch_size=32),
+        CurriculumStage(steps=3, epochs=2, lr=1e-5, batch_size=8),
+        CurriculumStage(steps=5, epochs=2, lr=1e-5, batch_size=8),
+    ]
 
 
 @dataclass(frozen=True)
 class BaselineConfig:
     """Oh et al. 2015 feed-forward model; the defaults are the paper-scale widths."""
 
-    channels: list[int] = field([64, 128, 128, 128], min_items=1)
-    hidden: int = field(2048, min=1)
-    factors: int = field(2048, min=1)
+    channels: list[int] = field([64, 128, 128, 128], min_items=1, help="encoder conv widths")
+    kernels: list[int] = field([8, 6, 6, 4], min_items=1, help="even kernel sizes, stride 2")
+    hidden: int = field(2048, min=1, help="width of the fully connected layers")
+    factors: int = field(2048, min=1, help="factors of the multiplicative action transform")
     curriculum: list[CurriculumStage] = dataclasses.field(
-        default_factory=lambda: [
-            CurriculumStage(steps=1, epochs=10, lr=1e-4, batch_size=32),
-            CurriculumStage(steps=3, epochs=2, lr=1e-5, batch_size=8),
-            CurriculumStage(steps=5, epochs=2, lr=1e-5, batch_size=8),
-        ],
-        metadata={"min_items": 1},
+        default_factory=_oh_curriculum, metadata={"min_items": 1}
     )
+    finetune: list[CurriculumStage] | None = field(
+        None, help="stages used to fine-tune on a new environment; default: the curriculum"
+    )
+
+    def __post_init__(self) -> None:
+        if len(self.kernels) != len(self.channels):
+            raise ProtocolError(
+                f"kernels: expected {len(self.channels)} sizes (one per channel), "
+                f"got {list(self.kernels)}"
+            )
+        for i, k in enumerate(self.kernels):
+            if k < 2 or k % 2:
+                raise ProtocolError(f"kernels[{i}]: expected an even size >= 2, got {k!r}")
+
+    @property
+    def finetune_stages(self) -> list[CurriculumStage]:
+        return list(self.finetune) if self.finetune is not None else list(self.curriculum)
 
 
 @dataclass(frozen=True)
 class AdaptConfig:
+    """Adaptation to a target (Algorithm 1): what trains Θ_Y, from how much target data."""
+
     method: str = field("paper", choices=("paper",))
     init: Literal["clone", "random"] = field("clone")
     target_observations: int = field(1, min=1)
@@ -134,12 +171,20 @@ class AdaptConfig:
     lr: float = field(1e-3, min=0.0)
     lambda_x: float = field(1.0, min=0.0, help="weight of L^Y_recons in eq. 11")
     lambda_y: float = field(1.0, min=0.0, help="weight of L^X_recons in eq. 11")
+    source_cycle: float = field(
+        0.0, min=0.0, help="weight of the X->Y->X cycle over source batches (not in the paper)"
+    )
 
 
 @dataclass(frozen=True)
 class EvaluationConfig:
-    unroll: Literal["pixel", "latent"] = field("pixel")
-    strips: int = field(3, min=0)
+    """How models are scored (section IV-C); errors are MSE per pixel with pixels in [0, 1]."""
+
+    unroll: Literal["pixel", "latent"] = field(
+        "pixel", help="TEM's unroll in reports: through pixels (the paper's) or in latent space"
+    )
+    strips: int = field(3, min=0, help="test trajectories shown in the strip PNG")
+    strip_steps: int = field(10, min=1, help="steps shown per trajectory in the strip PNG")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,170 @@
+"""One training loop for every phase: TEM phase I and II, the Oh curriculum, fine-tuning.
+
+A phase hands in what differs: a loss function of a minibatch of dataset indices, the trainable
+parameters, the number of samples, and the optimiser settings. The loop owns everything else:
+seeding (``torch.manual_seed`` for the model's own sampling, a seeded ``torch.Generator`` for
+the shuffle, so a run is bit-for-bit repeatable on CPU for a seed and thread count), freezing
+every other parameter of the model for the run, Adam with a one-cycle or constant learning rate,
+a tqdm progress bar and the loss history.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from tem_continual.errors import TemContinualError
+
+LossFn = Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, float]]]
+"""Maps a minibatch of sample indices (B,) to (scalar loss, named terms as floats for logging)."""
+
+
+@dataclass
+class History:
+    """What a run of :func:`train` did: losses per step, mean terms per epoch, time taken."""
+
+    desc: str
+    steps: list[float] = field(default_factory=list)
+    epochs: list[dict[str, float]] = field(default_factory=list)
+    samples: int = 0
+    seconds: float = 0.0
+
+    @property
+    def samples_per_second(self) -> float:
+        return self.samples / self.seconds if self.seconds > 0 else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "desc": self.desc,
+            "epochs": self.epochs,
+            "samples": self.samples,
+            "seconds": round(self.seconds, 3),
+            "samples_per_second": round(self.samples_per_second, 2),
+        }
+
+
+def shuffled_batches(n: int, batch_size: int, generator: torch.Generator) -> Iterator[torch.Tensor]:
+    """One epoch of index minibatches over range(n), in the order ``generator`` draws."""
+    order = torch.randperm(n, generator=generator)
+    for start in range(0, n, batch_size):
+        yield order[start : start + batch_size]
+
+
+@contextlib.contextmanager
+def channels_last(model: nn.Module | None):
+    """Within the block, 4-d weights are in channels-last layout (faster convolutions on CPU:
+    ~1.3x for TEM's abstractor here); afterwards they are contiguous again, as storage expects.
+    Parameter objects stay the same, so an optimiser built inside the block keeps working."""
+    if model is None:
+        yield
+        return
+    model.to(memory_format=torch.channels_last)
+    try:
+        yield
+    finally:
+        model.to(memory_format=torch.contiguous_format)
+
+
+@contextlib.contextmanager
+def only_trainable(model: nn.Module | None, params: Sequence[nn.Parameter]):
+    """Within the block, every parameter of ``model`` not in ``params`` has requires_grad off.
+
+    Frozen parts then get no weight gradients (gradients still flow *through* them to earlier
+    trainable parts or inputs, as L_raw flows through the frozen decoder in phase II).
+    """
+    if model is None:
+        yield
+        return
+    keep = {id(p) for p in params}
+    saved = [(p, p.requires_grad) for p in model.parameters()]
+    try:
+        for p, _ in saved:
+            p.requires_grad_(id(p) in keep)
+        yield
+    finally:
+        for p, flag in saved:
+            p.requires_grad_(flag)
+
+
+def train(
+    loss_fn: LossFn,
+    params: Sequence[nn.Parameter],
+    n_samples: int,
+    *,
+    epochs: int,
+    batch_size: int,
+    lr: float,
+    schedule: str = "onecycle",
+    seed: int = 0,
+    model: nn.Module | None = None,
+    desc: str = "train",
+    progress: bool = True,
+    grad_clip: float | None = None,
+    threads: int | None = None,
+) -> History:
+    """Minimise ``loss_fn`` over ``epochs`` shuffled passes of ``n_samples`` samples.
+
+    ``params`` are the trainable parameters; when ``model`` is given, all its other parameters
+    are frozen for the run (and restored after), and its convolution weights are channels-last
+    for the run. ``schedule`` is ``"onecycle"`` (Smith's one
+    cycle to peak ``lr``) or ``"constant"``. ``threads`` sets torch's intra-op threads (default:
+    leave torch's choice, one per physical core). Returns the :class:`History`.
+    """
+    history = History(desc)
+    params = [p for p in params]
+    if not params:
+        raise TemContinualError(f"{desc}: no trainable parameters")
+    if epochs <= 0 or n_samples <= 0:
+        return history
+    if threads is not None:
+        torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    generator = torch.Generator().manual_seed(seed)
+    optimiser = torch.optim.Adam(params, lr=lr)
+    per_epoch = math.ceil(n_samples / batch_size)
+    total = epochs * per_epoch
+    scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
+    if schedule == "onecycle" and total >= 4:
+        scheduler = torch.optim.lr_scheduler.OneCycleLR(
+            optimiser, max_lr=lr, total_steps=total, pct_start=0.3
+        )
+    elif schedule not in ("onecycle", "constant"):
+        raise TemContinualError(f"{desc}: unknown schedule {schedule!r}")
+    bar = tqdm(total=total, desc=desc, disable=not progress, leave=False, dynamic_ncols=True)
+    start = time.perf_counter()
+    with only_trainable(model, params), channels_last(model):
+        for _ in range(epochs):
+            sums: dict[str, float] = {}
+            count = 0
+            for idx in shuffled_batches(n_samples, batch_size, generator):
+                loss, terms = loss_fn(idx)
+                if not torch.isfinite(loss):
+                    raise TemContinualError(f"{desc}: loss became {float(loss)}")
+                optimiser.zero_grad(set_to_none=True)
+                loss.backward()
+                if grad_clip is not None:
+                    nn.utils.clip_grad_norm_(params, grad_clip)
+                optimiser.step()
+                if scheduler is not None:
+                    scheduler.step()
+                value = float(loss.detach())
+                history.steps.append(value)
+                b = len(idx)
+                count += b
+                for k, v in {"loss": value, **terms}.items():
+                    sums[k] = sums.get(k, 0.0) + v * b
+                bar.update(1)
+                bar.set_postfix(loss=f"{value:.4g}")
+            history.epochs.append({k: v / count for k, v in sums.items()})
+            history.samples += count
+    history.seconds = time.perf_counter() - start
+    bar.close()
+    return history

@@ -1,0 +1,188 @@
+"""TEM's two training phases (paper section II-B), both run by the one loop in ``loop.py``.
+
+Phase I (eq. 4) trains the abstractor alone on D_O:
+    L_abs = 1/|D_O| Σ ||ô - o||² + w_KL · max(D_KL(f(z|o) || N(0, I)), free_nats)
+with ô decoded from a reparameterised sample z; w_KL = 1 and free_nats = 0 is eq. 4 as printed.
+
+Phase II (eq. 5-7) freezes the abstractor and trains the predictor on D_T:
+    L_pred = L_latent + β L_raw,  L_latent = ||ẑ_{t+1} - z_{t+1}||²,  L_raw = ||ô_{t+1} - o_{t+1}||²
+with z the posterior means of the frozen encoder and ô_{t+1} = G_X(ẑ_{t+1}) decoded by the frozen
+decoder, through which L_raw's gradient flows to the predictor. With ``unroll = k > 1`` the
+predictor is unrolled k steps in latent space along windows of consecutive transitions; L_latent
+is averaged over the k steps and L_raw over steps 1 and k.
+
+Squared errors are summed over an image's pixels and channels (and over latent dimensions) and
+averaged over samples; the logged ``*_mse`` terms are the same errors per pixel, in [0, 1] units.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from tem_continual.models.abstractor import kl_to_standard_normal, reconstruction_error
+from tem_continual.models.base import to_float
+from tem_continual.models.tem import TEM
+from tem_continual.protocol import Phase1Config, Phase2Config
+from tem_continual.training.loop import History, LossFn, train
+from tem_continual.training.windows import Windows, as_tensor, as_windows
+
+
+def abstractor_loss(
+    o: torch.Tensor,
+    recon: torch.Tensor,
+    mean: torch.Tensor,
+    logvar: torch.Tensor,
+    kl_weight: float = 1.0,
+    free_nats: float = 0.0,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_abs of eq. 4 on a batch: mean over samples of ||ô - o||² + w · max(KL, free_nats)."""
+    rec = reconstruction_error(recon, o)
+    kl = kl_to_standard_normal(mean, logvar)
+    loss = (rec + kl_weight * kl.clamp(min=free_nats)).mean()
+    pixels = o[0].numel()
+    return loss, {"recon_mse": float(rec.detach().mean()) / pixels, "kl": float(kl.detach().mean())}
+
+
+def predictor_loss(
+    z_hat: torch.Tensor,
+    z_next: torch.Tensor,
+    o_hat: torch.Tensor,
+    o_next: torch.Tensor,
+    beta: float,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_pred of eq. 7 on a batch: mean ||ẑ - z||² (eq. 5) + β mean ||ô - o||² (eq. 6)."""
+    latent = (z_hat - z_next).pow(2).sum(dim=1).mean()
+    raw = reconstruction_error(o_hat, o_next).mean()
+    loss = latent + beta * raw
+    return loss, {
+        "latent": float(latent.detach()),
+        "raw_mse": float(raw.detach()) / o_next[0].numel(),
+    }
+
+
+def abstractor_parameters(model: TEM) -> list[torch.nn.Parameter]:
+    """f_X, g_X (the head) and f_S, g_S (the shared encoder and decoder): what phase I trains."""
+    return [
+        *model.head.parameters(),
+        *model.core.encoder.parameters(),
+        *model.core.decoder.parameters(),
+    ]
+
+
+def phase1_loss_fn(model: TEM, frames: torch.Tensor, cfg: Phase1Config) -> LossFn:
+    """The minibatch loss of phase I over uint8 frames (M, S, S, 3): eq. 4 on a reparameterised
+    sample z = mean + σ ε."""
+
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        o = to_float(frames[idx])
+        mean, logvar = model.posterior(o)
+        z = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
+        return abstractor_loss(o, model.decode(z), mean, logvar, cfg.kl_weight, cfg.free_nats)
+
+    return loss_fn
+
+
+def train_phase1(
+    model: TEM,
+    observations: Any,
+    cfg: Phase1Config,
+    *,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "phase I (abstractor)",
+) -> History:
+    """Phase I: train the abstractor on D_O, observations (M, S, S, 3) uint8 (eq. 4)."""
+    frames = as_tensor(observations)
+    model.train()
+    return train(
+        phase1_loss_fn(model, frames, cfg),
+        abstractor_parameters(model),
+        len(frames),
+        epochs=cfg.epochs,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        schedule=cfg.schedule,
+        seed=seed,
+        model=model,
+        desc=desc,
+        progress=progress,
+    )
+
+
+@torch.no_grad()
+def encode_frames(model: TEM, frames: torch.Tensor, batch_size: int = 256) -> torch.Tensor:
+    """Posterior means of uint8 frames (M, S, S, 3) -> (M, d), in chunks."""
+    out = [
+        model.encode(to_float(frames[i : i + batch_size]))
+        for i in range(0, len(frames), batch_size)
+    ]
+    return torch.cat(out) if out else frames.new_zeros((0, model.arch.model.latent_dim))
+
+
+def phase2_loss_fn(
+    model: TEM, windows: Windows, latents: torch.Tensor, cfg: Phase2Config
+) -> LossFn:
+    """The minibatch loss of phase II over windows of ``cfg.unroll`` steps (eq. 5-7).
+
+    ``latents`` are the frozen encoder's posterior means of ``windows.pool``. The predictor is
+    unrolled in latent space from z_t; L_latent is averaged over the k steps, L_raw (decoded by
+    the frozen decoder) over steps 1 and k.
+    """
+    k = windows.steps
+    raw_steps = sorted({1, k})
+
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        w = windows.index[idx]
+        a = windows.actions[idx]
+        z = latents[w[:, 0]]
+        latent = z.new_zeros(())
+        raw = z.new_zeros(())
+        raw_mse = 0.0
+        for j in range(1, k + 1):
+            z = model.step_latent(z, a[:, j - 1])
+            latent = latent + (z - latents[w[:, j]]).pow(2).sum(dim=1).mean()
+            if j in raw_steps:
+                o_next = to_float(windows.pool[w[:, j]])
+                err = reconstruction_error(model.decode(z), o_next).mean()
+                raw = raw + err
+                raw_mse += float(err.detach()) / o_next[0].numel()
+        latent = latent / k
+        raw = raw / len(raw_steps)
+        loss = latent + cfg.beta * raw
+        return loss, {"latent": float(latent.detach()), "raw_mse": raw_mse / len(raw_steps)}
+
+    return loss_fn
+
+
+def train_phase2(
+    model: TEM,
+    data: Any,
+    cfg: Phase2Config,
+    *,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "phase II (predictor)",
+) -> History:
+    """Phase II: train the predictor on D_T (Transitions, Trajectories or Windows), eq. 5-7.
+
+    The abstractor is frozen: the latents z of every frame are computed once, and L_raw's
+    gradient flows through the frozen decoder to the predictor only.
+    """
+    windows = as_windows(data, cfg.unroll)
+    model.eval()
+    latents = encode_frames(model, windows.pool)
+    return train(
+        phase2_loss_fn(model, windows, latents, cfg),
+        list(model.core.predictor.parameters()),
+        len(windows),
+        epochs=cfg.epochs,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        schedule=cfg.schedule,
+        seed=seed,
+        model=model,
+        desc=desc,
+        progress=progress,
+    )
