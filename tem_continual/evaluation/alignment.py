@@ -1,0 +1,95 @@
+"""Did adaptation map the target into the source's latent space? (beyond the paper)
+
+Every appearance variant of one map shares its dynamics exactly, so a target test trajectory
+replayed in the source with the same seed and actions gives frames paired by pose: y_i and x_i
+show the same place from the same angle. Over those pairs:
+
+- latent alignment  A = Σ ||F_Y(y_i) - F_X(x_i)||² / Σ ||F_X(x_i)||²  (0 = perfect), with its
+  chance level: the same ratio over pairs shuffled by a seeded permutation;
+- translation error ||G_X(F_Y(y_i)) - x_i||², MSE per pixel in [0, 1], beside the error of
+  taking y_i itself for x_i (how far apart the looks are);
+- nearest-latent retrieval: the share of y_i whose nearest source latent (L2) among all x_j is
+  its own pair x_i; chance is 1/N.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from tem_continual.models.base import to_float
+from tem_continual.models.tem import TEM
+
+
+@torch.no_grad()
+def _encode(model: TEM, frames: torch.Tensor, batch: int = 256) -> torch.Tensor:
+    return torch.cat(
+        [model.encode(to_float(frames[i : i + batch])) for i in range(0, len(frames), batch)]
+    )
+
+
+@torch.no_grad()
+def _translate(source: TEM, target: TEM, frames: torch.Tensor, batch: int = 256) -> torch.Tensor:
+    """T_YX(y) = G_X(F_Y(y)) as float frames (N, 3, S, S)."""
+    out = [
+        source.decode(target.encode(to_float(frames[i : i + batch])))
+        for i in range(0, len(frames), batch)
+    ]
+    return torch.cat(out)
+
+
+def _flat(frames: Any) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(frames))
+    return t.reshape(-1, *t.shape[-3:])
+
+
+@torch.no_grad()
+def alignment(
+    source: TEM, target: TEM, x_frames: Any, y_frames: Any, seed: int = 0
+) -> dict[str, float]:
+    """Alignment figures over pose-paired uint8 frames x (source) and y (target)."""
+    x = _flat(x_frames)
+    y = _flat(y_frames)
+    if x.shape != y.shape:
+        raise ValueError(
+            f"alignment: paired frames differ in shape: {tuple(x.shape)} vs {tuple(y.shape)}"
+        )
+    n = len(x)
+    zx = _encode(source, x)
+    zy = _encode(target, y)
+    norm = zx.pow(2).sum().clamp_min(1e-12)
+    latent = float((zy - zx).pow(2).sum() / norm)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    chance = float((zy - zx[perm]).pow(2).sum() / norm)
+    translated = _translate(source, target, y)
+    xf = to_float(x)
+    translation = float((translated - xf).pow(2).mean())
+    identity = float((to_float(y) - xf).pow(2).mean())
+    nearest = torch.cdist(zy, zx).argmin(dim=1)
+    retrieval = float((nearest == torch.arange(n)).float().mean())
+    return {
+        "latent": latent,
+        "latent_chance": chance,
+        "translation": translation,
+        "translation_identity": identity,
+        "retrieval": retrieval,
+        "retrieval_chance": 1.0 / n,
+        "pairs": float(n),
+    }
+
+
+@torch.no_grad()
+def translation_strip(
+    source: TEM, target: TEM, x_frames: Any, y_frames: Any, count: int = 8
+) -> np.ndarray:
+    """Rows y, G_X(F_Y(y)), x as one uint8 image (3*S, count*S, 3) for the report."""
+    x = _flat(x_frames)
+    y = _flat(y_frames)
+    pick = torch.linspace(0, len(x) - 1, steps=min(count, len(x))).round().long()
+    xs, ys = x[pick], y[pick]
+    t = _translate(source, target, ys).clamp(0, 1).mul(255).round().to(torch.uint8)
+    t = t.movedim(1, -1)
+    rows = [torch.cat(list(r), dim=1) for r in (ys, t, xs)]
+    return torch.cat(rows, dim=0).numpy()

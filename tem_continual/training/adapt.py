@@ -1,0 +1,166 @@
+"""Zero-interaction adaptation (paper section III-A, Algorithm 1, eq. 8-11).
+
+The source model f_X f_S p_ω g_S g_X is extended to a paired-stream abstractor: a target
+stream f_Y f_S g_S g_Y shares the core's f_S and g_S. With
+
+    F_X = f_S ∘ f_X,  G_X = g_X ∘ g_S,  F_Y = f_S ∘ f_Y,  G_Y = g_Y ∘ g_S,
+    T_YX = G_X ∘ F_Y  (target -> source style),  T_XY = G_Y ∘ F_X  (source -> target style),
+
+the paper's transfer loss is (eq. 11, weights as printed)
+
+    L_transfer = L_cycle + λ_Y L^X_recons + λ_X L^Y_recons,
+    L_cycle    = 1/|D^Y_O| Σ_y ||T_XY(T_YX(y)) - y||²                       (eq. 8)
+    L^Y_recons = L_abs on D^Y_O through the target stream                   (eq. 9)
+    L^X_recons = L_abs on a batch of D^X_O through the source stream        (eq. 10)
+
+Only Θ_Y = (f_Y, g_Y) trains: the core (f_S, g_S, p_ω) and every stored head stay frozen, so
+nothing already learned can change. With Θ_X frozen too, L^X_recons has no trainable input; it
+is computed and logged (it shows the source mapping is intact) but carries no gradient. Data:
+the target's one initial observation o_0 (more observations optional), never a transition,
+while iterating over batches of the source's D^X_O as Algorithm 1 does. ``source_cycle`` (off
+in the paper) adds CycleGAN's other direction ||T_YX(T_XY(x)) - x||² over those source batches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from tem_continual.errors import TemContinualError
+from tem_continual.models.abstractor import reconstruction_error
+from tem_continual.models.base import to_float
+from tem_continual.models.tem import TEM, Head
+from tem_continual.protocol import AdaptConfig
+from tem_continual.training.loop import History, train
+from tem_continual.training.phases import abstractor_loss
+from tem_continual.training.windows import as_tensor
+
+
+@dataclass
+class Adaptation:
+    """What adaptation produced: the new head Θ_Y and how it was trained."""
+
+    head: Head
+    history: History
+    method: str
+    target_observations: int
+    transitions: int
+
+
+def cycle_loss(model: TEM, head_y: Head, y: torch.Tensor) -> torch.Tensor:
+    """L_cycle (eq. 8): mean over y of ||T_XY(T_YX(y)) - y||², summed over pixels.
+
+    T_YX(y) = G_X(F_Y(y)) renders y in the source's style; T_XY maps it back through the target
+    stream. The translations use posterior means (deterministic maps).
+    """
+    t_yx = model.decode(model.encode(y, head_y))
+    back = model.decode(model.encode(t_yx), head_y)
+    return reconstruction_error(back, y).mean()
+
+
+def source_cycle_loss(model: TEM, head_y: Head, x: torch.Tensor) -> torch.Tensor:
+    """The X -> Y -> X direction: mean ||T_YX(T_XY(x)) - x||² (beyond the paper)."""
+    t_xy = model.decode(model.encode(x), head_y)
+    back = model.decode(model.encode(t_xy, head_y))
+    return reconstruction_error(back, x).mean()
+
+
+def init_head(model: TEM, init: str, seed: int) -> Head:
+    """Θ_Y's starting point: a copy of Θ_X (``clone``) or a fresh random head (``random``)."""
+    if init == "clone":
+        return model.clone_head()
+    if init == "random":
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            return model.new_head()
+    raise TemContinualError(f"adapt.init: expected 'clone' or 'random', got {init!r}")
+
+
+def adapt_paper(
+    model: TEM,
+    source_observations: Any,
+    target_observations: Any,
+    cfg: AdaptConfig,
+    *,
+    kl_weight: float = 1.0,
+    free_nats: float = 0.0,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "adapt (Algorithm 1)",
+) -> Adaptation:
+    """Algorithm 1: train a new head Θ_Y from target observations only (no transitions).
+
+    ``model`` is the source TEM (core + Θ_X); it is not modified. ``source_observations`` is
+    D^X_O (M, S, S, 3) uint8, ``target_observations`` D^Y_O (n, S, S, 3) uint8, n = 1 in the
+    paper. Returns the new head and the training history.
+    """
+    x_frames = as_tensor(source_observations)
+    y_frames = as_tensor(target_observations)
+    if y_frames.dim() == 3:
+        y_frames = y_frames.unsqueeze(0)
+    if len(y_frames) == 0:
+        raise TemContinualError("adapt: needs at least one target observation")
+    y = to_float(y_frames)
+    head_y = init_head(model, cfg.init, seed)
+    head_y.train()
+
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        x = to_float(x_frames[idx])
+        l_cycle = cycle_loss(model, head_y, y)
+        mean, logvar = model.posterior(y, head_y)
+        z = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
+        l_y, _ = abstractor_loss(y, model.decode(z, head_y), mean, logvar, kl_weight, free_nats)
+        with torch.no_grad():
+            mx, lvx = model.posterior(x)
+            l_x, _ = abstractor_loss(x, model.decode(mx), mx, lvx, kl_weight, free_nats)
+        loss = l_cycle + cfg.lambda_y * l_x + cfg.lambda_x * l_y
+        terms = {
+            "cycle": float(l_cycle.detach()),
+            "recons_y": float(l_y.detach()),
+            "recons_x": float(l_x),
+        }
+        if cfg.source_cycle > 0:
+            l_sc = source_cycle_loss(model, head_y, x)
+            loss = loss + cfg.source_cycle * l_sc
+            terms["source_cycle"] = float(l_sc.detach())
+        return loss, terms
+
+    both = nn.ModuleDict({"model": model, "head_y": head_y})
+    history = train(
+        loss_fn,
+        list(head_y.parameters()),
+        len(x_frames),
+        epochs=cfg.epochs,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        schedule="onecycle",
+        seed=seed,
+        model=both,
+        desc=desc,
+        progress=progress,
+    )
+    head_y.eval()
+    return Adaptation(head_y, history, "paper", len(y_frames), 0)
+
+
+METHODS = {"paper": adapt_paper}
+
+
+def adapt(
+    model: TEM,
+    source_observations: Any,
+    target_observations: Any,
+    cfg: AdaptConfig,
+    **kwargs: Any,
+) -> Adaptation:
+    """Run the adaptation method the protocol names (``adapt.method``)."""
+    try:
+        method = METHODS[cfg.method]
+    except KeyError:
+        raise TemContinualError(
+            f"adapt.method: unknown method {cfg.method!r} (known: {', '.join(METHODS)})"
+        ) from None
+    return method(model, source_observations, target_observations, cfg, **kwargs)

@@ -1,0 +1,98 @@
+"""Algorithm 1 (zero-interaction adaptation) and the alignment diagnostic."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from tem_continual.errors import TemContinualError
+from tem_continual.evaluation.alignment import alignment, translation_strip
+from tem_continual.models import TEM
+from tem_continual.models.base import to_float
+from tem_continual.protocol import AdaptConfig, ModelConfig
+from tem_continual.training.adapt import adapt, cycle_loss
+
+TINY = ModelConfig(
+    latent_dim=8, head_channels=4, core_channels=[8, 16], predictor_hidden=16, predictor_factors=16
+)
+
+
+def _model(seed: int = 0) -> TEM:
+    torch.manual_seed(seed)
+    return TEM.build(TINY, 3, 32)
+
+
+def _frames(n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (n, 32, 32, 3), dtype=torch.uint8, generator=g)
+
+
+def test_algorithm1_trains_only_the_new_head() -> None:
+    model = _model()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    result = adapt(
+        model,
+        _frames(24, 1),
+        _frames(1, 2),
+        AdaptConfig(epochs=2, batch_size=8, source_cycle=1.0),
+        progress=False,
+    )
+    after = model.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before), "core or Θ_X changed"
+    moved = [
+        not torch.equal(a, b)
+        for a, b in zip(result.head.parameters(), model.head.parameters(), strict=True)
+    ]
+    assert all(moved), "every tensor of Θ_Y (cloned from Θ_X) should have been updated"
+    assert all(p.requires_grad for p in model.parameters()), "freezing must be undone afterwards"
+    assert result.target_observations == 1 and result.transitions == 0
+
+
+def test_cycle_loss_matches_the_composition_written_out() -> None:
+    model = _model()
+    head_y = model.new_head()
+    y = to_float(_frames(2, 3))
+    with torch.no_grad():
+        z_y = model.core.encoder(head_y.encoder(y))[0]  # F_Y(y)
+        t_yx = model.head.decoder(model.core.decoder(z_y))  # G_X(F_Y(y))
+        z_x = model.core.encoder(model.head.encoder(t_yx))[0]  # F_X(T_YX(y))
+        back = head_y.decoder(model.core.decoder(z_x))  # G_Y(F_X(T_YX(y)))
+        expected = ((back - y) ** 2).sum(dim=(1, 2, 3)).mean()
+        assert torch.allclose(cycle_loss(model, head_y, y), expected, rtol=1e-6)
+
+
+def test_random_initialisation_is_seeded_and_differs_from_the_clone() -> None:
+    model = _model()
+    cfg = AdaptConfig(epochs=1, batch_size=8, init="random")
+    a = adapt(model, _frames(8, 1), _frames(1, 2), cfg, seed=5, progress=False).head
+    b = adapt(model, _frames(8, 1), _frames(1, 2), cfg, seed=5, progress=False).head
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters(), strict=True))
+    c = adapt(
+        model,
+        _frames(8, 1),
+        _frames(1, 2),
+        AdaptConfig(epochs=1, batch_size=8),
+        seed=5,
+        progress=False,
+    ).head
+    assert not all(torch.equal(p, q) for p, q in zip(a.parameters(), c.parameters(), strict=True))
+
+
+def test_unknown_method_is_refused_by_name() -> None:
+    cfg = dataclasses.replace(AdaptConfig(), method="nope")  # a protocol file cannot say this
+    with pytest.raises(TemContinualError, match="unknown method 'nope'"):
+        adapt(_model(), _frames(4, 1), _frames(1, 2), cfg)
+
+
+def test_alignment_of_a_model_with_itself_is_perfect_and_chance_is_worse() -> None:
+    model = _model()
+    x = _frames(16, 4)
+    a = alignment(model, model, x, x)
+    assert a["latent"] == 0.0
+    assert a["latent_chance"] > 0.0
+    assert a["retrieval"] == 1.0 and a["retrieval_chance"] == pytest.approx(1 / 16)
+    assert a["translation_identity"] == 0.0
+    strip = translation_strip(model, model, x, x, count=4)
+    assert strip.shape == (3 * 32, 4 * 32, 3) and strip.dtype.name == "uint8"
