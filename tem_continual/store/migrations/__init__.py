@@ -1,0 +1,1 @@
+"""Alembic migrations of the store's database (run programmatically by tem_continual.store)."""
