@@ -1,0 +1,175 @@
+"""Training throughput of TEM phase I, phase II and the Oh baseline, against this CPU's matmul rate.
+
+Each phase runs through the project's own training loop (``tem_continual.training``) on
+synthetic uint8 frames of the protocol's size (throughput does not depend on pixel values), at
+the protocol's model widths and batch sizes. FLOPs per image are counted with
+``torch.utils.flop_counter`` over one minibatch's forward and backward pass (the optimiser step
+is not counted). In the same run, the float32 2048x2048 matmul rate is measured;
+utilisation = achieved training FLOP/s over that rate (the three timed runs together).
+
+    python benchmarks/train_throughput.py [--protocol protocols/paper.yaml] [--seconds 20]
+
+"Images" are: phase I, frames reconstructed; phase II, predicted transitions (a window of k
+latent steps counts k); Oh, predicted frames of the 1-step stage. Ends with one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from tem_continual.models import TEM, OhModel
+from tem_continual.protocol import load_protocol
+from tem_continual.training.baseline import multistep_loss_fn
+from tem_continual.training.loop import channels_last, only_trainable, train
+from tem_continual.training.phases import (
+    abstractor_parameters,
+    encode_frames,
+    phase1_loss_fn,
+    phase2_loss_fn,
+)
+from tem_continual.training.windows import windows_from_transitions
+
+ROOT = Path(__file__).resolve().parents[1]
+N_ACTIONS = 3
+
+
+def matmul_gflops(size: int = 2048, seconds: float = 3.0) -> float:
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    for _ in range(3):
+        a @ b
+    n, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        a @ b
+        n += 1
+    return 2 * size**3 * n / (time.perf_counter() - start) / 1e9
+
+
+def flops_per_sample(loss_fn, model, params, batch: int) -> float:
+    idx = torch.arange(batch)
+    with (
+        only_trainable(model, params),
+        channels_last(model),
+        FlopCounterMode(display=False) as counter,
+    ):
+        loss, _ = loss_fn(idx)
+        grads = torch.autograd.grad(loss, params, allow_unused=True)
+    del grads
+    return counter.get_total_flops() / batch
+
+
+def timed(loss_fn, params, model, available: int, n: int, batch: int, lr: float, desc: str):
+    """The loop's History over about n of ``available`` samples (after a short warm-up run)."""
+    kw = dict(batch_size=batch, lr=lr, schedule="constant", model=model, desc=desc)
+    train(loss_fn, params, min(available, 4 * batch), epochs=1, progress=False, **kw)
+    if n <= available:
+        return train(loss_fn, params, n, epochs=1, progress=False, **kw)
+    epochs = math.ceil(n / available)
+    return train(loss_fn, params, available, epochs=epochs, progress=False, **kw)
+
+
+def synthetic(n: int, size: int, seed: int = 0) -> SimpleNamespace:
+    g = torch.Generator().manual_seed(seed)
+    frames = torch.randint(0, 256, (n + 1, size, size, 3), dtype=torch.uint8, generator=g)
+    actions = torch.randint(0, N_ACTIONS, (n,), generator=g)
+    return SimpleNamespace(obs=frames[:-1], next_obs=frames[1:], actions=actions, meta={})
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--protocol", default=str(ROOT / "protocols" / "paper.yaml"))
+    ap.add_argument("--seconds", type=float, default=20.0, help="rough time per phase")
+    ap.add_argument("--threads", type=int, default=os.cpu_count())
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    protocol = load_protocol(args.protocol)
+    size = protocol.data.frame_size
+    p1, p2 = protocol.training.phase1, protocol.training.phase2
+    stage = protocol.baseline.curriculum[0]
+    torch.manual_seed(0)
+
+    gflops = matmul_gflops()
+    print(f"float32 {2048}x{2048} matmul: {gflops:.1f} GFLOP/s on {args.threads} threads")
+
+    tem = TEM.build(protocol.model, N_ACTIONS, size)
+    oh = OhModel.build(protocol.baseline, N_ACTIONS, size)
+    results = {}
+
+    def run(name, loss_fn, params, model, available, batch, lr, per_sample: int, guess: float):
+        fl = flops_per_sample(loss_fn, model, params, batch) / per_sample
+        n = max(2 * batch, math.ceil(args.seconds * guess / batch) * batch)
+        history = timed(loss_fn, params, model, available, n // per_sample, batch, lr, name)
+        rate = history.samples_per_second * per_sample
+        results[name] = (rate, fl, history.seconds)
+        print(
+            f"{name}: {rate:.1f} img/s, {fl / 1e9:.3f} GFLOP/img, "
+            f"{rate * fl / 1e9:.1f} GFLOP/s, utilisation {rate * fl / 1e9 / gflops:.2f}"
+        )
+
+    data = synthetic(4096, size)
+    run(
+        "phase1",
+        phase1_loss_fn(tem, data.obs, p1),
+        abstractor_parameters(tem),
+        tem,
+        len(data.obs),
+        p1.batch_size,
+        p1.lr,
+        1,
+        250,
+    )
+    windows = windows_from_transitions(data, p2.unroll)
+    latents = encode_frames(tem, windows.pool)
+    run(
+        "phase2",
+        phase2_loss_fn(tem, windows, latents, p2),
+        list(tem.core.predictor.parameters()),
+        tem,
+        len(windows),
+        p2.batch_size,
+        p2.lr,
+        p2.unroll,
+        600,
+    )
+    windows1 = windows_from_transitions(data, stage.steps)
+    run(
+        "oh",
+        multistep_loss_fn(oh, windows1),
+        list(oh.parameters()),
+        oh,
+        len(windows1),
+        stage.batch_size,
+        stage.lr,
+        stage.steps,
+        50,
+    )
+    # all three timed runs together: FLOPs done over the time taken
+    seconds = sum(t for _, _, t in results.values())
+    flops = sum(r * f * t for r, f, t in results.values())
+    utilisation = flops / seconds / 1e9 / gflops
+    print(
+        json.dumps(
+            {
+                "phase1_img_per_s": round(results["phase1"][0], 1),
+                "phase2_img_per_s": round(results["phase2"][0], 1),
+                "oh_img_per_s": round(results["oh"][0], 1),
+                "phase1_gflop_per_img": round(results["phase1"][1] / 1e9, 4),
+                "phase2_gflop_per_img": round(results["phase2"][1] / 1e9, 4),
+                "oh_gflop_per_img": round(results["oh"][1] / 1e9, 4),
+                "matmul_gflops": round(gflops, 1),
+                "utilisation": round(utilisation, 3),
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,108 @@
+"""``tem-continual train``: trains both models on one environment and writes curves, strip, JSON."""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from click.testing import CliRunner
+
+from tem_continual.cli import main
+from tem_continual.cli.train import load_model
+
+SIZE = 16
+TINY = {
+    "name": "tiny",
+    "sequence": [{"name": "source"}, {"name": "other"}],
+    "data": {"transitions": 48, "test_trajectories": 2, "horizon": 4, "target_horizon": 3,
+             "frame_size": SIZE},
+    "model": {"latent_dim": 8, "head_channels": 8, "core_channels": [16], "predictor_hidden": 32,
+              "predictor_factors": 32},
+    "training": {"phase1": {"epochs": 1, "batch_size": 16},
+                 "phase2": {"epochs": 1, "batch_size": 16, "unroll": 2}},
+    "baseline": {"channels": [8, 8], "kernels": [4, 4], "hidden": 32, "factors": 32,
+                 "curriculum": [{"steps": 1, "epochs": 1, "lr": 0.001, "batch_size": 16},
+                                {"steps": 2, "epochs": 1, "lr": 0.001, "batch_size": 16}]},
+    "evaluation": {"strips": 2, "strip_steps": 3},
+}  # fmt: skip
+
+
+def _frames(rng: np.random.Generator, *shape: int) -> np.ndarray:
+    return rng.integers(0, 256, (*shape, SIZE, SIZE, 3), dtype=np.uint8)
+
+
+@pytest.fixture
+def fake_data(monkeypatch: pytest.MonkeyPatch) -> list[tuple]:
+    """A stand-in for tem_continual.data with its documented API, recording its calls."""
+    calls: list[tuple] = []
+    rng = np.random.default_rng(0)
+
+    def load_or_collect_transitions(spec, count, seed, explore, cache_dir=None, progress=True):
+        calls.append(("transitions", spec.name, count, seed))
+        frames = _frames(rng, count + 1)
+        return types.SimpleNamespace(
+            obs=frames[:-1], actions=rng.integers(0, 3, count), next_obs=frames[1:], meta={}
+        )
+
+    def load_or_collect_trajectories(spec, n, horizon, seed, explore, cache_dir=None,
+                                     progress=True):  # fmt: skip
+        calls.append(("trajectories", spec.name, n, horizon, seed))
+        return types.SimpleNamespace(
+            frames=_frames(rng, n, horizon + 1), actions=rng.integers(0, 3, (n, horizon))
+        )
+
+    def observations(transitions, count=None):
+        return transitions.obs if count is None else transitions.obs[:count]
+
+    fake = types.ModuleType("tem_continual.data")
+    fake.load_or_collect_transitions = load_or_collect_transitions  # type: ignore[attr-defined]
+    fake.load_or_collect_trajectories = load_or_collect_trajectories  # type: ignore[attr-defined]
+    fake.observations = observations  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "tem_continual.data", fake)
+    return calls
+
+
+def _protocol(tmp_path: Path) -> Path:
+    f = tmp_path / "tiny.yaml"
+    f.write_text(yaml.safe_dump(TINY))
+    return f
+
+
+def test_train_writes_curves_strip_metrics_and_both_models(tmp_path: Path, fake_data) -> None:
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, ["train", str(_protocol(tmp_path)), "--out", str(out),
+                                       "--quiet"])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    for name in ("metrics.json", "curves.png", "strip.png", "tem.safetensors", "tem.json",
+                 "oh.safetensors", "oh.json"):  # fmt: skip
+        assert (out / name).is_file(), name
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["models"]) == {"tem", "tem_latent", "oh", "copy_last_frame", "mean_image"}
+    assert len(metrics["models"]["oh"]["k_step"]["mse"]) == 4
+    assert metrics["c1_tem_over_oh"] > 0 and metrics["environment"] == "source"
+    assert "C1 ratio" in result.output
+    assert fake_data[0][:2] == ("transitions", "source")
+    assert fake_data[1][0] == "trajectories" and fake_data[1][4] != fake_data[0][3]
+    obs = np.zeros((SIZE, SIZE, 3), np.uint8)
+    assert load_model(out, "oh").predict(obs, [0, 1]).shape == (2, SIZE, SIZE, 3)
+
+
+def test_train_on_a_named_target_with_one_model_uses_that_horizon(tmp_path, fake_data) -> None:
+    out = tmp_path / "o"
+    args = ["train", str(_protocol(tmp_path)), "--env", "other", "--models", "tem", "--out",
+            str(out), "--quiet"]  # fmt: skip
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["horizon"] == 3 and "oh" not in metrics["models"]
+
+
+def test_train_with_an_unknown_environment_is_a_one_line_error(tmp_path, fake_data) -> None:
+    result = CliRunner().invoke(main, ["train", str(_protocol(tmp_path)), "--env", "nope"])
+    assert result.exit_code == 1
+    assert "no environment 'nope'" in result.output

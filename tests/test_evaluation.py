@@ -1,0 +1,148 @@
+"""Evaluation: the error normalisation, PSNR/SSIM, the trivial predictors, the K-step unroll."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tem_continual.errors import TemContinualError
+from tem_continual.evaluation import CopyLastFrame, MeanImage, evaluate, k_step_errors
+from tem_continual.evaluation.metrics import (
+    mse_per_frame,
+    one_step_errors,
+    psnr_per_frame,
+    ssim_per_frame,
+    unroll_as,
+)
+from tem_continual.evaluation.plots import error_curves_png, trajectory_strip_png
+from tem_continual.models import TEM
+from tem_continual.models.base import EnvironmentModel
+from tem_continual.protocol import ModelConfig
+
+S = 16
+
+
+class Brighten(EnvironmentModel):
+    """Adds 10 grey levels to whatever frame it is given: the next frame is its input + 10."""
+
+    n_actions = 3
+    frame_size = S
+
+    def rollout(self, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        frames = []
+        for _ in range(actions.shape[1]):
+            x = x + 10 / 255
+            frames.append(x)
+        return torch.stack(frames, dim=1)
+
+
+def flat(value: int, *shape: int) -> np.ndarray:
+    return np.full((*shape, S, S, 3), value, np.uint8)
+
+
+def test_mse_is_per_pixel_with_pixels_in_0_1() -> None:
+    assert float(mse_per_frame(flat(255, 1), flat(0, 1))[0]) == pytest.approx(1.0)
+    half = flat(0, 1)
+    half[0, :, : S // 2] = 255  # half the pixels off by 1
+    assert float(mse_per_frame(half, flat(0, 1))[0]) == pytest.approx(0.5)
+
+
+def test_psnr_is_ten_log10_of_one_over_the_mse() -> None:
+    pred, truth = flat(0, 1), flat(0, 1)
+    pred[0, :, :1] = 255  # one column of S off by 1: mse = 1/S
+    expected = 10 * np.log10(S)
+    assert float(psnr_per_frame(pred, truth)[0]) == pytest.approx(expected)
+
+
+def test_ssim_is_one_for_identical_frames_and_matches_the_formula_for_flat_ones() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.integers(0, 256, (1, S, S, 3), dtype=np.uint8)
+    assert float(ssim_per_frame(x, x)[0]) == pytest.approx(1.0)
+    a, b = 100 / 255, 200 / 255
+    c1 = 0.01**2
+    expected = (2 * a * b + c1) / (a * a + b * b + c1)  # no variance: contrast term is 1
+    assert float(ssim_per_frame(flat(100, 1), flat(200, 1))[0]) == pytest.approx(expected)
+
+
+def test_copy_last_frame_repeats_the_input_for_every_step() -> None:
+    obs = np.random.default_rng(0).integers(0, 256, (2, S, S, 3), dtype=np.uint8)
+    out = CopyLastFrame().predict(obs, np.zeros((2, 4), np.int64))
+    assert out.shape == (2, 4, S, S, 3)
+    np.testing.assert_array_equal(out[:, 3], obs)
+
+
+def test_mean_image_predicts_the_mean_training_image() -> None:
+    train = np.stack([flat(10, 1)[0], flat(30, 1)[0]])
+    out = MeanImage(train).predict(flat(200, 1)[0], [0, 1, 2])
+    assert out.shape == (3, S, S, 3) and (out == 20).all()
+
+
+def test_k_step_error_feeds_the_models_predictions_back_not_the_ground_truth() -> None:
+    # Ground truth stays at o_0. Fed its own predictions, Brighten drifts 10 levels per step,
+    # so its error grows as (10 k / 255)^2; fed ground truth it would stay at (10 / 255)^2.
+    frames = flat(50, 1, 6)
+    actions = np.zeros((1, 5), np.int64)
+    errors = k_step_errors(Brighten(), frames, actions)["mse"]
+    assert errors == pytest.approx([(10 * k / 255) ** 2 for k in range(1, 6)])
+
+
+def test_k_step_error_of_copy_last_is_the_drift_from_o_0() -> None:
+    frames = np.stack([flat(10 * t, 1)[0] for t in range(4)])[None]
+    errors = k_step_errors(CopyLastFrame(), frames, np.zeros((1, 3), np.int64))["mse"]
+    assert errors == pytest.approx([(10 * k / 255) ** 2 for k in range(1, 4)])
+
+
+def test_trajectories_of_the_wrong_shape_are_refused() -> None:
+    with pytest.raises(TemContinualError, match="trajectories"):
+        k_step_errors(CopyLastFrame(), flat(0, 1, 3), np.zeros((1, 3), np.int64))
+
+
+def test_one_step_error_scores_each_transition() -> None:
+    obs = flat(0, 3)
+    nxt = flat(0, 3)
+    nxt[1] = 255
+    scores = one_step_errors(CopyLastFrame(), obs, np.zeros(3, np.int64), nxt)
+    assert scores["mse"] == pytest.approx(1 / 3)
+
+
+def test_unroll_as_switches_tem_between_pixel_and_latent_and_restores_it() -> None:
+    torch.manual_seed(0)
+    model = TEM.build(ModelConfig(latent_dim=4, head_channels=4, core_channels=[8]), 3, S)
+    with unroll_as(model, "latent"):
+        assert model.unroll == "latent"
+    assert model.unroll == "pixel"
+    with unroll_as(Brighten(), "latent"):  # no-op for models without the choice
+        pass
+
+
+def test_evaluate_scores_models_and_both_trivial_predictors_as_plain_json() -> None:
+    torch.manual_seed(0)
+    model = TEM.build(ModelConfig(latent_dim=4, head_channels=4, core_channels=[8]), 3, S)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (3, 5, S, S, 3), dtype=np.uint8)
+    actions = rng.integers(0, 3, (3, 4))
+    result = evaluate(
+        {"tem": (model, "pixel"), "tem_latent": (model, "latent"), "brighten": (Brighten(), None)},
+        frames, actions, frames[:, 0],
+    )  # fmt: skip
+    assert set(result["models"]) == {"tem", "tem_latent", "brighten", "copy_last_frame",
+                                     "mean_image"}  # fmt: skip
+    assert len(result["models"]["tem"]["k_step"]["mse"]) == 4
+    assert result["horizon"] == 4 and result["trajectories"] == 3
+    assert set(result["ratios"]) == {"tem", "tem_latent", "brighten"}
+    json.dumps(result)  # plain floats and lists only
+
+
+def test_plots_write_png_files(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (2, 5, S, S, 3), dtype=np.uint8)
+    actions = rng.integers(0, 3, (2, 4))
+    scores = evaluate({"brighten": (Brighten(), None)}, frames, actions, frames[:, 0])
+    curves = error_curves_png(scores, tmp_path / "curves.png")
+    preds = {"brighten": Brighten().predict(frames[:, 0], actions)}
+    strip = trajectory_strip_png(frames, preds, tmp_path / "strip.png", steps=3)
+    for path in (curves, strip):
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

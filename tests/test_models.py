@@ -1,0 +1,128 @@
+"""TEM and the Oh baseline: shapes, the head/core split, one predict call, rebuild from JSON."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tem_continual.errors import ProtocolError, TemContinualError
+from tem_continual.models import TEM, OhArchitecture, OhModel, TEMArchitecture
+from tem_continual.protocol import BaselineConfig, CurriculumStage, ModelConfig
+
+TINY_TEM = ModelConfig(
+    latent_dim=8, head_channels=8, core_channels=[16, 16], predictor_hidden=32,
+    predictor_factors=32,
+)  # fmt: skip
+TINY_OH = BaselineConfig(
+    channels=[8, 8], kernels=[4, 4], hidden=32, factors=32,
+    curriculum=[CurriculumStage(steps=1, epochs=1, lr=1e-3, batch_size=8)],
+)  # fmt: skip
+
+
+def tiny_tem(size: int = 32) -> TEM:
+    torch.manual_seed(0)
+    return TEM.build(TINY_TEM, 3, size)
+
+
+def tiny_oh(size: int = 32) -> OhModel:
+    torch.manual_seed(0)
+    return OhModel.build(TINY_OH, 3, size)
+
+
+@pytest.mark.parametrize("make", [tiny_tem, tiny_oh])
+def test_rollout_returns_one_frame_per_action(make) -> None:
+    model = make()
+    out = model.rollout(torch.rand(2, 3, 32, 32), torch.tensor([[0, 1, 2], [2, 2, 0]]))
+    assert out.shape == (2, 3, 3, 32, 32)
+
+
+@pytest.mark.parametrize("make", [tiny_tem, tiny_oh])
+def test_predict_maps_uint8_frames_to_uint8_frames_single_and_batched(make) -> None:
+    model = make()
+    obs = np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)
+    one = model.predict(obs[0], [0, 1, 2, 0])
+    many = model.predict(obs, [[0, 1, 2, 0], [1, 1, 1, 1]])
+    assert one.dtype == np.uint8 and one.shape == (4, 32, 32, 3)
+    assert many.shape == (2, 4, 32, 32, 3)
+    np.testing.assert_array_equal(one, many[0])
+
+
+@pytest.mark.parametrize("make", [tiny_tem, tiny_oh])
+@pytest.mark.parametrize(
+    ("obs", "actions"),
+    [
+        (np.zeros((32, 32, 3), np.float32), [0]),  # wrong dtype
+        (np.zeros((16, 16, 3), np.uint8), [0]),  # wrong size
+        (np.zeros((32, 32, 3), np.uint8), [3]),  # action out of range
+        (np.zeros((32, 32, 3), np.uint8), [-1]),
+        (np.zeros((2, 32, 32, 3), np.uint8), [[0], [0], [0]]),  # batch mismatch
+    ],
+)
+def test_predict_refuses_bad_input_with_a_library_error(make, obs, actions) -> None:
+    with pytest.raises(TemContinualError, match="predict"):
+        make().predict(obs, actions)
+
+
+def test_head_is_at_most_a_tenth_of_tem_at_the_default_sizes() -> None:
+    split = TEM.build(ModelConfig(), 3, 64).parameter_split()
+    assert split["head"] + split["core"] == split["total"]
+    assert split["head"] / split["total"] <= 0.10
+
+
+def test_oh_at_paper_widths_has_the_published_size_and_works_at_64x64() -> None:
+    model = OhModel.build(BaselineConfig(), 3, 64)
+    assert 18e6 < model.parameter_count() < 20e6
+    convs = [m for m in model.encoder if isinstance(m, torch.nn.Conv2d)]
+    assert [c.kernel_size[0] for c in convs] == [8, 6, 6, 4]
+    assert [c.out_channels for c in convs] == [64, 128, 128, 128]
+    assert model.w_enc.out_features == 2048
+    with torch.no_grad():
+        assert model.step(torch.rand(1, 3, 64, 64), torch.tensor([1])).shape == (1, 3, 64, 64)
+
+
+def test_oh_action_transform_is_multiplicative_in_the_one_hot_action() -> None:
+    model = tiny_oh()
+    x = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        model.w_a.weight.zero_()  # (W_a a) = 0 for every action: all actions predict the same
+        outs = [model.step(x, torch.tensor([a])) for a in range(3)]
+    torch.testing.assert_close(outs[0], outs[1])
+    torch.testing.assert_close(outs[0], outs[2])
+
+
+@pytest.mark.parametrize("make", [tiny_tem, tiny_oh])
+def test_architecture_round_trips_through_json_and_rebuilds_the_same_model(make) -> None:
+    model = make()
+    arch_cls = type(model.arch)
+    data = json.loads(json.dumps(model.arch.to_dict()))
+    arch = arch_cls.from_dict(data)
+    assert arch == model.arch
+    rebuilt = type(model)(arch)
+    rebuilt.load_state_dict(model.state_dict())
+    obs = np.full((32, 32, 3), 100, np.uint8)
+    np.testing.assert_array_equal(rebuilt.predict(obs, [0, 1]), model.predict(obs, [0, 1]))
+
+
+def test_architecture_of_the_wrong_kind_is_refused() -> None:
+    with pytest.raises(ProtocolError, match="kind"):
+        OhArchitecture.from_dict(tiny_tem().arch.to_dict())
+    with pytest.raises(ProtocolError, match="kind"):
+        TEMArchitecture.from_dict(tiny_oh().arch.to_dict())
+
+
+def test_oh_refuses_a_frame_size_its_encoder_cannot_halve() -> None:
+    with pytest.raises(ProtocolError, match="halved"):
+        OhModel.build(TINY_OH, 3, 30)
+
+
+def test_tem_pixel_and_latent_unrolls_share_their_first_step() -> None:
+    model = tiny_tem()
+    x = torch.rand(2, 3, 32, 32)
+    a = torch.tensor([[0, 1], [2, 0]])
+    with torch.no_grad():
+        pixel = model.rollout(x, a, unroll="pixel")
+        latent = model.rollout(x, a, unroll="latent")
+    torch.testing.assert_close(pixel[:, 0], latent[:, 0])

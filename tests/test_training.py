@@ -1,0 +1,347 @@
+"""Training: losses against hand-computed values, the one loop, phase I/II, the Oh curriculum."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tem_continual.errors import DatasetError, ProtocolError, TemContinualError
+from tem_continual.models import TEM, OhModel
+from tem_continual.models.base import quantize
+from tem_continual.protocol import (
+    BaselineConfig,
+    CurriculumStage,
+    ModelConfig,
+    Phase1Config,
+    Phase2Config,
+    load_protocol,
+    protocol_from_mapping,
+)
+from tem_continual.training import (
+    finetune,
+    train,
+    train_oh,
+    train_phase1,
+    train_phase2,
+    windows_from_trajectories,
+    windows_from_transitions,
+)
+from tem_continual.training.baseline import multistep_loss
+from tem_continual.training.loop import only_trainable
+from tem_continual.training.phases import abstractor_loss, predictor_loss
+
+ROOT = Path(__file__).resolve().parents[1]
+SIZE = 16
+TINY_TEM = ModelConfig(
+    latent_dim=8, head_channels=8, core_channels=[16], predictor_hidden=32, predictor_factors=32
+)
+TINY_OH = BaselineConfig(
+    channels=[8, 8], kernels=[4, 4], hidden=32, factors=32,
+    curriculum=[
+        CurriculumStage(steps=1, epochs=3, lr=3e-3, batch_size=16),
+        CurriculumStage(steps=3, epochs=1, lr=1e-3, batch_size=16),
+    ],
+)  # fmt: skip
+
+
+def episodes(n_episodes: int = 4, length: int = 24, seed: int = 0) -> SimpleNamespace:
+    """Synthetic D_T with learnable dynamics: a bright bar moves left/right/stays per action."""
+    rng = np.random.default_rng(seed)
+    obs, actions, nxt, ep = [], [], [], []
+    for e in range(n_episodes):
+        pos = int(rng.integers(0, SIZE))
+        for _ in range(length):
+            a = int(rng.integers(0, 3))
+            frame = np.full((SIZE, SIZE, 3), 40, np.uint8)
+            frame[:, pos] = (220, 180, 60)
+            pos = (pos + (0, -1, 1)[a]) % SIZE
+            after = np.full((SIZE, SIZE, 3), 40, np.uint8)
+            after[:, pos] = (220, 180, 60)
+            obs.append(frame)
+            actions.append(a)
+            nxt.append(after)
+            ep.append(e)
+    return SimpleNamespace(
+        obs=np.stack(obs), actions=np.array(actions), next_obs=np.stack(nxt), meta={}
+    )
+
+
+def tiny_tem() -> TEM:
+    torch.manual_seed(0)
+    return TEM.build(TINY_TEM, 3, SIZE)
+
+
+def state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+# -- the losses, by hand ------------------------------------------------------------------
+
+
+def test_abstractor_loss_is_summed_squared_error_plus_weighted_kl() -> None:
+    o = torch.tensor([[0.0, 1.0]])
+    recon = torch.tensor([[0.5, 0.5]])  # ||ô - o||² = 0.25 + 0.25 = 0.5
+    mean = torch.tensor([[1.0, 0.0]])
+    logvar = torch.zeros(1, 2)  # KL = 0.5 * (1 + 1 - 1 - 0) + 0.5 * (0 + 1 - 1 - 0) = 0.5
+    loss, terms = abstractor_loss(o, recon, mean, logvar, kl_weight=0.1)
+    assert float(loss) == pytest.approx(0.5 + 0.1 * 0.5)
+    assert terms == pytest.approx({"recon_mse": 0.25, "kl": 0.5})
+    assert float(abstractor_loss(o, recon, mean, logvar)[0]) == pytest.approx(1.0)  # eq. 4
+
+
+def test_abstractor_loss_free_nats_floor_the_kl_term_per_image() -> None:
+    o = torch.zeros(2, 1)
+    mean = torch.tensor([[1.0], [3.0]])  # KL 0.5 and 4.5
+    loss, _ = abstractor_loss(o, o, mean, torch.zeros(2, 1), kl_weight=1.0, free_nats=2.0)
+    assert float(loss) == pytest.approx((2.0 + 4.5) / 2)
+
+
+def test_predictor_loss_is_latent_error_plus_beta_raw_error() -> None:
+    z_hat, z = torch.tensor([[1.0, 2.0]]), torch.zeros(1, 2)  # 1 + 4 = 5
+    o_hat, o = torch.ones(1, 3), torch.zeros(1, 3)  # 3
+    loss, terms = predictor_loss(z_hat, z, o_hat, o, beta=0.1)
+    assert float(loss) == pytest.approx(5.0 + 0.1 * 3.0)
+    assert terms == pytest.approx({"latent": 5.0, "raw_mse": 1.0})
+
+
+def test_multistep_loss_averages_summed_errors_over_batch_and_steps() -> None:
+    pred = torch.zeros(1, 2, 1, 1, 2)
+    target = torch.tensor([[[[[1.0, 1.0]]], [[[2.0, 0.0]]]]])  # step errors 2 and 4
+    assert float(multistep_loss(pred, target)) == pytest.approx(3.0)
+
+
+# -- the loop -------------------------------------------------------------------------------
+
+
+def test_loop_with_no_epochs_does_nothing_and_without_parameters_refuses() -> None:
+    p = torch.nn.Parameter(torch.ones(1))
+    h = train(lambda idx: ((p**2).sum(), {}), [p], 8, epochs=0, batch_size=4, lr=0.1)
+    assert h.steps == [] and float(p.detach()) == 1.0
+    with pytest.raises(TemContinualError, match="no trainable"):
+        train(lambda idx: (p.sum(), {}), [], 8, epochs=1, batch_size=4, lr=0.1)
+
+
+def test_loop_minimises_a_quadratic_and_logs_every_step_and_epoch() -> None:
+    p = torch.nn.Parameter(torch.tensor([3.0]))
+    h = train(
+        lambda idx: ((p**2).sum(), {"p": float(p.detach())}), [p], 10, epochs=20, batch_size=5,
+        lr=0.3, progress=False,
+    )  # fmt: skip
+    assert len(h.steps) == 40 and len(h.epochs) == 20 and h.samples == 200
+    assert abs(float(p.detach())) < 1.0 and h.epochs[-1]["loss"] < h.epochs[0]["loss"]
+
+
+def test_only_trainable_freezes_the_rest_and_restores_the_flags() -> None:
+    model = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Linear(2, 2))
+    model[1].bias.requires_grad_(False)
+    before = [p.requires_grad for p in model.parameters()]
+    with only_trainable(model, list(model[0].parameters())):
+        assert [p.requires_grad for p in model.parameters()] == [True, True, False, False]
+    assert [p.requires_grad for p in model.parameters()] == before
+
+
+def test_training_leaves_weights_contiguous_for_storage() -> None:
+    model = tiny_tem()
+    train_phase1(model, episodes(1, 8).obs, Phase1Config(epochs=1, batch_size=4), progress=False)
+    assert all(p.is_contiguous() for p in model.parameters())
+
+
+# -- phase I, phase II ----------------------------------------------------------------------
+
+
+def test_phase1_lowers_the_abstractor_loss() -> None:
+    model = tiny_tem()
+    cfg = Phase1Config(epochs=8, batch_size=16, lr=3e-3)
+    h = train_phase1(model, episodes().obs, cfg, seed=1, progress=False)
+    assert h.epochs[-1]["recon_mse"] < 0.5 * h.epochs[0]["recon_mse"]
+
+
+def test_phase1_trains_the_abstractor_and_not_the_predictor() -> None:
+    model = tiny_tem()
+    pred0, head0 = state(model.core.predictor), state(model.head)
+    train_phase1(model, episodes(1).obs, Phase1Config(epochs=1, batch_size=8), progress=False)
+    assert all(torch.equal(v, state(model.core.predictor)[k]) for k, v in pred0.items())
+    assert not all(torch.equal(v, state(model.head)[k]) for k, v in head0.items())
+
+
+@pytest.mark.parametrize("unroll", [1, 3])
+def test_phase2_keeps_the_abstractor_bit_identical_and_trains_the_predictor(unroll: int) -> None:
+    model = tiny_tem()
+    data = episodes()
+    train_phase1(model, data.obs, Phase1Config(epochs=2, batch_size=16), progress=False)
+    frozen = [model.head, model.core.encoder, model.core.decoder]
+    before = [state(m) for m in frozen]
+    pred0 = state(model.core.predictor)
+    cfg = Phase2Config(epochs=2, batch_size=16, unroll=unroll, lr=3e-3)
+    train_phase2(model, data, cfg, progress=False)
+    for m, b in zip(frozen, before, strict=True):
+        after = state(m)
+        assert all(torch.equal(b[k], after[k]) for k in b)
+    assert not all(torch.equal(v, state(model.core.predictor)[k]) for k, v in pred0.items())
+    assert all(p.requires_grad for p in model.parameters())  # flags restored
+
+
+def test_phase2_lowers_the_prediction_loss() -> None:
+    model = tiny_tem()
+    data = episodes()
+    train_phase1(model, data.obs, Phase1Config(epochs=8, batch_size=16, lr=3e-3), progress=False)
+    h = train_phase2(
+        model, data, Phase2Config(epochs=8, batch_size=16, lr=3e-3, unroll=2), progress=False
+    )
+    assert h.epochs[-1]["loss"] < h.epochs[0]["loss"]
+
+
+def test_training_is_deterministic_for_a_seed() -> None:
+    data = episodes(2)
+    runs = []
+    for seed in (5, 5, 6):
+        model = tiny_tem()
+        h = train_phase1(model, data.obs, Phase1Config(epochs=2, batch_size=8), seed=seed,
+                         progress=False)  # fmt: skip
+        runs.append((h.steps, state(model)))
+    assert runs[0][0] == runs[1][0]
+    assert all(torch.equal(v, runs[1][1][k]) for k, v in runs[0][1].items())
+    assert runs[0][0] != runs[2][0]
+
+
+# -- the Oh baseline ------------------------------------------------------------------------
+
+
+def test_oh_multistep_feeds_its_own_predictions_back() -> None:
+    torch.manual_seed(0)
+    model = OhModel.build(TINY_OH, 3, SIZE)
+    x = torch.rand(2, 3, SIZE, SIZE)
+    a = torch.tensor([[0, 1, 2], [2, 1, 0]])
+    out = model.multistep(x, a)
+    first = model.step(x, a[:, 0])
+    torch.testing.assert_close(out[:, 1], model.step(first, a[:, 1]))
+    torch.testing.assert_close(out[:, 2], model.step(out[:, 1], a[:, 2]))
+
+
+def test_oh_rollout_feeds_back_quantised_predictions() -> None:
+    torch.manual_seed(0)
+    model = OhModel.build(TINY_OH, 3, SIZE)
+    x = torch.rand(1, 3, SIZE, SIZE)
+    a = torch.tensor([[0, 2]])
+    with torch.no_grad():
+        out = model.rollout(x, a)
+        first = quantize(model.step(x, a[:, 0]))
+        torch.testing.assert_close(out[:, 1], quantize(model.step(first, a[:, 1])))
+
+
+def test_oh_curriculum_runs_every_stage_and_lowers_the_loss() -> None:
+    torch.manual_seed(0)
+    model = OhModel.build(TINY_OH, 3, SIZE)
+    hs = train_oh(model, episodes(), TINY_OH, progress=False)
+    assert [h.desc for h in hs] == ["oh 1-step", "oh 3-step"]
+    assert hs[0].epochs[-1]["loss"] < hs[0].epochs[0]["loss"]
+
+
+def test_finetune_continues_from_the_given_model_with_the_finetune_stages() -> None:
+    torch.manual_seed(0)
+    model = OhModel.build(TINY_OH, 3, SIZE)
+    train_oh(model, episodes(seed=1), TINY_OH, progress=False)
+    before = state(model)
+    stages = [CurriculumStage(steps=2, epochs=1, lr=1e-3, batch_size=8)]
+    hs = finetune(model, episodes(seed=2), stages, progress=False)
+    assert [h.desc for h in hs] == ["oh finetune 2-step"]
+    assert not all(torch.equal(v, state(model)[k]) for k, v in before.items())
+
+
+# -- windows of consecutive transitions -----------------------------------------------------
+
+
+def test_windows_never_cross_an_episode_boundary() -> None:
+    data = episodes(n_episodes=3, length=5)
+    w = windows_from_transitions(data, 3)
+    assert len(w) == 3 * (5 - 3 + 1)
+    starts = w.index[:, 0]
+    assert all(int(s) % 5 <= 2 for s in starts)
+    for row, acts in zip(w.index, w.actions, strict=True):
+        s = int(row[0])
+        assert acts.tolist() == data.actions[s : s + 3].tolist()
+        np.testing.assert_array_equal(w.pool[row[1]].numpy(), data.next_obs[s])
+        np.testing.assert_array_equal(w.pool[row[3]].numpy(), data.next_obs[s + 2])
+
+
+def test_windows_use_the_episode_index_when_the_dataset_has_one() -> None:
+    data = episodes(n_episodes=1, length=6)
+    data.meta = {"episode": np.array([0, 0, 0, 1, 1, 1])}
+    assert len(windows_from_transitions(data, 2)) == 4  # 5 by frame equality alone
+    with pytest.raises(DatasetError):
+        windows_from_transitions(data, 4)
+
+
+def test_windows_longer_than_any_episode_are_refused() -> None:
+    with pytest.raises(DatasetError, match="consecutive"):
+        windows_from_transitions(episodes(n_episodes=2, length=3), 4)
+
+
+def test_windows_from_trajectories_cover_every_start() -> None:
+    frames = np.arange(2 * 5 * 2 * 2 * 3, dtype=np.uint8).reshape(2, 5, 2, 2, 3)
+    actions = np.array([[0, 1, 2, 0], [1, 1, 1, 2]])
+    w = windows_from_trajectories(frames, actions, 2)
+    assert len(w) == 2 * 3
+    np.testing.assert_array_equal(w.pool[w.index[4]].numpy(), frames[1, 1:4])
+    assert w.actions[4].tolist() == [1, 1]
+
+
+# -- the model, training, baseline and evaluation sections of the protocol ------------------
+
+section_keys = st.sampled_from(
+    [
+        "latent_dim", "head_channels", "core_channels", "predictor_hidden", "predictor_factors",
+        "phase1", "phase2", "epochs", "batch_size", "lr", "schedule", "kl_weight", "free_nats",
+        "beta", "unroll", "channels", "kernels", "hidden", "factors", "curriculum", "finetune",
+        "steps", "strips", "strip_steps",
+    ]
+)  # fmt: skip
+section_values = st.recursive(
+    st.one_of(
+        st.none(), st.booleans(), st.integers(-3, 3000), st.floats(allow_nan=True),
+        st.sampled_from(["onecycle", "constant", "pixel", "latent", "x"]),
+    ),
+    lambda kids: st.one_of(
+        st.lists(kids, max_size=4), st.dictionaries(section_keys, kids, max_size=5)
+    ),
+    max_leaves=20,
+)  # fmt: skip
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(["model", "training", "baseline", "evaluation"]), section_values)
+def test_any_model_training_baseline_or_evaluation_section_loads_or_names_its_error(
+    section: str, value: object
+) -> None:
+    try:
+        p = protocol_from_mapping({"name": "t", "sequence": [{"name": "s"}], section: value}, "f.y")
+    except ProtocolError as exc:
+        assert str(exc).startswith("f.y: ")
+    else:
+        assert p.to_dict()[section] is not None
+
+
+def test_baseline_kernels_must_be_even_and_one_per_layer() -> None:
+    base = {"name": "t", "sequence": [{"name": "s"}]}
+    with pytest.raises(ProtocolError, match=r"baseline.*kernels"):
+        protocol_from_mapping({**base, "baseline": {"channels": [4, 4], "kernels": [4]}}, "f")
+    with pytest.raises(ProtocolError, match=r"kernels\[0\]: expected an even size"):
+        protocol_from_mapping({**base, "baseline": {"channels": [4], "kernels": [5]}}, "f")
+
+
+def test_shipped_protocols_build_both_models() -> None:
+    for name in ("paper", "quick"):
+        p = load_protocol(ROOT / "protocols" / f"{name}.yaml")
+        tem = TEM.build(p.model, 3, p.data.frame_size)
+        assert tem.parameter_split()["head"] <= 0.1 * tem.parameter_split()["total"]
+        OhModel.build(p.baseline, 3, p.data.frame_size)
+    paper = load_protocol(ROOT / "protocols" / "paper.yaml").baseline
+    assert (paper.channels, paper.kernels, paper.factors) == ([64, 128, 128, 128], [8, 6, 6, 4],
+                                                               2048)  # fmt: skip
+    assert [s.steps for s in paper.curriculum] == [1, 3, 5]
