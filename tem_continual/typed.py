@@ -185,3 +185,52 @@ def _copy(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _copy(v) for k, v in value.items()}
     return value
+
+
+def describe(cls: type, prefix: str = "") -> list[tuple[str, str, str, str]]:
+    """(key path, type, default, help) for every field of ``cls``, nested sections expanded.
+
+    ``docs/protocols.md`` is checked against this list, so the documented keys stay true.
+    """
+    rows: list[tuple[str, str, str, str]] = []
+    hints = get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        path = f"{prefix}{f.name}"
+        tp = hints[f.name]
+        if f.default is not dataclasses.MISSING:
+            default: Any = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = _MISSING
+        if dataclasses.is_dataclass(tp):
+            rows.append((path, "mapping", "", str(f.metadata.get("help", ""))))
+            rows.extend(describe(tp, f"{path}."))
+            continue
+        item = _dataclass_item(tp)
+        if item is not None:
+            shown = "required" if default is _MISSING else _show(to_mapping(default))
+            rows.append((path, "list of mappings", shown, str(f.metadata.get("help", ""))))
+            rows.extend(describe(item, f"{path}[]."))
+            continue
+        shown = "required" if default is _MISSING else _show(to_mapping(default))
+        rows.append((path, _type_name(tp), shown, str(f.metadata.get("help", ""))))
+    return rows
+
+
+def _show(value: Any) -> str:
+    import json
+
+    return json.dumps(value)
+
+
+def _dataclass_item(tp: Any) -> Any:
+    """The dataclass inside list[X] or list[X] | None, else None."""
+    if get_origin(tp) in (Union, types.UnionType):
+        inner = [a for a in get_args(tp) if a is not type(None)]
+        return _dataclass_item(inner[0]) if len(inner) == 1 else None
+    if get_origin(tp) in (list, tuple):
+        args = get_args(tp)
+        if args and dataclasses.is_dataclass(args[0]):
+            return args[0]
+    return None

@@ -20,6 +20,11 @@ class _Group(click.Group):
         except TemContinualError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(1)
+        except KeyboardInterrupt:
+            click.echo(
+                "interrupted; finished steps are kept: run the same command to resume", err=True
+            )
+            sys.exit(130)
 
 
 @click.group(cls=_Group)
