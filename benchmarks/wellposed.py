@@ -69,6 +69,7 @@ def run_braked(spec: EnvSpec, steps: int, episode_steps: int) -> tuple[list[dict
                     info2["tics"],
                     obs,
                     obs2,
+                    info2.get("idle_tics", 0),
                 )
             )
             obs, info, prev = obs2, info2, a
@@ -123,7 +124,7 @@ def run_held(spec: EnvSpec, steps: int, episode_steps: int, idle: bool) -> tuple
     return rows[:steps], wall
 
 
-def _row(prev, a, p0, p1, vel, tics, obs, obs2) -> dict:
+def _row(prev, a, p0, p1, vel, tics, obs, obs2, idle=0) -> dict:
     d = float(np.hypot(p1[0] - p0[0], p1[1] - p0[1]))
     mse = float(((obs.astype(np.float32) - obs2.astype(np.float32)) / 255.0).__pow__(2).mean())
     return {
@@ -135,6 +136,7 @@ def _row(prev, a, p0, p1, vel, tics, obs, obs2) -> dict:
         "turn": _angle_delta(p0[2], p1[2]),
         "at_rest": vel[0] == 0.0 and vel[1] == 0.0,
         "tics": tics,
+        "idle": idle,
         "mse": mse,
     }
 
@@ -144,6 +146,9 @@ def summarise(rows: list[dict], wall: float, geom) -> dict:
     out: dict = {
         "steps_per_s": len(rows) / wall,
         "tics_per_step": float(np.mean([r["tics"] for r in rows])),
+        "tics_per_forward_step": float(np.mean([r["tics"] for r in rows if r["action"] == 0])),
+        "max_tics": int(max(r["tics"] for r in rows)),
+        "idle_fallback_share": float(np.mean([r["idle"] > 0 for r in rows])),
         "at_rest": float(np.mean([r["at_rest"] for r in rows])),
         "copy_last_mse": {
             names[a]: float(np.mean([r["mse"] for r in rows if r["action"] == a]))
@@ -203,7 +208,9 @@ def main() -> None:
         result[method] = s
         print(
             f"== {method}: {s['steps_per_s']:.0f} steps/s, {s['tics_per_step']:.2f} tics/step, "
-            f"at rest {100 * s['at_rest']:.1f}% of observations"
+            f"at rest {100 * s['at_rest']:.1f}% of observations; forward steps take "
+            f"{s['tics_per_forward_step']:.2f} tics (max {s['max_tics']}); idle fallback in "
+            f"{100 * s['idle_fallback_share']:.2f}% of steps"
         )
         for prev, f in s["forward_clear"].items():
             print(

@@ -103,6 +103,23 @@ def test_forward_in_open_space_always_moves_the_same_distance():
     assert np.allclose(moved, free_forward_distance(SOURCE.frame_skip), atol=0.05)
 
 
+def test_motion_constants_match_the_engine():
+    from tem_continual.envs.vizdoom import FRICTION, MAX_UNITS, THRUST_PER_UNIT
+
+    env = make_env(SOURCE)
+    try:
+        for units in (20, MAX_UNITS, 2 * MAX_UNITS):  # seed 4 spawns with open space ahead
+            env.reset(seed=4)
+            game = env._game
+            game.set_action([0.0, float(units), 0.0])
+            game.advance_action(1, True)
+            vx, vy = game.get_state().game_variables[3:5]
+            expected = min(units, MAX_UNITS) * THRUST_PER_UNIT * FRICTION
+            assert math.hypot(vx, vy) == pytest.approx(expected, rel=2e-3)
+    finally:
+        env.close()
+
+
 def test_episode_is_truncated_by_the_wrapper_not_the_engine():
     env = make_env(SOURCE, max_episode_steps=3)
     try:
@@ -111,6 +128,10 @@ def test_episode_is_truncated_by_the_wrapper_not_the_engine():
         assert [r[3] for r in results] == [False, False, True]
         with pytest.raises(EnvironmentSpecError, match="after the episode ended"):
             env.step(1)
+        env.max_episode_steps = None
+        env.reset(seed=0)
+        for _ in range(2200):  # the scenario's own timeout is 2100 tics
+            assert env.step(1)[2:4] == (False, False)
     finally:
         env.close()
 

@@ -185,6 +185,7 @@ class VizdoomEnv(gym.Env):
         self._screen: np.ndarray | None = None
         self._obs: np.ndarray | None = None
         self._steps = 0
+        self._idle_tics = 0
         self._episode_seed: int | None = None
         self._done = True
 
@@ -291,6 +292,7 @@ class VizdoomEnv(gym.Env):
         game = self._game
         v = self._read()
         tics = 0
+        self._idle_tics = 0
         for _ in range(_MAX_BRAKES):
             vx, vy = float(v[3]), float(v[4])
             if (vx == 0.0 and vy == 0.0) or game.is_episode_finished():
@@ -309,6 +311,7 @@ class VizdoomEnv(gym.Env):
                 return tics
             game.advance_action(1, True)
             tics += 1
+            self._idle_tics += 1
             v = self._read()
         return tics
 
@@ -325,6 +328,7 @@ class VizdoomEnv(gym.Env):
             "pose": (float(v[0]), float(v[1]), float(v[2])),
             "velocity": (float(v[3]), float(v[4])),
             "tics": tics,
+            "idle_tics": self._idle_tics,
             "seed": self._episode_seed,
             "step": self._steps,
         }
