@@ -19,16 +19,13 @@ import pytest
 import torch
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
+from store_writer import PRELOAD
 
-from tem_continual.models.tem import TEM, Head, TEMArchitecture
+from tem_continual.models.tem import TEMArchitecture
 from tem_continual.protocol import ModelConfig
 from tem_continual.store import HeadStore
 
 DB_URL_VAR = "TEM_CONTINUAL_TEST_DB_URL"
-TINY = ModelConfig(
-    latent_dim=8, head_channels=4, core_channels=[8], predictor_hidden=16, predictor_factors=16
-)
-TINY_ARCH = TEMArchitecture(TINY, n_actions=3, frame_size=16)
 OTHER_ARCH = TEMArchitecture(
     ModelConfig(
         latent_dim=8, head_channels=6, core_channels=[8], predictor_hidden=16, predictor_factors=16
@@ -36,25 +33,6 @@ OTHER_ARCH = TEMArchitecture(
     n_actions=3,
     frame_size=16,
 )
-
-
-def tiny_model(seed: int = 0, arch: TEMArchitecture = TINY_ARCH) -> TEM:
-    """A small TEM with every weight random (the predictor's zero-initialised output too)."""
-    gen = torch.Generator().manual_seed(seed)
-    model = TEM(arch)
-    with torch.no_grad():
-        for p in model.parameters():
-            p.copy_(torch.randn(p.shape, generator=gen) * 0.3)
-    return model
-
-
-def tiny_head(seed: int, arch: TEMArchitecture = TINY_ARCH) -> Head:
-    gen = torch.Generator().manual_seed(10_000 + seed)
-    head = Head(arch)
-    with torch.no_grad():
-        for p in head.parameters():
-            p.copy_(torch.randn(p.shape, generator=gen) * 0.3)
-    return head
 
 
 def same_tensors(a: torch.nn.Module, b: torch.nn.Module) -> bool:
@@ -126,28 +104,8 @@ def context():
     global _CTX
     if _CTX is None:
         _CTX = multiprocessing.get_context("forkserver")
-        _CTX.set_forkserver_preload(["store_support"])
+        _CTX.set_forkserver_preload(PRELOAD)
     return _CTX
-
-
-def writer(
-    location: str, blob_dir: str | None, env: str, seeds: list[int], conn: Any, barrier: Any
-) -> None:
-    """Save one head per seed for ``env`` (metrics record the seed); report each commit.
-
-    Sends b"ready" once the store is open and the core saved, then "<version> <seed>" after
-    each save_head returned (so after its commit). Killed at any moment by the tests.
-    """
-    torch.set_num_threads(1)
-    store = HeadStore(location, blob_dir)
-    core_id = store.save_core(tiny_model(0), key="writer")
-    if barrier is not None:
-        barrier.wait()
-    conn.send_bytes(b"ready")
-    for seed in seeds:
-        version = store.save_head(env, tiny_head(seed), core_id, metrics={"seed": seed})
-        conn.send_bytes(f"{version} {seed}".encode())
-    conn.close()
 
 
 def drain(conn: Any) -> list[bytes]:

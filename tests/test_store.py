@@ -26,13 +26,11 @@ from sqlalchemy import create_engine, text
 from store_support import (
     BACKENDS,
     OTHER_ARCH,
-    TINY_ARCH,
     StoreLocation,
     make_location,
     same_tensors,
-    tiny_head,
-    tiny_model,
 )
+from store_writer import TINY_ARCH, tiny_head, tiny_model
 
 from tem_continual import HeadStore
 from tem_continual.errors import (

@@ -352,9 +352,6 @@ class _DefaultOrInstance:
         self.func = func
         functools.update_wrapper(self, func)  # type: ignore[arg-type]
 
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
-
     def __get__(self, obj: Any, owner: type | None = None) -> Callable[..., Any]:
         if obj is not None:
             return self.func.__get__(obj, owner)
