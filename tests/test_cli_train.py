@@ -87,7 +87,7 @@ def test_train_writes_curves_strip_metrics_and_both_models(tmp_path: Path, fake_
     assert metrics["c1_tem_over_oh"] > 0 and metrics["environment"] == "source"
     assert "C1 ratio" in result.output
     assert fake_data[0][:2] == ("transitions", "source")
-    assert fake_data[1][0] == "trajectories" and fake_data[1][4] != fake_data[0][3]
+    assert fake_data[1][0] == "trajectories" and fake_data[1][3] == 4
     obs = np.zeros((SIZE, SIZE, 3), np.uint8)
     assert load_model(out, "oh").predict(obs, [0, 1]).shape == (2, SIZE, SIZE, 3)
 
@@ -100,6 +100,22 @@ def test_train_on_a_named_target_with_one_model_uses_that_horizon(tmp_path, fake
     assert result.exit_code == 0, result.output
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["horizon"] == 3 and "oh" not in metrics["models"]
+    assert fake_data[0] == ("transitions", "other", 48, 1000)  # seed + 1000 * position
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_train_runs_on_real_vizdoom_frames(tmp_path: Path) -> None:
+    pytest.importorskip("vizdoom")
+    out = tmp_path / "real"
+    cache = tmp_path / "cache"
+    args = ["train", str(_protocol(tmp_path)), "--out", str(out), "--cache", str(cache),
+            "--quiet"]  # fmt: skip
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    copy_last = metrics["models"]["copy_last_frame"]["one_step"]["mse"]
+    assert 0.0 < copy_last < 1.0  # real frames change from step to step
+    assert list(cache.rglob("*.safetensors"))
 
 
 def test_train_with_an_unknown_environment_is_a_one_line_error(tmp_path, fake_data) -> None:

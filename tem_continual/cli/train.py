@@ -27,8 +27,14 @@ from tem_continual.training.baseline import train_oh
 from tem_continual.training.phases import train_phase1, train_phase2
 
 N_ACTIONS = 3
-TEST_SEED_OFFSET = 1_000_003
-"""Test trajectories use seed ``protocol.seed + TEST_SEED_OFFSET``, apart from D_T's seed."""
+
+
+def dataset_seeds(protocol: Protocol, spec: EnvSpec) -> tuple[int, int]:
+    """(D_T seed, test seed) of an environment, as the continual runner draws them: D_T with
+    ``seed + 1000 * position in the sequence``, the test trajectories with ``seed`` (the data
+    module keeps test and training engine seeds disjoint)."""
+    index = [s.name for s in protocol.sequence].index(spec.name)
+    return protocol.seed + 1000 * index, protocol.seed
 
 
 def save_model(model: TEM | OhModel, out: Path, name: str) -> None:
@@ -216,13 +222,15 @@ def register(main: click.Group) -> None:
         d = protocol.data
         progress = not quiet
         click.echo(f"collecting {d.transitions} transitions of {spec.name!r}", err=True)
+        train_seed, test_seed = dataset_seeds(protocol, spec)
+        cache = Path(cache_dir) if cache_dir else None
         transitions = load_or_collect_transitions(
-            spec, d.transitions, protocol.seed, d.explore, cache_dir=cache_dir, progress=progress
+            spec, d.transitions, train_seed, d.explore, cache_dir=cache, progress=progress
         )
         d_o = observations(transitions, d.observations)
         trajectories = load_or_collect_trajectories(
             spec, d.test_trajectories, protocol.horizon(spec.name),
-            protocol.seed + TEST_SEED_OFFSET, d.explore, cache_dir=cache_dir, progress=progress,
+            test_seed, d.explore, cache_dir=cache, progress=progress,
         )  # fmt: skip
         chosen = ("tem", "oh") if models == "both" else (models,)
         metrics = train_and_evaluate(

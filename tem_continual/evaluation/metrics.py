@@ -87,30 +87,34 @@ def psnr_per_frame(pred: Any, truth: Any) -> torch.Tensor:
     return (10.0 * torch.log10(1.0 / mse.clamp(min=1e-10))).clamp(max=100.0)
 
 
-def _gaussian_window(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
-    x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
+def _gaussian_1d(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    x = torch.arange(size, dtype=torch.float32) - (size - 1) / 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
-    g = g / g.sum()
-    return g[:, None] * g[None, :]
+    return g / g.sum()
 
 
-def ssim_per_frame(pred: Any, truth: Any, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
+def ssim_per_frame(
+    pred: Any, truth: Any, window: int = 11, sigma: float = 1.5, batch_size: int = 256
+) -> torch.Tensor:
     """SSIM (Wang et al. 2004) of each frame: gaussian window, per channel, mean over the valid
-    region and the channels, pixels in [0, 1] (C1 = 0.01², C2 = 0.03²)."""
-    x, y = _float(pred), _float(truth)
-    size = min(window, x.shape[-1], x.shape[-2])
-    w = _gaussian_window(size, sigma).expand(3, 1, size, size)
-
-    def blur(t: torch.Tensor) -> torch.Tensor:
-        return F.conv2d(t, w, groups=3)
-
+    region and the channels, pixels in [0, 1] (C1 = 0.01², C2 = 0.03²). The gaussian is applied
+    as two 1-d passes (it is separable), in float32."""
+    x_all, y_all = _float(pred).float(), _float(truth).float()
+    size = min(window, x_all.shape[-1], x_all.shape[-2])
+    g = _gaussian_1d(size, sigma)
     c1, c2 = 0.01**2, 0.03**2
-    mx, my = blur(x), blur(y)
-    vx = blur(x * x) - mx * mx
-    vy = blur(y * y) - my * my
-    cxy = blur(x * y) - mx * my
-    s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
-    return s.flatten(1).mean(dim=1)
+    out = []
+    for i in range(0, len(x_all), batch_size):
+        x, y = x_all[i : i + batch_size], y_all[i : i + batch_size]
+        maps = torch.cat([x, y, x * x, y * y, x * y], dim=1)  # (B, 15, H, W)
+        ch = maps.shape[1]
+        maps = F.conv2d(maps, g.view(1, 1, 1, size).expand(ch, 1, 1, size), groups=ch)
+        maps = F.conv2d(maps, g.view(1, 1, size, 1).expand(ch, 1, size, 1), groups=ch)
+        mx, my, xx, yy, xy = maps.chunk(5, dim=1)
+        vx, vy, cxy = xx - mx * mx, yy - my * my, xy - mx * my
+        s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+        out.append(s.flatten(1).mean(dim=1).double())
+    return torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
 
 
 def frame_scores(pred: Any, truth: Any) -> dict[str, torch.Tensor]:
