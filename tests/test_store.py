@@ -639,3 +639,12 @@ def test_any_metrics_either_round_trip_or_raise_a_store_error(shared_store, metr
         assert isinstance(exc, StoreError) and "JSON" in str(exc)
         return
     assert s.show("metrics", v).metrics == {"m": metrics}
+
+
+@settings(max_examples=100, deadline=None)
+@given(location=st.text(max_size=300))
+def test_any_location_either_opens_or_raises_a_store_error(location: str) -> None:
+    try:
+        HeadStore(location, create=False).close()
+    except StoreError as exc:
+        assert str(exc)

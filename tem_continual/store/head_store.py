@@ -381,7 +381,7 @@ class HeadStore:
     blob is read, and models loaded from one store share one frozen core module.
     """
 
-    _defaults: dict[tuple[str, str | None], HeadStore] = {}  # noqa: RUF012
+    _defaults: dict[str, HeadStore] = {}  # noqa: RUF012
     _defaults_lock = threading.Lock()
 
     def __init__(
@@ -406,18 +406,18 @@ class HeadStore:
             self.directory = Path(loc)
             self.location = str(self.directory)
             path = self.directory / DB_FILE
-            if self.directory.exists() and not self.directory.is_dir():
-                raise StoreError(f"store {loc}: not a directory")
-            if not path.exists():
-                if not create:
-                    raise NotFoundError(
-                        f"no store at {loc} (no {DB_FILE} there); save a core and heads into "
-                        f"it first, or choose another location (--store or ${ENV_VAR})"
-                    )
-                try:
+            try:
+                if self.directory.exists() and not self.directory.is_dir():
+                    raise StoreError(f"store {loc}: not a directory")
+                if not path.exists():
+                    if not create:
+                        raise NotFoundError(
+                            f"no store at {loc} (no {DB_FILE} there); save a core and heads "
+                            f"into it first, or choose another location (--store or ${ENV_VAR})"
+                        )
                     self.directory.mkdir(parents=True, exist_ok=True)
-                except OSError as exc:
-                    raise StoreError(f"store {loc}: cannot create it ({exc})") from None
+            except OSError as exc:
+                raise StoreError(f"store {loc}: cannot use it ({exc})") from None
             url = db.sqlite_url(path)
         self.blobs = blobs.BlobDir(
             Path(blob_dir) if blob_dir is not None else self.directory / BLOB_DIR  # type: ignore[operator]
@@ -454,7 +454,7 @@ class HeadStore:
     def default(cls) -> HeadStore:
         """The store at ``$TEM_CONTINUAL_STORE`` (else ``./store``), opened once per process."""
         loc = cls._resolve(None)
-        key = (loc if "://" in loc else str(Path(loc).resolve()), None)
+        key = loc if "://" in loc else str(Path(loc).resolve())
         with cls._defaults_lock:
             store = cls._defaults.get(key)
             if store is None:
