@@ -4,7 +4,8 @@ Collects ``--count`` transitions of the source environment (no cache) with 1 and
 worker threads in this one process, checks that both give bit-identical datasets, and reports
 transitions per second (wall time including engine start-up), the coverage of the map (share of
 reachable 32- and 64-unit cells visited), the action shares and the share of forward steps
-that were blocked by a wall (moved less than half a free step). Ends with one JSON line.
+that were blocked by a wall (moved less than half a free step), and the copy-last-frame MSE
+(per pixel, in [0, 1]) per action. Ends with one JSON line.
 
     python benchmarks/collect.py [--count 5000] [--protocol protocols/paper.yaml]
 """
@@ -57,12 +58,19 @@ def main() -> None:
     chained = (d.next_obs[:-1] == d.obs[1:]).flatten(1).all(dim=1)
     forward = (d.actions[:-1] == 0) & chained
     blocked = float(((step < 0.5 * free) & forward).sum() / forward.sum().clamp(min=1))
+    diff = (d.next_obs.float() - d.obs.float()) / 255.0
+    mse = diff.pow(2).flatten(1).mean(dim=1)
+    copy_last = [float(mse[d.actions == a].mean()) for a in range(3)]
     print(f"identical across worker counts: {identical}")
     print(f"coverage: {100 * cov32:.1f}% of reachable 32-unit cells, {100 * cov64:.1f}% of 64")
     print(
         "actions: forward {:.2f}, left {:.2f}, right {:.2f}; blocked forward steps {:.3f}".format(
             *shares, blocked
         )
+    )
+    print(
+        "copy-last-frame MSE (per pixel, [0, 1]): forward {:.4f}, left {:.4f}, right {:.4f}, "
+        "all {:.4f}".format(*copy_last, float(mse.mean()))
     )
     best = max(results.values())
     print(
@@ -76,6 +84,8 @@ def main() -> None:
                 "identical": identical,
                 "action_shares": [round(s, 3) for s in shares],
                 "blocked_forward": round(blocked, 4),
+                "copy_last_mse": round(float(mse.mean()), 5),
+                "copy_last_mse_by_action": [round(m, 5) for m in copy_last],
             }
         )
     )

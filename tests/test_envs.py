@@ -56,6 +56,20 @@ def test_spaces_are_pixels_and_three_discrete_actions():
         env.close()
 
 
+def test_passes_the_gymnasium_environment_checker():
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    env = make_env(SOURCE)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            check_env(env, skip_render_check=True)
+    finally:
+        env.close()
+
+
 def test_same_seed_and_actions_give_identical_frames():
     f1, p1, _ = _run(SOURCE, 3, ACTIONS_40)
     f2, p2, _ = _run(SOURCE, 3, ACTIONS_40)
