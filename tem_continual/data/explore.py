@@ -64,23 +64,20 @@ def free_forward_distance(frame_skip: int) -> float:
 def clear_distance(geom: MapGeometry, x: float, y: float, angle: float) -> float:
     """How far the player can go straight ahead before a blocking wall (three rays: the centre
     and both sides of its 32-unit-wide body); ``inf`` if nothing is hit."""
-    lines = geom.lines[geom.blocking]
+    x1, y1, x2, y2 = geom.lines[geom.blocking].T
     th = math.radians(angle)
     dx, dy = math.cos(th), math.sin(th)
-    x1, y1, x2, y2 = lines.T
     ex, ey = x2 - x1, y2 - y1
     den = dx * ey - dy * ex
-    ok_den = np.abs(den) > 1e-9
-    den = np.where(ok_den, den, 1.0)
-    best = math.inf
-    for offset in (-_PLAYER_RADIUS, 0.0, _PLAYER_RADIUS):
-        ox, oy = x - dy * offset, y + dx * offset
-        t = ((x1 - ox) * ey - (y1 - oy) * ex) / den
-        u = ((x1 - ox) * dy - (y1 - oy) * dx) / den
-        hit = ok_den & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
-        if hit.any():
-            best = min(best, float(t[hit].min()))
-    return best
+    ok = np.abs(den) > 1e-9
+    den = np.where(ok, den, 1.0)
+    offsets = np.array([[-_PLAYER_RADIUS], [0.0], [_PLAYER_RADIUS]])
+    rx = (x1 - x) + dy * offsets  # line start relative to each ray's origin, (3, L)
+    ry = (y1 - y) - dx * offsets
+    t = (rx * ey - ry * ex) / den
+    u = (rx * dy - ry * dx) / den
+    hit = ok & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
+    return float(np.where(hit, t, np.inf).min())
 
 
 class ExplorePolicy:
