@@ -174,6 +174,14 @@ def test_reset_without_seed_continues_from_the_make_env_seed():
         env.close()
 
 
+def test_a_closed_environment_refuses_to_reset():
+    env = make_env(SOURCE)
+    env.close()
+    env.close()  # closing twice is harmless
+    with pytest.raises(EnvironmentSpecError, match="after close"):
+        env.reset(seed=0)
+
+
 def test_no_vizdoom_files_litter_the_working_directory(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     env = make_env(SOURCE)

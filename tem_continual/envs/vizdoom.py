@@ -11,8 +11,8 @@ the frame is resized to ``S x S`` with ``cv2.INTER_AREA``. Actions (``Discrete(3
 **Every observation is taken at rest** (``info["velocity"] == (0.0, 0.0)``), so the next frame
 is a function of the pose and the action only. Doom's own keys are not like that: turning
 accelerates while a key is held and forward motion carries momentum for ~40 tics after release.
-This environment uses ViZDoom's delta buttons instead: a turn is one exact ``TURN_LEFT_RIGHT_
-DELTA`` tic (the player is at rest, so it moves nothing); a forward step holds
+This environment uses ViZDoom's delta buttons instead: a turn is one exact
+``TURN_LEFT_RIGHT_DELTA`` tic (the player is at rest, so it moves nothing); a forward step holds
 ``MOVE_FORWARD_BACKWARD_DELTA`` at its maximum (50 units of 1/32 unit/tic of thrust per tic)
 and then brakes: every tic it reads the velocity, converts it to the body frame and applies the
 forward/side counter-thrust that cancels it (at most 50 units per axis), until the speed is
@@ -195,6 +195,8 @@ class VizdoomEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode with engine seed ``seed`` (else the next one: previous seed + 1)."""
+        if not self._finalizer.alive:
+            raise EnvironmentSpecError(f"{self.env_spec.name}: reset() after close()")
         if seed is None:
             seed = self._next_seed
             if seed is None:
