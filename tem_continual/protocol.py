@@ -25,14 +25,18 @@ from tem_continual.typed import field, from_mapping, to_mapping
 class Appearance:
     """How one variant looks: a texture map (wall texture or flat -> another) and a light level."""
 
-    textures: dict[str, str] = field({})
-    light: int | None = field(None, min=0, max=255)
+    textures: dict[str, str] = field(
+        {}, help="wall texture or flat name -> the name drawn instead (names from freedoom2.wad)"
+    )
+    light: int | None = field(
+        None, min=0, max=255, help="lightlevel of every sector; null keeps the map's own"
+    )
 
 
 @dataclass(frozen=True)
 class SequenceEntry:
-    name: str = field()
-    appearance: Appearance = field(Appearance())
+    name: str = field(help="store key of the environment: ^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+    appearance: Appearance = field(Appearance(), help="how it looks; empty = the scenario as is")
 
     def __post_init__(self) -> None:
         try:
@@ -54,13 +58,13 @@ class ExploreConfig:
 class DataConfig:
     transitions: int = field(5000, min=1, help="|D_T| per environment")
     observations: int | None = field(None, min=1, help="|D_O|; default: every o_t of D_T")
-    test_trajectories: int = field(10, min=1)
+    test_trajectories: int = field(10, min=1, help="N_t test trajectories per environment")
     horizon: int = field(50, min=1, help="K on the source")
     target_horizon: int = field(30, min=1, help="K on the targets")
-    frame_size: int = field(64, min=16, max=256)
+    frame_size: int = field(64, min=16, max=256, help="observations are S x S x 3 uint8")
     frame_skip: int = field(6, min=1, max=64, help="tics a move key is held per step")
-    turn_degrees: float = field(30.0, min=1.0, max=180.0)
-    explore: ExploreConfig = field(ExploreConfig())
+    turn_degrees: float = field(30.0, min=1.0, max=180.0, help="one turn action, exact")
+    explore: ExploreConfig = field(ExploreConfig(), help="the exploring policy")
 
 
 Schedule = Literal["onecycle", "constant"]
@@ -162,18 +166,26 @@ class BaselineConfig:
 class AdaptConfig:
     """Adaptation to a target (Algorithm 1): what trains Θ_Y, from how much target data."""
 
-    method: str = field("paper", choices=("paper",))
-    init: Literal["clone", "random"] = field("clone")
-    target_observations: int = field(1, min=1)
-    transitions: int = field(0, min=0)
-    epochs: int = field(5, min=1)
-    batch_size: int = field(32, min=1)
-    lr: float = field(1e-3, min=0.0)
+    method: str = field("paper", choices=("paper",), help="paper: Algorithm 1 as published")
+    init: Literal["clone", "random"] = field("clone", help="Θ_Y starts as a copy of Θ_X or random")
+    target_observations: int = field(
+        1, min=1, help="target observations used (the paper: one, o_0); never transitions"
+    )
+    transitions: int = field(0, min=0, help="target transitions used (the paper: none)")
+    epochs: int = field(5, min=1, help="passes over the source's D_O (Algorithm 1's outer loop)")
+    batch_size: int = field(32, min=1, help="source observations per step")
+    lr: float = field(1e-3, min=0.0, help="peak learning rate (Adam, one-cycle)")
     lambda_x: float = field(1.0, min=0.0, help="weight of L^Y_recons in eq. 11")
     lambda_y: float = field(1.0, min=0.0, help="weight of L^X_recons in eq. 11")
     source_cycle: float = field(
         0.0, min=0.0, help="weight of the X->Y->X cycle over source batches (not in the paper)"
     )
+
+    def __post_init__(self) -> None:
+        if self.method == "paper" and self.transitions:
+            raise ProtocolError(
+                f"transitions: method 'paper' adapts from observations only, got {self.transitions}"
+            )
 
 
 @dataclass(frozen=True)
@@ -222,16 +234,18 @@ class EnvSpec:
 class ProtocolFile:
     """The YAML's top level, exactly as written."""
 
-    name: str = field()
-    sequence: list[SequenceEntry] = field(min_items=1)
-    seed: int = field(0, min=0, max=2**31 - 1)
-    scenario: str = field("my_way_home")
-    data: DataConfig = field(DataConfig())
-    model: ModelConfig = field(ModelConfig())
-    training: TrainingConfig = field(TrainingConfig())
-    baseline: BaselineConfig = field(BaselineConfig())
-    adapt: AdaptConfig = field(AdaptConfig())
-    evaluation: EvaluationConfig = field(EvaluationConfig())
+    name: str = field(help="the protocol's name; reports and the store record it")
+    sequence: list[SequenceEntry] = field(
+        min_items=1, help="the environments in order; the first is the source"
+    )
+    seed: int = field(0, min=0, max=2**31 - 1, help="decides data, initialisation and shuffling")
+    scenario: str = field("my_way_home", help="a ViZDoom scenario bundled in the vizdoom wheel")
+    data: DataConfig = field(DataConfig(), help="datasets and the action granularity")
+    model: ModelConfig = field(ModelConfig(), help="TEM's sizes")
+    training: TrainingConfig = field(TrainingConfig(), help="TEM's two training phases")
+    baseline: BaselineConfig = field(BaselineConfig(), help="the Oh et al. 2015 baseline")
+    adapt: AdaptConfig = field(AdaptConfig(), help="adaptation to each target (Algorithm 1)")
+    evaluation: EvaluationConfig = field(EvaluationConfig(), help="how models are scored")
 
 
 @dataclass(frozen=True)
@@ -334,3 +348,25 @@ def load_protocol(path: str | Path) -> Protocol:
     if not isinstance(data, dict):
         raise ProtocolError(f"{path}: <top level>: expected a mapping, got {data!r}")
     return protocol_from_mapping(data, source=str(path))
+
+
+def keys_markdown() -> str:
+    """The table of every protocol key, its type, default and meaning (docs/protocols.md).
+
+    ``python -m tem_continual.protocol`` prints it; a test checks the doc holds it verbatim.
+    """
+    from tem_continual.typed import describe
+
+    lines = ["| key | type | default | meaning |", "|---|---|---|---|"]
+    for path, tp, default, help_text in describe(ProtocolFile):
+        cell = default.replace("|", "\\|")
+        lines.append(
+            f"| `{path}` | {tp.replace('|', 'or')} | `{cell}` | {help_text} |"
+            if default
+            else f"| `{path}` | {tp.replace('|', 'or')} | | {help_text} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    print(keys_markdown(), end="")

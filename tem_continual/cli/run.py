@@ -1,0 +1,160 @@
+"""``tem-continual run`` (Algorithm 2 end to end) and ``tem-continual predict`` (one stored env)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+
+def _summary(report: dict) -> list[str]:
+    envs = report["envs"]
+    lines = [
+        f"protocol {report['protocol']}: {' -> '.join(envs)}",
+        "forgetting (one-step MSE now minus right after learning; + is worse):",
+    ]
+    for env in envs:
+        lines.append(
+            f"  {env:<12} TEM {report['forgetting']['tem'][env]:+.6f} "
+            f"(bit-identical: {report['bit_identical']['tem'][env]})   "
+            f"Oh fine-tuned {report['forgetting']['finetuned'][env]:+.6f}"
+        )
+    lines.append("zero-interaction transfer (mean K-step MSE):")
+    for env in envs[1:]:
+        m = report["transfer"][env]["mean_kstep"]
+        lines.append(
+            f"  {env:<12} TEM {m['tem']:.5f}  Oh full {m['oh_full']:.5f}  "
+            f"Oh unadapted {m['oh_unadapted']:.5f}  copy-last {m['copy_last']:.5f}"
+        )
+    total = sum(report["seconds"].values())
+    lines.append(f"time: {total:.0f} s in all")
+    return lines
+
+
+def register(main: click.Group) -> None:
+    @main.command("run")
+    @click.argument("protocol", type=click.Path(dir_okay=False, path_type=Path))
+    @click.option(
+        "--store",
+        "store_location",
+        default=None,
+        help="Store directory or SQLAlchemy URL (default: $TEM_CONTINUAL_STORE, else ./store).",
+    )
+    @click.option(
+        "--blobs",
+        "blob_dir",
+        default=None,
+        type=click.Path(file_okay=False),
+        help="Blob directory, when --store is a database URL.",
+    )
+    @click.option(
+        "--out",
+        "out",
+        default=None,
+        type=click.Path(file_okay=False, path_type=Path),
+        help="Output folder for report.json, report.md and figures (default: runs/<name>).",
+    )
+    @click.option("--quiet", is_flag=True, help="No progress bars.")
+    def run_cmd(
+        protocol: Path,
+        store_location: str | None,
+        blob_dir: str | None,
+        out: Path | None,
+        quiet: bool,
+    ) -> None:
+        """Run continual prediction (Algorithm 2) over PROTOCOL's sequence, resumably.
+
+        Trains (or reuses) the source model, adapts a head per target from one observation,
+        stores every head, re-tests every stored environment after each step against the
+        fine-tuned Oh baseline, and writes report.json and report.md. Rerunning the same
+        command after an interruption resumes where it stopped.
+        """
+        from tem_continual.family import EnvironmentFamily
+        from tem_continual.protocol import load_protocol
+        from tem_continual.runner import ContinualRunner
+        from tem_continual.store import HeadStore
+        from tem_continual.trainers import OhTrainer, TEMTrainer
+
+        p = load_protocol(protocol)
+        out = out or Path("runs") / p.name
+        store = HeadStore(store_location, blob_dir=blob_dir)
+        progress = not quiet
+
+        def on_step(i: int, env: str, record: dict) -> None:
+            s = record["scores"]["tem"][env]
+            click.echo(
+                f"[{i + 1}/{len(p.sequence)}] {env}: TEM head v{record['tem_version']}, "
+                f"one-step MSE {s['one_step']:.5f}",
+                err=True,
+            )
+
+        runner = ContinualRunner(
+            p,
+            store,
+            EnvironmentFamily(p, progress=progress),
+            TEMTrainer(p, progress),
+            OhTrainer(p, progress),
+            out,
+            on_step=on_step,
+        )
+        steps = runner.run()
+        report = runner.write_report(steps)
+        for line in _summary(report):
+            click.echo(line)
+        click.echo(f"report: {out / 'report.md'}")
+
+    @main.command("predict")
+    @click.argument("env")
+    @click.option(
+        "--version",
+        type=click.IntRange(min=1),
+        default=None,
+        help="Head version (default: latest).",
+    )
+    @click.option("--steps", type=click.IntRange(1, 500), default=10, show_default=True)
+    @click.option("--seed", type=click.IntRange(0, 2**31 - 1), default=0, show_default=True)
+    @click.option(
+        "--store", "store_location", default=None, help="Store directory or SQLAlchemy URL."
+    )
+    @click.option("--blobs", "blob_dir", default=None, type=click.Path(file_okay=False))
+    @click.option(
+        "--out",
+        required=True,
+        type=click.Path(dir_okay=False, path_type=Path),
+        help="PNG to write: ground truth over the stored model's prediction.",
+    )
+    def predict_cmd(
+        env: str,
+        version: int | None,
+        steps: int,
+        seed: int,
+        store_location: str | None,
+        blob_dir: str | None,
+        out: Path,
+    ) -> None:
+        """Re-create stored environment ENV from its recorded spec, roll out a fresh trajectory
+        and draw ground truth over the stored model's prediction."""
+        from tem_continual.data import collect_trajectories
+        from tem_continual.evaluation.metrics import k_step_errors, unroll_predictions
+        from tem_continual.evaluation.plots import trajectory_strip_png
+        from tem_continual.protocol import EnvSpec, ExploreConfig
+        from tem_continual.store import HeadStore
+
+        store = HeadStore(store_location, blob_dir=blob_dir)
+        info = store.show(env, version)
+        spec = EnvSpec.from_dict(info["provenance"]["env_spec"], source=f"{env} v{info['version']}")
+        model = store.load(env, info["version"])
+        traj = collect_trajectories(spec, 1, steps, seed, ExploreConfig(), progress=False)
+        pred = unroll_predictions(model, traj.frames, traj.actions)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        trajectory_strip_png(
+            traj.frames.numpy(),
+            {f"{env} v{info['version']}": pred},
+            out,
+            steps=steps,
+            trajectories=1,
+        )
+        err = k_step_errors(model, traj.frames, traj.actions)
+        click.echo(
+            f"{env} v{info['version']}: {steps}-step mean MSE {err['mean_mse']:.5f}; wrote {out}"
+        )

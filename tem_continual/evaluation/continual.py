@@ -1,0 +1,80 @@
+"""Evaluators for continual prediction (paper section IV-F, Fig. 11).
+
+After each step of the sequence every environment seen so far is re-tested on its own test
+trajectories. One evaluation of a model on an environment is an :class:`EnvScore`: its K-step
+curve (MSE per pixel in [0, 1], plus PSNR and SSIM), its one-step error over the test
+transitions and a sha256 of its predicted frames, so "bit-identical after later adaptations"
+is checked, not assumed. ``forgetting`` turns the one-step matrix into per-environment
+forgetting: error after the last step minus error right after learning that environment.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any
+
+import numpy as np
+
+from tem_continual.evaluation.metrics import (
+    CopyLastFrame,
+    frame_scores,
+    one_step_errors,
+    trajectory_transitions,
+    unroll_as,
+    unroll_predictions,
+)
+
+
+def score(model: Any, frames: Any, actions: Any, unroll: str | None = None) -> dict[str, Any]:
+    """Score ``model`` on test trajectories: K-step curves, one-step error, prediction hash."""
+    f = np.asarray(frames)
+    a = np.asarray(actions)
+    with unroll_as(model, unroll):
+        pred = unroll_predictions(model, f, a)
+    n, k = pred.shape[:2]
+    scores = frame_scores(pred, f[:, 1:])
+    curves = {name: [float(v) for v in s.view(n, k).mean(dim=0)] for name, s in scores.items()}
+    obs, acts, nxt = trajectory_transitions(f, a)
+    one = one_step_errors(model, obs, acts, nxt, unroll)
+    return {
+        "kstep": curves["mse"],
+        "kstep_psnr": curves["psnr"],
+        "kstep_ssim": curves["ssim"],
+        "one_step": one["mse"],
+        "one_step_psnr": one["psnr"],
+        "one_step_ssim": one["ssim"],
+        "mean_kstep": float(np.mean(curves["mse"])) if k else 0.0,
+        "predictions_sha256": hashlib.sha256(np.ascontiguousarray(pred).tobytes()).hexdigest(),
+    }
+
+
+def score_copy_last(frames: Any, actions: Any) -> dict[str, Any]:
+    return score(CopyLastFrame(), frames, actions)
+
+
+def one_step_matrix(steps: list[dict[str, Any]], envs: list[str], model: str) -> list[list[Any]]:
+    """M[i][j] = one-step error of ``model`` on env j after step i; None where j > i."""
+    matrix = []
+    for i, step in enumerate(steps):
+        row = []
+        for j, env in enumerate(envs):
+            row.append(step["scores"][model][env]["one_step"] if j <= i else None)
+        matrix.append(row)
+    return matrix
+
+
+def forgetting(matrix: list[list[Any]], envs: list[str]) -> dict[str, float]:
+    """Per env j: M[last][j] - M[j][j] (positive = worse now than right after learning it)."""
+    last = len(matrix) - 1
+    return {env: float(matrix[last][j] - matrix[j][j]) for j, env in enumerate(envs) if j <= last}
+
+
+def bit_identical(steps: list[dict[str, Any]], envs: list[str], model: str) -> dict[str, bool]:
+    """Per env: were the model's predictions on it identical after every later step?"""
+    out = {}
+    for j, env in enumerate(envs[: len(steps)]):
+        hashes = {
+            steps[i]["scores"][model][env]["predictions_sha256"] for i in range(j, len(steps))
+        }
+        out[env] = len(hashes) == 1
+    return out

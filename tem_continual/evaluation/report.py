@@ -1,0 +1,244 @@
+"""The continual run's report: ``report.json`` (numbers) and ``report.md`` (pictures + tables).
+
+Everything here is computed from the runner's step records, so a resumed run, whose records
+are the same, writes the same report. Errors are MSE per pixel with pixels in [0, 1].
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import cv2
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from tem_continual.evaluation.continual import bit_identical, forgetting, one_step_matrix
+
+METRIC = "mean squared error per pixel, pixels in [0, 1]"
+_ALIGN = (
+    "latent",
+    "latent_chance",
+    "retrieval",
+    "retrieval_chance",
+    "translation",
+    "translation_identity",
+)
+
+
+def save_png(image: np.ndarray, path: Path, scale: int = 2) -> Path:
+    """Write an RGB uint8 image as PNG, enlarged ``scale`` times (nearest) for legibility."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img = np.asarray(image)
+    if scale > 1:
+        img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    return path
+
+
+def build_report(
+    protocol_name: str,
+    steps: list[dict[str, Any]],
+    heads: dict[str, dict[str, int]],
+    core_params: int,
+) -> dict[str, Any]:
+    """report.json's content from the step records (one per environment, in sequence order)."""
+    envs = [s["env"] for s in steps]
+    last = steps[-1]["scores"]
+    m_tem = one_step_matrix(steps, envs, "tem")
+    m_oh = one_step_matrix(steps, envs, "finetuned")
+    kstep: dict[str, dict[str, list[float]]] = {
+        "tem": {},
+        "finetuned": {},
+        "oh_full": {},
+        "oh_unadapted": {},
+        "copy_last": {},
+    }
+    for j, env in enumerate(envs):
+        refs = steps[j]["scores"]["references"]
+        kstep["tem"][env] = last["tem"][env]["kstep"]
+        kstep["finetuned"][env] = last["finetuned"][env]["kstep"]
+        kstep["oh_full"][env] = refs["oh_full"]["kstep"]
+        kstep["oh_unadapted"][env] = refs["oh_unadapted"]["kstep"]
+        kstep["copy_last"][env] = refs["copy_last"]["kstep"]
+    seconds: dict[str, float] = {}
+    for s in steps:
+        for phase, value in s["seconds"].items():
+            seconds[phase] = round(seconds.get(phase, 0.0) + value, 3)
+    transfer = {}
+    for env in envs[1:]:
+        mean = {k: float(np.mean(kstep[k][env])) for k in kstep}
+        transfer[env] = {
+            "mean_kstep": mean,
+            "tem_to_oh_full": mean["tem"] / max(mean["oh_full"], 1e-12),
+            "tem_to_copy_last": mean["tem"] / max(mean["copy_last"], 1e-12),
+            "tem_to_oh_unadapted": mean["tem"] / max(mean["oh_unadapted"], 1e-12),
+        }
+    return {
+        "protocol": protocol_name,
+        "metric": METRIC,
+        "envs": envs,
+        "one_step": {"tem": m_tem, "finetuned": m_oh},
+        "kstep": kstep,
+        "forgetting": {"tem": forgetting(m_tem, envs), "finetuned": forgetting(m_oh, envs)},
+        "bit_identical": {
+            "tem": bit_identical(steps, envs, "tem"),
+            "finetuned": bit_identical(steps, envs, "finetuned"),
+        },
+        "alignment": {s["env"]: s["alignment"] for s in steps if "alignment" in s},
+        "transfer": transfer,
+        "heads": heads,
+        "core_params": core_params,
+        "seconds": seconds,
+    }
+
+
+def _plot_transfer(report: dict[str, Any], env: str, path: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(5.6, 3.6), dpi=110)
+    styles = {
+        "tem": {"label": "TEM (adapted head)", "linewidth": 2.2},
+        "oh_full": {"label": "Oh, trained on the target's D_T", "linewidth": 1.6},
+        "oh_unadapted": {"label": "Oh, source model unadapted", "linewidth": 1.4},
+        "finetuned": {
+            "label": "Oh, fine-tuned along the sequence (end)",
+            "linewidth": 1.2,
+            "linestyle": ":",
+        },
+        "copy_last": {"label": "copy last frame", "linestyle": "--", "color": "grey"},
+    }
+    for key, style in styles.items():
+        values = report["kstep"][key][env]
+        ax.plot(np.arange(1, len(values) + 1), values, **style)
+    ax.set_xlabel("prediction step k")
+    ax.set_ylabel("MSE per pixel")
+    ax.set_title(f"{env}: K-step error (Fig. 9)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _plot_continual(report: dict[str, Any], path: Path) -> Path:
+    envs = report["envs"]
+    fig, axes = plt.subplots(1, 2, figsize=(9.6, 3.6), dpi=110, sharey=True)
+    for ax, key, title in zip(axes, ("tem", "finetuned"), ("TEM", "Oh fine-tuned"), strict=True):
+        m = report["one_step"][key]
+        for j, env in enumerate(envs):
+            xs = [i for i in range(len(m)) if m[i][j] is not None]
+            ax.plot(xs, [m[i][j] for i in xs], marker="o", label=env)
+        ax.set_xticks(range(len(envs)), [f"after\n{e}" for e in envs], fontsize=7)
+        ax.set_title(f"{title}: one-step error on each environment (Fig. 11)", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("one-step MSE per pixel")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _fmt(v: Any) -> str:
+    return "—" if v is None else f"{v:.5f}"
+
+
+def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
+    """Write report.json and report.md (with its figures) into ``out``."""
+    import json
+
+    out.mkdir(parents=True, exist_ok=True)
+    json_path = out / "report.json"
+    json_path.write_text(json.dumps(report, indent=1, sort_keys=True) + "\n")
+    figs = out / "figures"
+    envs = report["envs"]
+    lines = [
+        f"# Continual prediction: protocol `{report['protocol']}`",
+        "",
+        f"Errors are {METRIC}. TEM's K-step unroll goes through pixels (the paper's).",
+        "",
+    ]
+    _plot_continual(report, figs / "continual.png")
+    lines += ["## Continual prediction (Fig. 11)", "", "![continual](figures/continual.png)", ""]
+    for key, title in (("tem", "TEM"), ("finetuned", "Oh fine-tuned")):
+        lines += [
+            f"One-step error, {title} (row: after step; column: environment)",
+            "",
+            "| after | " + " | ".join(envs) + " |",
+            "|---" * (len(envs) + 1) + "|",
+        ]
+        for i, row in enumerate(report["one_step"][key]):
+            lines.append(f"| {envs[i]} | " + " | ".join(_fmt(v) for v in row) + " |")
+        lines.append("")
+    lines += [
+        "## Forgetting",
+        "",
+        "Error after the last step minus error right after learning the environment "
+        "(one-step; positive = worse).",
+        "",
+        "| environment | TEM | TEM bit-identical | Oh fine-tuned |",
+        "|---|---|---|---|",
+    ]
+    for env in envs:
+        f_tem, f_oh = report["forgetting"]["tem"][env], report["forgetting"]["finetuned"][env]
+        same = report["bit_identical"]["tem"][env]
+        lines.append(f"| {env} | {f_tem:+.6f} | {same} | {f_oh:+.6f} |")
+    lines += ["", "## Zero-interaction transfer (Fig. 9)", ""]
+    if len(envs) > 1:
+        lines += [
+            "| target | TEM | Oh full | Oh unadapted | copy last | TEM / Oh full | "
+            "latent alignment (chance) | retrieval (chance) | translation (identity) |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+    for env in envs[1:]:
+        t = report["transfer"][env]
+        m = t["mean_kstep"]
+        a = {k: float("nan") for k in _ALIGN} | report["alignment"].get(env, {})
+        lines.append(
+            f"| {env} | {m['tem']:.5f} | {m['oh_full']:.5f} | {m['oh_unadapted']:.5f} | "
+            f"{m['copy_last']:.5f} | {t['tem_to_oh_full']:.2f} | "
+            f"{a['latent']:.3f} ({a['latent_chance']:.3f}) | "
+            f"{a['retrieval']:.3f} ({a['retrieval_chance']:.3f}) | "
+            f"{a['translation']:.4f} ({a['translation_identity']:.4f}) |"
+        )
+    lines.append("")
+    for env in envs[1:]:
+        _plot_transfer(report, env, figs / f"transfer-{env}.png")
+        lines += [f"### {env}", "", f"![transfer {env}](figures/transfer-{env}.png)", ""]
+        if (figs / f"alignment-{env}.png").exists():
+            lines += [
+                "Rows: target frame y, its translation G_X(F_Y(y)), the pose-paired source "
+                "frame x.",
+                "",
+                f"![alignment {env}](figures/alignment-{env}.png)",
+                "",
+            ]
+    lines += ["## Predicted trajectories (Fig. 10)", ""]
+    for env in envs:
+        if (figs / f"trajectories-{env}.png").exists():
+            lines += [
+                f"### {env}",
+                "",
+                f"![trajectories {env}](figures/trajectories-{env}.png)",
+                "",
+            ]
+    lines += [
+        "## Sizes and time",
+        "",
+        f"Core parameters: {report['core_params']}",
+        "",
+        "| environment | head version | head parameters |",
+        "|---|---|---|",
+    ]
+    for env, h in report["heads"].items():
+        lines.append(f"| {env} | {h['version']} | {h['params']} |")
+    lines += ["", "| phase | seconds |", "|---|---|"]
+    lines += [f"| {k} | {v:.1f} |" for k, v in sorted(report["seconds"].items())]
+    md_path = out / "report.md"
+    md_path.write_text("\n".join(lines) + "\n")
+    return json_path, md_path

@@ -1,0 +1,164 @@
+"""Algorithm 2 end to end: the report, the store round trip, resuming, and forgetting."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from tem_continual import HeadStore, load_protocol
+from tem_continual.cli import main
+from tem_continual.evaluation.continual import score
+from tem_continual.family import EnvironmentFamily
+from tem_continual.models import TEM
+from tem_continual.protocol import protocol_from_mapping
+from tem_continual.trainers import OhTrainer
+
+HERE = Path(__file__).parent
+TINY = HERE / "protocols" / "tiny_run.yaml"
+
+
+def _without_seconds(report: dict) -> dict:
+    return {k: v for k, v in report.items() if k != "seconds"}
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict]:
+    root = tmp_path_factory.mktemp("run")
+    store, out = root / "store", root / "out"
+    result = CliRunner().invoke(
+        main, ["run", str(TINY), "--store", str(store), "--out", str(out), "--quiet"]
+    )
+    assert result.exit_code == 0, result.output
+    return store, out, json.loads((out / "report.json").read_text())
+
+
+def test_report_has_the_documented_schema(finished_run) -> None:
+    _, out, report = finished_run
+    envs = ["source", "target1"]
+    assert report["protocol"] == "tiny_run" and report["envs"] == envs
+    for model in ("tem", "finetuned"):
+        m = report["one_step"][model]
+        assert len(m) == 2 and m[0][1] is None and all(isinstance(v, float) for v in m[1])
+    horizons = {"source": 4, "target1": 3}
+    for key in ("tem", "finetuned", "oh_full", "oh_unadapted", "copy_last"):
+        for env in envs:
+            assert len(report["kstep"][key][env]) == horizons[env]
+    assert set(report["forgetting"]["tem"]) == set(envs)
+    assert set(report["alignment"]["target1"]) >= {"latent", "translation", "retrieval"}
+    assert report["heads"]["target1"]["version"] == 1
+    assert 0 < report["heads"]["target1"]["params"] < report["core_params"]
+    assert report["seconds"]["tem_source"] > 0
+    md = (out / "report.md").read_text()
+    for fig in (
+        "continual.png",
+        "transfer-target1.png",
+        "trajectories-source.png",
+        "alignment-target1.png",
+    ):
+        assert fig in md and (out / "figures" / fig).stat().st_size > 0
+
+
+def test_tem_forgets_nothing_and_its_predictions_stay_bit_identical(finished_run) -> None:
+    _, _, report = finished_run
+    assert report["forgetting"]["tem"] == {"source": 0.0, "target1": 0.0}
+    assert all(report["bit_identical"]["tem"].values())
+
+
+def test_stored_environments_are_listed_and_load_by_name(finished_run, monkeypatch) -> None:
+    store, _, _ = finished_run
+    result = CliRunner().invoke(main, ["ls", "--store", str(store), "--json"])
+    assert result.exit_code == 0, result.output
+    assert {e["name"] for e in json.loads(result.output)} >= {"source", "target1"}
+    monkeypatch.setenv("TEM_CONTINUAL_STORE", str(store))
+    model = HeadStore.load("target1")
+    assert isinstance(model, TEM) and not model.training
+    obs = np.zeros((32, 32, 3), dtype=np.uint8)
+    assert model.predict(obs, [0, 1, 2]).shape == (3, 32, 32, 3)
+
+
+def test_a_run_killed_mid_way_resumes_to_the_same_report(finished_run, tmp_path: Path) -> None:
+    _, _, expected = finished_run
+    store, out = tmp_path / "store", tmp_path / "out"
+    cmd = [
+        sys.executable,
+        "-m",
+        "tem_continual.cli",
+        "run",
+        str(TINY),
+        "--store",
+        str(store),
+        "--out",
+        str(out),
+        "--quiet",
+    ]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not (out / "steps" / "step-0.json").exists():
+        assert proc.poll() is None, "the run ended before it could be interrupted"
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (out / "report.json").exists()
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    resumed = json.loads((out / "report.json").read_text())
+    assert _without_seconds(resumed) == _without_seconds(expected)
+    assert HeadStore(store).versions("target1") == [1], "a resumed step must not add a version"
+
+
+def test_an_output_folder_of_another_protocol_is_refused(finished_run, tmp_path: Path) -> None:
+    store, out, _ = finished_run
+    other = tmp_path / "other.yaml"
+    other.write_text(TINY.read_text().replace("seed: 0", "seed: 1"))
+    result = CliRunner().invoke(main, ["run", str(other), "--store", str(store), "--out", str(out)])
+    assert result.exit_code == 1
+    assert "different protocol settings" in result.output
+
+
+def test_the_finetuned_baseline_forgets_the_source() -> None:
+    """A case built to show forgetting: the Oh model trained on the source, then fine-tuned on a
+    target whose walls are all white under full light; its one-step error on the source rises."""
+    raw = load_protocol(TINY).to_dict()
+    white = {
+        t: "PWHITE"
+        for t in (
+            "BIGBRIK1",
+            "BIGDOOR2",
+            "CEIL4_2",
+            "CRATE2",
+            "COMP01",
+            "TLITE6_1",
+            "FLOOR1_6",
+            "SILVER2",
+            "SFALL2",
+        )
+    }
+    raw["sequence"] = [
+        {"name": "source"},
+        {"name": "white", "appearance": {"textures": white, "light": 255}},
+    ]
+    raw["baseline"].update(channels=[16, 32], hidden=64, factors=64)
+    raw["baseline"]["curriculum"] = [
+        {"steps": 1, "epochs": 8, "lr": 1e-3, "batch_size": 16, "schedule": "onecycle"}
+    ]
+    keep = ("name", "seed", "sequence", "data", "model", "training", "baseline", "adapt")
+    p = protocol_from_mapping({k: raw[k] for k in keep}, "built")
+    family = EnvironmentFamily(p, progress=False)
+    trainer = OhTrainer(p, progress=False)
+    test = family.test("source")
+    oh = trainer.train(family.transitions("source"), seed=1)
+    before = score(oh, test.frames, test.actions)["one_step"]
+    trainer.finetune(oh, family.transitions("white"), seed=2)
+    after = score(oh, test.frames, test.actions)["one_step"]
+    assert after > 1.5 * before, (before, after)
