@@ -162,3 +162,16 @@ def test_the_finetuned_baseline_forgets_the_source() -> None:
     trainer.finetune(oh, family.transitions("white"), seed=2)
     after = score(oh, test.frames, test.actions)["one_step"]
     assert after > 1.5 * before, (before, after)
+
+
+def test_predict_recreates_a_stored_environment_and_draws_a_strip(finished_run, tmp_path) -> None:
+    store, _, _ = finished_run
+    png = tmp_path / "strip.png"
+    args = ["predict", "target1", "--store", str(store), "--steps", "3", "--out", str(png)]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert "target1 v1" in result.output and png.stat().st_size > 0
+    missing = CliRunner().invoke(
+        main, ["predict", "nope", "--store", str(store), "--out", str(png)]
+    )
+    assert missing.exit_code == 1 and "source, target1" in missing.output
