@@ -180,7 +180,8 @@ def _summary(metrics: dict[str, Any]) -> str:
     for name, r in metrics["ratios"].items():
         lines.append(
             f"{name} / copy-last: mean {r['mean_mse_to_copy_last']:.3f}, "
-            f"worst step {r['max_step_ratio_to_copy_last']:.3f}"
+            f"worst step {r['max_step_ratio_to_copy_last']:.3f}; "
+            f"/ mean image: mean {r['mean_mse_to_mean_image']:.3f}"
         )
     return "\n".join(lines)
 

@@ -205,7 +205,8 @@ def evaluate(
     """Score each named (model, unroll) and the two trivial predictors on test trajectories.
 
     Returns ``{"horizon": K, "trajectories": N, "models": {name: {"k_step": ..., "one_step":
-    ...}}, "ratios": {name: {"to_copy_last": mean K-step MSE ratio, ...}}}``.
+    ...}}, "ratios": {name: {"mean_mse_to_copy_last": ..., "mean_mse_to_mean_image": ...,
+    "max_step_ratio_to_copy_last": ..., "one_step_to_copy_last": ...}}}``.
     """
     everyone: dict[str, tuple[Predicts, str | None]] = {
         **models,
@@ -220,11 +221,13 @@ def evaluate(
             "one_step": one_step_errors(model, obs, acts, nxt, unroll),
         }
     copy_last = results["copy_last_frame"]["k_step"]
+    mean_image = results["mean_image"]["k_step"]
     ratios = {}
     for name in models:
         mine = results[name]["k_step"]
         ratios[name] = {
             "mean_mse_to_copy_last": mine["mean_mse"] / max(copy_last["mean_mse"], 1e-12),
+            "mean_mse_to_mean_image": mine["mean_mse"] / max(mean_image["mean_mse"], 1e-12),
             "max_step_ratio_to_copy_last": max(
                 m / max(c, 1e-12) for m, c in zip(mine["mse"], copy_last["mse"], strict=True)
             ),

@@ -13,6 +13,13 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 TRIVIAL = ("copy_last_frame", "mean_image")
+COLOURS = {
+    "tem": "tab:blue",
+    "tem_latent": "tab:orange",
+    "oh": "tab:green",
+    "copy_last_frame": "tab:red",
+    "mean_image": "tab:purple",
+}
 
 
 def error_curves_png(
@@ -26,6 +33,8 @@ def error_curves_png(
         values = res["k_step"][metric]
         steps = np.arange(1, len(values) + 1)
         style = {"linestyle": "--", "linewidth": 1.2} if name in TRIVIAL else {"linewidth": 2}
+        if name in COLOURS:
+            style["color"] = COLOURS[name]
         ax.plot(steps, values, label=name.replace("_", " "), **style)
     ax.set_xlabel("prediction step k")
     ylabel = {"mse": "MSE per pixel (pixels in [0, 1])", "psnr": "PSNR (dB)", "ssim": "SSIM"}
