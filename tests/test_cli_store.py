@@ -230,8 +230,10 @@ def test_any_options_either_work_or_fail_with_a_message(cli_store, command, args
     assert r.exit_code in (0, 1, 2), (args, r.output)
     if r.exit_code != 0:
         assert r.stderr.strip(), (args, r.output)
-    if r.exit_code == 1:
-        assert r.stderr.startswith("error: "), (args, r.stderr)
+    if r.exit_code == 1:  # an error, or verify finding bad files (e.g. under another --blob-dir)
+        assert r.stderr.startswith("error: ") or (
+            command == "verify" and "bad file(s)" in r.stderr
+        ), (args, r.stderr)
     assert r.exception is None or isinstance(r.exception, SystemExit), (args, r.exception)
     # the store outlives whatever was tried (rm only soft-deletes)
     with HeadStore(cli_store, create=False) as s:

@@ -648,3 +648,17 @@ def test_any_location_either_opens_or_raises_a_store_error(location: str) -> Non
         HeadStore(location, create=False).close()
     except StoreError as exc:
         assert str(exc)
+
+
+def test_the_class_level_store_follows_a_replaced_database(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("TEM_CONTINUAL_STORE", str(tmp_path / "s"))
+    monkeypatch.setattr(HeadStore, "_defaults", {})
+    with HeadStore() as s:
+        s.save_core(tiny_model(0))
+        s.save_head("a", tiny_model(0))
+    assert same_tensors(HeadStore.load("a"), tiny_model(0))
+    shutil.rmtree(tmp_path / "s")
+    with HeadStore() as s:
+        s.save_core(tiny_model(1))
+        s.save_head("a", tiny_model(1))
+    assert same_tensors(HeadStore.load("a"), tiny_model(1))

@@ -452,13 +452,24 @@ class HeadStore:
 
     @classmethod
     def default(cls) -> HeadStore:
-        """The store at ``$TEM_CONTINUAL_STORE`` (else ``./store``), opened once per process."""
+        """The store at ``$TEM_CONTINUAL_STORE`` (else ``./store``), opened once per process.
+
+        Reopened when the location changes or its database file is replaced.
+        """
         loc = cls._resolve(None)
-        key = loc if "://" in loc else str(Path(loc).resolve())
+        key = loc
+        if "://" not in loc:
+            try:
+                st = (Path(loc) / DB_FILE).stat()
+                key = f"{Path(loc).resolve()}\0{st.st_dev}:{st.st_ino}"
+            except OSError:
+                key = f"{loc}\0missing"
         with cls._defaults_lock:
             store = cls._defaults.get(key)
             if store is None:
                 store = cls(loc, create=False)
+                for old in [k for k in cls._defaults if k.split("\0")[0] == key.split("\0")[0]]:
+                    cls._defaults.pop(old).close()  # the database file was replaced
                 cls._defaults[key] = store
             return store
 
