@@ -175,29 +175,6 @@ def _workers(workers: int | None, jobs: int) -> int:
     return max(1, min(int(workers), jobs))
 
 
-class _EnvPool:
-    """One environment per worker thread, closed at the end."""
-
-    def __init__(self, spec: EnvSpec):
-        self.spec = spec
-        self._local = threading.local()
-        self._envs: list[Any] = []
-        self._lock = threading.Lock()
-
-    def get(self) -> Any:
-        env = getattr(self._local, "env", None)
-        if env is None:
-            env = make_env(self.spec, max_episode_steps=None)
-            self._local.env = env
-            with self._lock:
-                self._envs.append(env)
-        return env
-
-    def close(self) -> None:
-        for env in self._envs:
-            env.close()
-
-
 def _parallel_ordered(
     spec: EnvSpec,
     job: Callable[[Any, int], _Episode],
@@ -211,11 +188,19 @@ def _parallel_ordered(
     Stops issuing new jobs once ``enough(prefix)`` holds for the contiguous prefix of finished
     jobs; returns that prefix. Results never depend on the number of workers.
     """
-    pool = _EnvPool(spec)
+    # Engines start here, one after the other, before any worker runs (DoomGame.init changes
+    # the process's directory for a moment; see tem_continual.envs.vizdoom).
+    envs: list[Any] = []
+    try:
+        for _ in range(workers):
+            envs.append(make_env(spec, max_episode_steps=None))
+    except BaseException:
+        for env in envs:
+            env.close()
+        raise
     results: dict[int, _Episode] = {}
     state = {"next": 0, "stop": False, "error": None}
     lock = threading.Lock()
-    done = threading.Condition(lock)
 
     def prefix() -> list[_Episode]:
         out = []
@@ -225,9 +210,8 @@ def _parallel_ordered(
             j += 1
         return out
 
-    def worker() -> None:
+    def worker(env: Any) -> None:
         try:
-            env = pool.get()
             while True:
                 with lock:
                     if state["stop"] or state["next"] >= max_jobs:
@@ -240,22 +224,27 @@ def _parallel_ordered(
                     on_done(ep)
                     if enough(prefix()):
                         state["stop"] = True
-                    done.notify_all()
         except BaseException as exc:  # surfaced in the calling thread
             with lock:
                 state["error"] = exc
                 state["stop"] = True
-                done.notify_all()
 
+    ex = ThreadPoolExecutor(max_workers=workers) if workers > 1 else None
     try:
-        if workers == 1:
-            worker()
+        if ex is None:
+            worker(envs[0])
         else:
-            with ThreadPoolExecutor(max_workers=workers) as ex:
-                for _ in range(workers):
-                    ex.submit(worker)
+            for future in [ex.submit(worker, env) for env in envs]:
+                future.result()
+    except BaseException:  # e.g. Ctrl-C: workers stop after their current episode
+        with lock:
+            state["stop"] = True
+        raise
     finally:
-        pool.close()
+        if ex is not None:
+            ex.shutdown(wait=True)
+        for env in envs:
+            env.close()
     if state["error"] is not None:
         raise state["error"]  # type: ignore[misc]
     return prefix()

@@ -68,7 +68,8 @@ _WAD_FORMAT = 1
 def cache_root() -> Path:
     """The project's cache folder: ``$TEM_CONTINUAL_CACHE``, else ``~/.cache/tem-continual``."""
     env = os.environ.get("TEM_CONTINUAL_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "tem-continual"
+    root = Path(env).expanduser() if env else Path.home() / ".cache" / "tem-continual"
+    return root.absolute()
 
 
 # --------------------------------------------------------------------------------------------
