@@ -166,7 +166,12 @@ class BaselineConfig:
 class AdaptConfig:
     """Adaptation to a target (Algorithm 1): what trains Θ_Y, from how much target data."""
 
-    method: str = field("paper", choices=("paper",), help="paper: Algorithm 1 as published")
+    method: str = field(
+        "paper",
+        choices=("paper", "colour", "dynamics"),
+        help="paper: Algorithm 1 as published; colour: colour-map head, same loss; "
+        "dynamics: a head taught by `transitions` target transitions",
+    )
     init: Literal["clone", "random"] = field("clone", help="Θ_Y starts as a copy of Θ_X or random")
     target_observations: int = field(
         1, min=1, help="target observations used (the paper: one, o_0); never transitions"
@@ -181,11 +186,18 @@ class AdaptConfig:
         0.0, min=0.0, help="weight of the X->Y->X cycle over source batches (not in the paper)"
     )
 
+    latent_weight: float = field(
+        1.0, min=0.0, help="dynamics: weight of the latent consistency term"
+    )
+
     def __post_init__(self) -> None:
-        if self.method == "paper" and self.transitions:
+        if self.method in ("paper", "colour") and self.transitions:
             raise ProtocolError(
-                f"transitions: method 'paper' adapts from observations only, got {self.transitions}"
+                f"transitions: method {self.method!r} adapts from observations only, "
+                f"got {self.transitions}"
             )
+        if self.method == "dynamics" and not self.transitions:
+            raise ProtocolError("transitions: method 'dynamics' needs at least 1 transition")
 
 
 @dataclass(frozen=True)

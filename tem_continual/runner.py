@@ -180,7 +180,13 @@ class ContinualRunner:
                 steps=ev.strip_steps,
                 trajectories=n,
             )
-        report = build_report(self.protocol.name, steps, heads, core_params)
+        a = self.protocol.adapt
+        adaptation = {
+            "method": a.method,
+            "target_observations": a.target_observations,
+            "transitions": a.transitions,
+        }
+        report = build_report(self.protocol.name, steps, heads, core_params, adaptation)
         write_report(report, self.out)
         return report
 
@@ -237,14 +243,13 @@ class ContinualRunner:
         seconds: dict[str, float] = {}
         t = time.perf_counter()
         transitions = self.family.transitions(env)
-        target_obs = self.family.test(env).frames[:, 0]
         source_obs = self.family.observations(self.protocol.source.name)
         seconds["collect"] = round(time.perf_counter() - t, 3)
         version = self.store.find_head(env, run_key=self.run_key, step=i)
         if version is None:
             t = time.perf_counter()
             source_model = self.store.load(source["env"], source["tem_version"])
-            adaptation = self.tem_trainer.adapt(source_model, source_obs, target_obs, step=i)
+            adaptation = self.tem_trainer.adapt(source_model, source_obs, transitions, step=i)
             seconds["adapt"] = round(time.perf_counter() - t, 3)
             model = source_model.with_head(adaptation.head)
             version = self.store.save_head(

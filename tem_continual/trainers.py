@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from tem_continual.data import Transitions, observations
 from tem_continual.envs import ACTIONS
 from tem_continual.errors import TemContinualError
 from tem_continual.models.oh import OhArchitecture, OhModel
@@ -47,19 +48,22 @@ class TEMTrainer:
         self,
         source: TEM,
         source_observations: torch.Tensor,
-        target_observations: torch.Tensor,
+        target_transitions: Transitions,
         step: int,
     ) -> Adaptation:
+        """A head for a target: from its first ``adapt.target_observations`` observations
+        (zero-interaction methods) or its first ``adapt.transitions`` transitions."""
         p = self.protocol
         return adapt(
             source,
             source_observations,
-            target_observations[: p.adapt.target_observations],
+            observations(target_transitions, p.adapt.target_observations),
             p.adapt,
             kl_weight=p.training.phase1.kl_weight,
             free_nats=p.training.phase1.free_nats,
             seed=p.seed + 100 + step,
             progress=self.progress,
+            target_transitions=target_transitions,
         )
 
 

@@ -96,3 +96,51 @@ def test_alignment_of_a_model_with_itself_is_perfect_and_chance_is_worse() -> No
     assert a["translation_identity"] == 0.0
     strip = translation_strip(model, model, x, x, count=4)
     assert strip.shape == (3 * 32, 4 * 32, 3) and strip.dtype.name == "uint8"
+
+
+def test_colour_head_folds_into_a_plain_head_that_predicts_the_same() -> None:
+    from tem_continual.training.heads import ColourMappedHead
+
+    model = _model()
+    mapped = ColourMappedHead(model.head)
+    with torch.no_grad():
+        mapped.c_in.copy_(torch.tensor([[0.9, 0.1, 0.0], [0.0, 1.1, 0.2], [0.3, 0.0, 0.7]]))
+        mapped.c_out.copy_(torch.tensor([[1.2, 0.0, 0.1], [0.1, 0.8, 0.0], [0.0, 0.2, 1.0]]))
+        mapped.b_out.copy_(torch.tensor([0.1, -0.2, 0.05]))
+    y = to_float(_frames(3, 7))
+    plain = mapped.materialize()
+    with torch.no_grad():
+        a = model.decode(model.encode(y, mapped), mapped)
+        b = model.decode(model.encode(y, plain), plain)
+    assert torch.allclose(a, b, atol=1e-5)
+    shapes = {k: v.shape for k, v in model.head.state_dict().items()}
+    assert {k: v.shape for k, v in plain.state_dict().items()} == shapes
+
+
+def test_colour_method_changes_only_the_first_and_last_head_layers() -> None:
+    model = _model()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    cfg = AdaptConfig(method="colour", epochs=2, batch_size=8)
+    head = adapt(model, _frames(16, 1), _frames(1, 2), cfg, progress=False).head
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    changed = {
+        k for k, v in head.state_dict().items() if not torch.equal(v, model.head.state_dict()[k])
+    }
+    assert changed == {"encoder.net.0.weight", "decoder.net.2.weight", "decoder.net.2.bias"}
+
+
+def test_dynamics_method_needs_transitions_and_trains_only_the_head() -> None:
+    from types import SimpleNamespace
+
+    model = _model()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    frames = _frames(9, 3)
+    data = SimpleNamespace(
+        obs=frames[:-1], next_obs=frames[1:], actions=torch.tensor([0, 1, 2, 0, 1, 2, 0, 1])
+    )
+    cfg = AdaptConfig(method="dynamics", transitions=5, epochs=1, batch_size=4)
+    result = adapt(model, _frames(8, 1), frames[:1], cfg, progress=False, target_transitions=data)
+    assert result.transitions == 5 and result.target_observations == 0
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    with pytest.raises(TemContinualError, match="needs target transitions"):
+        adapt(model, _frames(8, 1), frames[:1], cfg, progress=False)

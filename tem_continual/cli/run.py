@@ -19,7 +19,11 @@ def _summary(report: dict) -> list[str]:
             f"(bit-identical: {report['bit_identical']['tem'][env]})   "
             f"Oh fine-tuned {report['forgetting']['finetuned'][env]:+.6f}"
         )
-    lines.append("zero-interaction transfer (mean K-step MSE):")
+    ad = report.get("adaptation", {})
+    lines.append(
+        f"transfer to the targets, adapt.method {ad.get('method')!r} "
+        f"({ad.get('transitions', 0)} target transitions; mean K-step MSE):"
+    )
     for env in envs[1:]:
         m = report["transfer"][env]["mean_kstep"]
         lines.append(

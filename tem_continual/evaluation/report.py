@@ -44,6 +44,7 @@ def build_report(
     steps: list[dict[str, Any]],
     heads: dict[str, dict[str, int]],
     core_params: int,
+    adaptation: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """report.json's content from the step records (one per environment, in sequence order)."""
     envs = [s["env"] for s in steps]
@@ -90,6 +91,7 @@ def build_report(
         },
         "alignment": {s["env"]: s["alignment"] for s in steps if "alignment" in s},
         "transfer": transfer,
+        "adaptation": adaptation or {},
         "heads": heads,
         "core_params": core_params,
         "seconds": seconds,
@@ -188,7 +190,16 @@ def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
         f_tem, f_oh = report["forgetting"]["tem"][env], report["forgetting"]["finetuned"][env]
         same = report["bit_identical"]["tem"][env]
         lines.append(f"| {env} | {f_tem:+.6f} | {same} | {f_oh:+.6f} |")
-    lines += ["", "## Zero-interaction transfer (Fig. 9)", ""]
+    ad = report.get("adaptation", {})
+    lines += [
+        "",
+        "## Transfer to the targets (Fig. 9)",
+        "",
+        f"Adaptation: method `{ad.get('method', '?')}`, "
+        f"{ad.get('target_observations', '?')} target observation(s), "
+        f"{ad.get('transitions', 0)} target transition(s).",
+        "",
+    ]
     if len(envs) > 1:
         lines += [
             "| target | TEM | Oh full | Oh unadapted | copy last | TEM / Oh full | "

@@ -34,6 +34,7 @@ from tem_continual.models.abstractor import reconstruction_error
 from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM, Head
 from tem_continual.protocol import AdaptConfig
+from tem_continual.training.heads import ColourMappedHead
 from tem_continual.training.loop import History, train
 from tem_continual.training.phases import abstractor_loss
 from tem_continual.training.windows import as_tensor
@@ -79,33 +80,16 @@ def init_head(model: TEM, init: str, seed: int) -> Head:
     raise TemContinualError(f"adapt.init: expected 'clone' or 'random', got {init!r}")
 
 
-def adapt_paper(
+def _transfer_loss_fn(
     model: TEM,
-    source_observations: Any,
-    target_observations: Any,
+    head_y: nn.Module,
+    x_frames: torch.Tensor,
+    y: torch.Tensor,
     cfg: AdaptConfig,
-    *,
-    kl_weight: float = 1.0,
-    free_nats: float = 0.0,
-    seed: int = 0,
-    progress: bool = True,
-    desc: str = "adapt (Algorithm 1)",
-) -> Adaptation:
-    """Algorithm 1: train a new head Θ_Y from target observations only (no transitions).
-
-    ``model`` is the source TEM (core + Θ_X); it is not modified. ``source_observations`` is
-    D^X_O (M, S, S, 3) uint8, ``target_observations`` D^Y_O (n, S, S, 3) uint8, n = 1 in the
-    paper. Returns the new head and the training history.
-    """
-    x_frames = as_tensor(source_observations)
-    y_frames = as_tensor(target_observations)
-    if y_frames.dim() == 3:
-        y_frames = y_frames.unsqueeze(0)
-    if len(y_frames) == 0:
-        raise TemContinualError("adapt: needs at least one target observation")
-    y = to_float(y_frames)
-    head_y = init_head(model, cfg.init, seed)
-    head_y.train()
+    kl_weight: float,
+    free_nats: float,
+) -> Any:
+    """Eq. 11's L_transfer on a batch of source indices (plus the optional source cycle)."""
 
     def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         x = to_float(x_frames[idx])
@@ -128,11 +112,34 @@ def adapt_paper(
             terms["source_cycle"] = float(l_sc.detach())
         return loss, terms
 
-    both = nn.ModuleDict({"model": model, "head_y": head_y})
-    history = train(
+    return loss_fn
+
+
+def _target_frames(target_observations: Any) -> torch.Tensor:
+    y_frames = as_tensor(target_observations)
+    if y_frames.dim() == 3:
+        y_frames = y_frames.unsqueeze(0)
+    if len(y_frames) == 0:
+        raise TemContinualError("adapt: needs at least one target observation")
+    return y_frames
+
+
+def _fit(
+    loss_fn: Any,
+    params: list[nn.Parameter],
+    n: int,
+    model: TEM,
+    head: nn.Module,
+    cfg: AdaptConfig,
+    seed: int,
+    progress: bool,
+    desc: str,
+) -> History:
+    both = nn.ModuleDict({"model": model, "head_y": head})
+    return train(
         loss_fn,
-        list(head_y.parameters()),
-        len(x_frames),
+        params,
+        n,
         epochs=cfg.epochs,
         batch_size=cfg.batch_size,
         lr=cfg.lr,
@@ -142,11 +149,164 @@ def adapt_paper(
         desc=desc,
         progress=progress,
     )
+
+
+def adapt_paper(
+    model: TEM,
+    source_observations: Any,
+    target_observations: Any,
+    cfg: AdaptConfig,
+    *,
+    kl_weight: float = 1.0,
+    free_nats: float = 0.0,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "adapt (Algorithm 1)",
+    target_transitions: Any = None,
+) -> Adaptation:
+    """Algorithm 1: train a new head Θ_Y from target observations only (no transitions).
+
+    ``model`` is the source TEM (core + Θ_X); it is not modified. ``source_observations`` is
+    D^X_O (M, S, S, 3) uint8, ``target_observations`` D^Y_O (n, S, S, 3) uint8, n = 1 in the
+    paper. Returns the new head and the training history.
+    """
+    x_frames = as_tensor(source_observations)
+    y_frames = _target_frames(target_observations)
+    y = to_float(y_frames)
+    head_y = init_head(model, cfg.init, seed)
+    head_y.train()
+    loss_fn = _transfer_loss_fn(model, head_y, x_frames, y, cfg, kl_weight, free_nats)
+    history = _fit(
+        loss_fn, list(head_y.parameters()), len(x_frames), model, head_y, cfg, seed, progress, desc
+    )
     head_y.eval()
     return Adaptation(head_y, history, "paper", len(y_frames), 0)
 
 
-METHODS = {"paper": adapt_paper}
+def adapt_colour(
+    model: TEM,
+    source_observations: Any,
+    target_observations: Any,
+    cfg: AdaptConfig,
+    *,
+    kl_weight: float = 1.0,
+    free_nats: float = 0.0,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "adapt (colour maps)",
+    target_transitions: Any = None,
+) -> Adaptation:
+    """Zero-interaction adaptation of a colour-mapped head (``training/heads.py``).
+
+    Θ_Y = Θ_X with a 3x3 input colour map and a 3x3 + bias output colour map, trained with the
+    paper's L_transfer (eq. 11) from the target observations alone; then folded into a plain
+    head. The restriction keeps one image from re-drawing the head (the paper's full head
+    over-fits or collapses there; see docs/results.md).
+    """
+    x_frames = as_tensor(source_observations)
+    y_frames = _target_frames(target_observations)
+    y = to_float(y_frames)
+    mapped = ColourMappedHead(model.head)
+    loss_fn = _transfer_loss_fn(model, mapped, x_frames, y, cfg, kl_weight, free_nats)
+    history = _fit(
+        loss_fn, mapped.trainable(), len(x_frames), model, mapped, cfg, seed, progress, desc
+    )
+    head = mapped.materialize()
+    head.eval()
+    return Adaptation(head, history, "colour", len(y_frames), 0)
+
+
+def dynamics_loss(
+    model: TEM,
+    head_y: Head,
+    o: torch.Tensor,
+    a: torch.Tensor,
+    o_next: torch.Tensor,
+    kl_weight: float,
+    free_nats: float,
+    latent_weight: float,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """A head taught through the frozen predictor by target transitions (o, a, o').
+
+    L = L_abs(o) + L_abs(o') through the target stream (eq. 9 on both frames)
+        + ||G_Y(p_ω(F_Y(o), a)) - o'||²       (the frozen predictor's pixel error, as eq. 6)
+        + w ||p_ω(F_Y(o), a) - F_Y(o')||²     (latent consistency, as eq. 5)
+    """
+    both = torch.cat([o, o_next])
+    mean, logvar = model.posterior(both, head_y)
+    z = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
+    l_rec, _ = abstractor_loss(both, model.decode(z, head_y), mean, logvar, kl_weight, free_nats)
+    z_o, z_next = mean[: len(o)], mean[len(o) :]
+    z_hat = model.step_latent(z_o, a)
+    l_raw = reconstruction_error(model.decode(z_hat, head_y), o_next).mean()
+    l_lat = (z_hat - z_next).pow(2).sum(dim=1).mean()
+    loss = 2 * l_rec + l_raw + latent_weight * l_lat
+    return loss, {
+        "recons": float(l_rec.detach()),
+        "raw": float(l_raw.detach()),
+        "latent": float(l_lat.detach()),
+    }
+
+
+def adapt_dynamics(
+    model: TEM,
+    source_observations: Any,
+    target_observations: Any,
+    cfg: AdaptConfig,
+    *,
+    kl_weight: float = 1.0,
+    free_nats: float = 0.0,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "adapt (dynamics)",
+    target_transitions: Any = None,
+) -> Adaptation:
+    """A new head from ``cfg.transitions`` target transitions (core and Θ_X frozen; clone init).
+
+    Each epoch makes as many steps as the paper's method would over D^X_O, drawing target
+    transitions cyclically, so a small budget is not a small amount of optimisation.
+    """
+    if target_transitions is None:
+        raise TemContinualError("adapt.method 'dynamics' needs target transitions")
+    obs = as_tensor(target_transitions.obs)[: cfg.transitions]
+    act = as_tensor(target_transitions.actions)[: cfg.transitions]
+    nxt = as_tensor(target_transitions.next_obs)[: cfg.transitions]
+    n = len(act)
+    if n == 0:
+        raise TemContinualError("adapt.transitions: 'dynamics' needs at least one transition")
+    head_y = init_head(model, cfg.init, seed)
+    head_y.train()
+
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        i = idx % n
+        return dynamics_loss(
+            model,
+            head_y,
+            to_float(obs[i]),
+            act[i],
+            to_float(nxt[i]),
+            kl_weight,
+            free_nats,
+            cfg.latent_weight,
+        )
+
+    steps_per_epoch = max(n, len(as_tensor(source_observations)))
+    history = _fit(
+        loss_fn,
+        list(head_y.parameters()),
+        steps_per_epoch,
+        model,
+        head_y,
+        cfg,
+        seed,
+        progress,
+        desc,
+    )
+    head_y.eval()
+    return Adaptation(head_y, history, "dynamics", 0, n)
+
+
+METHODS = {"paper": adapt_paper, "colour": adapt_colour, "dynamics": adapt_dynamics}
 
 
 def adapt(
