@@ -92,6 +92,19 @@ def test_train_writes_curves_strip_metrics_and_both_models(tmp_path: Path, fake_
     assert load_model(out, "oh").predict(obs, [0, 1]).shape == (2, SIZE, SIZE, 3)
 
 
+def test_reuse_loads_the_models_and_keeps_their_training_times(tmp_path, fake_data) -> None:
+    out = tmp_path / "r"
+    base = ["train", str(_protocol(tmp_path)), "--out", str(out), "--quiet"]
+    assert CliRunner().invoke(main, [*base, "--models", "tem"]).exit_code == 0
+    first = json.loads((out / "metrics.json").read_text())
+    result = CliRunner().invoke(main, [*base, "--reuse"])
+    assert result.exit_code == 0, result.output
+    assert "reusing" in result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["wall_seconds"]["tem_phase1_s"] == first["wall_seconds"]["tem_phase1_s"]
+    assert "oh_s" in metrics["wall_seconds"] and "c1_tem_over_oh" in metrics
+
+
 def test_train_on_a_named_target_with_one_model_uses_that_horizon(tmp_path, fake_data) -> None:
     out = tmp_path / "o"
     args = ["train", str(_protocol(tmp_path)), "--env", "other", "--models", "tem", "--out",

@@ -75,11 +75,13 @@ def train_and_evaluate(
     seed = protocol.seed
     timings: dict[str, float] = {}
     histories: dict[str, Any] = {}
+    previous = _previous_metrics(out) if reuse else {}
     trained: dict[str, TEM | OhModel] = {}
     if "tem" in models:
         if reuse and (out / "tem.safetensors").exists():
             log(f"reusing {out / 'tem.safetensors'}")
             trained["tem"] = load_model(out, "tem")
+            _carry_over(previous, "tem", timings, histories)
         else:
             torch.manual_seed(seed)
             tem = TEM.build(protocol.model, N_ACTIONS, size)
@@ -105,6 +107,7 @@ def train_and_evaluate(
         if reuse and (out / "oh.safetensors").exists():
             log(f"reusing {out / 'oh.safetensors'}")
             trained["oh"] = load_model(out, "oh")
+            _carry_over(previous, "oh", timings, histories)
         else:
             torch.manual_seed(seed)
             oh = OhModel.build(protocol.baseline, N_ACTIONS, size)
@@ -161,6 +164,24 @@ def train_and_evaluate(
             trajectories=n,
         )  # fmt: skip
     return metrics
+
+
+def _previous_metrics(out: Path) -> dict[str, Any]:
+    try:
+        return json.loads((out / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _carry_over(
+    previous: dict[str, Any], name: str, timings: dict[str, float], histories: dict[str, Any]
+) -> None:
+    """Keep a reused model's training wall times and history from the earlier metrics.json."""
+    for key, value in previous.get("wall_seconds", {}).items():
+        if key.startswith(f"{name}_"):
+            timings[key] = float(value)
+    if name in previous.get("histories", {}):
+        histories[name] = previous["histories"][name]
 
 
 def _fmt(terms: dict[str, float]) -> str:
