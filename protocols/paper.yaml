@@ -31,7 +31,7 @@ data:
 # TEM sized as in the prototype recorded in FACTS.md (z = 64, KL weight 0.1, one-cycle LR,
 # ~22 epochs; predictor trained on 5-step latent unrolls with beta = 0.1); the Oh et al. baseline
 # at its published widths with the 1-, 3-, 5-step curriculum. Epochs and learning rates are
-# this project's (the paper gives none; the original ran 1.5M updates at lr 1e-4).
+# this project's (the paper gives none; Oh et al. trained for far more updates than fit here).
 model:
   latent_dim: 64
   head_channels: 32
