@@ -13,7 +13,7 @@ import yaml
 from click.testing import CliRunner
 
 from tem_continual.cli import main
-from tem_continual.cli.train import load_model
+from tem_continual.single_env import load_model
 
 SIZE = 16
 TINY = {

@@ -1,210 +1,14 @@
-"""``tem-continual train``: train TEM (phase I + II) and the Oh baseline on one environment.
+"""``tem-continual train``: TEM and the Oh baseline on one environment (paper section IV-D).
 
-Writes into ``--out``: ``metrics.json`` (K-step and one-step MSE per pixel in [0, 1], PSNR,
-SSIM for TEM's pixel and latent unrolls, the Oh baseline and the two trivial predictors, the
-ratios, wall times, the parameter split and the training histories), ``curves.png`` (Fig. 8a),
-``strip.png`` (Fig. 8b) and each model as ``<name>.safetensors`` + ``<name>.json`` (its
-architecture), so it can be rebuilt without pickle.
+The work is in :mod:`tem_continual.single_env`; this module only parses options, so that
+the command line starts without importing torch.
 """
 
 from __future__ import annotations
 
-import json
-import time
 from pathlib import Path
-from typing import Any
 
 import click
-import numpy as np
-import torch
-from safetensors.torch import load_file, save_file
-
-from tem_continual.evaluation.metrics import evaluate, unroll_as, unroll_predictions
-from tem_continual.evaluation.plots import error_curves_png, trajectory_strip_png
-from tem_continual.models import TEM, OhArchitecture, OhModel, TEMArchitecture
-from tem_continual.protocol import EnvSpec, Protocol, load_protocol
-from tem_continual.training.baseline import train_oh
-from tem_continual.training.phases import train_phase1, train_phase2
-
-N_ACTIONS = 3
-
-
-def dataset_seeds(protocol: Protocol, spec: EnvSpec) -> tuple[int, int]:
-    """(D_T seed, test seed) of an environment, as the continual runner draws them: D_T with
-    ``seed + 1000 * position in the sequence``, the test trajectories with ``seed`` (the data
-    module keeps test and training engine seeds disjoint)."""
-    index = [s.name for s in protocol.sequence].index(spec.name)
-    return protocol.seed + 1000 * index, protocol.seed
-
-
-def save_model(model: TEM | OhModel, out: Path, name: str) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.contiguous() for k, v in model.state_dict().items()}
-    save_file(tensors, str(out / f"{name}.safetensors"))
-    (out / f"{name}.json").write_text(json.dumps(model.arch.to_dict(), indent=2) + "\n")
-
-
-def load_model(out: Path, name: str) -> TEM | OhModel:
-    arch_data = json.loads((out / f"{name}.json").read_text())
-    model: TEM | OhModel
-    if arch_data.get("kind") == "oh":
-        model = OhModel(OhArchitecture.from_dict(arch_data, source=str(out / f"{name}.json")))
-    else:
-        model = TEM(TEMArchitecture.from_dict(arch_data, source=str(out / f"{name}.json")))
-    model.load_state_dict(load_file(str(out / f"{name}.safetensors")))
-    return model.eval()
-
-
-def train_and_evaluate(
-    protocol: Protocol,
-    spec: EnvSpec,
-    transitions: Any,
-    observations: Any,
-    trajectories: Any,
-    out: Path,
-    *,
-    models: tuple[str, ...] = ("tem", "oh"),
-    reuse: bool = False,
-    progress: bool = True,
-    log=click.echo,
-) -> dict[str, Any]:
-    """Train the chosen models on D_T / D_O of ``spec``, score them on ``trajectories``
-    (``frames`` (N, K+1, S, S, 3), ``actions`` (N, K)) and write the outputs into ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
-    size = spec.frame_size
-    seed = protocol.seed
-    timings: dict[str, float] = {}
-    histories: dict[str, Any] = {}
-    previous = _previous_metrics(out) if reuse else {}
-    trained: dict[str, TEM | OhModel] = {}
-    if "tem" in models:
-        if reuse and (out / "tem.safetensors").exists():
-            log(f"reusing {out / 'tem.safetensors'}")
-            trained["tem"] = load_model(out, "tem")
-            _carry_over(previous, "tem", timings, histories)
-        else:
-            torch.manual_seed(seed)
-            tem = TEM.build(protocol.model, N_ACTIONS, size)
-            split = tem.parameter_split()
-            log(
-                f"TEM: {split['total']:,} parameters, head {split['head']:,} "
-                f"({split['head'] / split['total']:.1%}), core {split['core']:,}"
-            )
-            start = time.perf_counter()
-            h1 = train_phase1(tem, observations, protocol.training.phase1, seed=seed,
-                              progress=progress)  # fmt: skip
-            timings["tem_phase1_s"] = time.perf_counter() - start
-            log(f"phase I: {timings['tem_phase1_s']:.0f} s, last epoch {_fmt(h1.epochs[-1])}")
-            start = time.perf_counter()
-            h2 = train_phase2(tem, transitions, protocol.training.phase2, seed=seed,
-                              progress=progress)  # fmt: skip
-            timings["tem_phase2_s"] = time.perf_counter() - start
-            log(f"phase II: {timings['tem_phase2_s']:.0f} s, last epoch {_fmt(h2.epochs[-1])}")
-            histories["tem"] = [h1.to_dict(), h2.to_dict()]
-            save_model(tem, out, "tem")
-            trained["tem"] = tem.eval()
-    if "oh" in models:
-        if reuse and (out / "oh.safetensors").exists():
-            log(f"reusing {out / 'oh.safetensors'}")
-            trained["oh"] = load_model(out, "oh")
-            _carry_over(previous, "oh", timings, histories)
-        else:
-            torch.manual_seed(seed)
-            oh = OhModel.build(protocol.baseline, N_ACTIONS, size)
-            log(f"Oh et al. baseline: {oh.parameter_count():,} parameters")
-            start = time.perf_counter()
-            hs = train_oh(oh, transitions, protocol.baseline, seed=seed, progress=progress)
-            timings["oh_s"] = time.perf_counter() - start
-            for h in hs:
-                if h.epochs:
-                    log(f"{h.desc}: {h.seconds:.0f} s, last epoch {_fmt(h.epochs[-1])}")
-            histories["oh"] = [h.to_dict() for h in hs]
-            save_model(oh, out, "oh")
-            trained["oh"] = oh.eval()
-
-    frames = np.asarray(trajectories.frames)
-    actions = np.asarray(trajectories.actions)
-    scored: dict[str, tuple[Any, str | None]] = {}
-    if "tem" in trained:
-        scored["tem"] = (trained["tem"], "pixel")
-        scored["tem_latent"] = (trained["tem"], "latent")
-    if "oh" in trained:
-        scored["oh"] = (trained["oh"], None)
-    start = time.perf_counter()
-    metrics = evaluate(scored, frames, actions, observations)
-    timings["evaluation_s"] = time.perf_counter() - start
-    report = protocol.evaluation.unroll
-    metrics["environment"] = spec.name
-    metrics["tem_unroll_reported"] = report
-    if "tem" in trained and "oh" in trained:
-        tem_key = "tem" if report == "pixel" else "tem_latent"
-        metrics["c1_tem_over_oh"] = (
-            metrics["models"][tem_key]["k_step"]["mean_mse"]
-            / metrics["models"]["oh"]["k_step"]["mean_mse"]
-        )
-    if "tem" in trained:
-        metrics["parameter_split"] = trained["tem"].parameter_split()  # type: ignore[union-attr]
-    if "oh" in trained:
-        metrics["oh_parameters"] = trained["oh"].parameter_count()  # type: ignore[union-attr]
-    metrics["wall_seconds"] = {k: round(v, 1) for k, v in timings.items()}
-    metrics["histories"] = histories
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    title = f"{spec.name}: {metrics['horizon']}-step error, {metrics['trajectories']} trajectories"
-    error_curves_png(metrics, out / "curves.png", title=title)
-    preds = {}
-    n = min(protocol.evaluation.strips, len(frames))
-    for name, (model, unroll) in scored.items():
-        if name == "tem_latent" and report == "pixel":
-            continue
-        with unroll_as(model, unroll):
-            preds[name] = unroll_predictions(model, frames[:n], actions[:n])
-    if n:
-        trajectory_strip_png(
-            frames[:n], preds, out / "strip.png", steps=protocol.evaluation.strip_steps,
-            trajectories=n,
-        )  # fmt: skip
-    return metrics
-
-
-def _previous_metrics(out: Path) -> dict[str, Any]:
-    try:
-        return json.loads((out / "metrics.json").read_text())
-    except (OSError, ValueError):
-        return {}
-
-
-def _carry_over(
-    previous: dict[str, Any], name: str, timings: dict[str, float], histories: dict[str, Any]
-) -> None:
-    """Keep a reused model's training wall times and history from the earlier metrics.json."""
-    for key, value in previous.get("wall_seconds", {}).items():
-        if key.startswith(f"{name}_"):
-            timings[key] = float(value)
-    if name in previous.get("histories", {}):
-        histories[name] = previous["histories"][name]
-
-
-def _fmt(terms: dict[str, float]) -> str:
-    return ", ".join(f"{k} {v:.4g}" for k, v in terms.items())
-
-
-def _summary(metrics: dict[str, Any]) -> str:
-    lines = [f"{'model':<16} {'1-step MSE':>11} {'mean K-step':>12} {'K-step at K':>12}"]
-    for name, res in metrics["models"].items():
-        k = res["k_step"]["mse"]
-        lines.append(
-            f"{name:<16} {res['one_step']['mse']:>11.5f} {res['k_step']['mean_mse']:>12.5f} "
-            f"{(k[-1] if k else 0.0):>12.5f}"
-        )
-    if "c1_tem_over_oh" in metrics:
-        lines.append(f"C1 ratio TEM/Oh (mean K-step MSE): {metrics['c1_tem_over_oh']:.3f}")
-    for name, r in metrics["ratios"].items():
-        lines.append(
-            f"{name} / copy-last: mean {r['mean_mse_to_copy_last']:.3f}, "
-            f"worst step {r['max_step_ratio_to_copy_last']:.3f}; "
-            f"/ mean image: mean {r['mean_mse_to_mean_image']:.3f}"
-        )
-    return "\n".join(lines)
 
 
 def register(main: click.Group) -> None:
@@ -232,32 +36,25 @@ def register(main: click.Group) -> None:
     ) -> None:
         """Train TEM (phase I + II) and the Oh et al. baseline on one environment of a protocol,
         then write K-step error curves, a trajectory strip and metrics.json into --out."""
-        from tem_continual.data import (
-            load_or_collect_trajectories,
-            load_or_collect_transitions,
-            observations,
-        )
+        from tem_continual.family import EnvironmentFamily
+        from tem_continual.protocol import load_protocol
+        from tem_continual.single_env import summary, train_and_evaluate
 
         protocol = load_protocol(protocol_file)
         spec = protocol.env(env_name) if env_name else protocol.source
         folder = Path(out) if out else Path("runs") / f"train-{protocol.name}-{spec.name}"
-        d = protocol.data
         progress = not quiet
-        click.echo(f"collecting {d.transitions} transitions of {spec.name!r}", err=True)
-        train_seed, test_seed = dataset_seeds(protocol, spec)
-        cache = Path(cache_dir) if cache_dir else None
-        transitions = load_or_collect_transitions(
-            spec, d.transitions, train_seed, d.explore, cache_dir=cache, progress=progress
+        family = EnvironmentFamily(
+            protocol, cache_dir=Path(cache_dir) if cache_dir else None, progress=progress
         )
-        d_o = observations(transitions, d.observations)
-        trajectories = load_or_collect_trajectories(
-            spec, d.test_trajectories, protocol.horizon(spec.name),
-            test_seed, d.explore, cache_dir=cache, progress=progress,
-        )  # fmt: skip
+        click.echo(f"collecting {protocol.data.transitions} transitions of {spec.name!r}", err=True)
+        transitions = family.transitions(spec.name)
+        d_o = family.observations(spec.name)
+        trajectories = family.test(spec.name)
         chosen = ("tem", "oh") if models == "both" else (models,)
         metrics = train_and_evaluate(
             protocol, spec, transitions, d_o, trajectories, folder, models=chosen, reuse=reuse,
             progress=progress, log=lambda m: click.echo(m, err=True),
         )  # fmt: skip
-        click.echo(_summary(metrics))
+        click.echo(summary(metrics))
         click.echo(f"wrote {folder}/metrics.json, curves.png, strip.png")
