@@ -1,10 +1,8 @@
-"""``tem-continual train``: trains both models on one environment and writes curves, strip, JSON."""
+"""``tem-continual train``: trains both models on one environment; writes curves, strip, JSON."""
 
 from __future__ import annotations
 
 import json
-import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -32,38 +30,25 @@ TINY = {
 }  # fmt: skip
 
 
-def _frames(rng: np.random.Generator, *shape: int) -> np.ndarray:
-    return rng.integers(0, 256, (*shape, SIZE, SIZE, 3), dtype=np.uint8)
-
-
 @pytest.fixture
 def fake_data(monkeypatch: pytest.MonkeyPatch) -> list[tuple]:
-    """A stand-in for tem_continual.data with its documented API, recording its calls."""
+    """Real ViZDoom datasets, with every dataset request the command makes recorded."""
+    import tem_continual.family as family
+
     calls: list[tuple] = []
-    rng = np.random.default_rng(0)
+    real_transitions = family.load_or_collect_transitions
+    real_trajectories = family.load_or_collect_trajectories
 
-    def load_or_collect_transitions(spec, count, seed, explore, cache_dir=None, progress=True):
+    def load_or_collect_transitions(spec, count, seed, explore, **kw):
         calls.append(("transitions", spec.name, count, seed))
-        frames = _frames(rng, count + 1)
-        return types.SimpleNamespace(
-            obs=frames[:-1], actions=rng.integers(0, 3, count), next_obs=frames[1:], meta={}
-        )
+        return real_transitions(spec, count, seed, explore, **kw)
 
-    def load_or_collect_trajectories(spec, n, horizon, seed, explore, cache_dir=None,
-                                     progress=True):  # fmt: skip
+    def load_or_collect_trajectories(spec, n, horizon, seed, explore, **kw):
         calls.append(("trajectories", spec.name, n, horizon, seed))
-        return types.SimpleNamespace(
-            frames=_frames(rng, n, horizon + 1), actions=rng.integers(0, 3, (n, horizon))
-        )
+        return real_trajectories(spec, n, horizon, seed, explore, **kw)
 
-    def observations(transitions, count=None):
-        return transitions.obs if count is None else transitions.obs[:count]
-
-    fake = types.ModuleType("tem_continual.data")
-    fake.load_or_collect_transitions = load_or_collect_transitions  # type: ignore[attr-defined]
-    fake.load_or_collect_trajectories = load_or_collect_trajectories  # type: ignore[attr-defined]
-    fake.observations = observations  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "tem_continual.data", fake)
+    monkeypatch.setattr(family, "load_or_collect_transitions", load_or_collect_transitions)
+    monkeypatch.setattr(family, "load_or_collect_trajectories", load_or_collect_trajectories)
     return calls
 
 
