@@ -17,8 +17,6 @@ again, so an interrupted run ends with the same report as an uninterrupted one.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from tem_continual.atomic import write_atomic
 from tem_continual.errors import TemContinualError
 from tem_continual.evaluation.alignment import alignment, translation_strip
 from tem_continual.evaluation.continual import score, score_copy_last
@@ -51,17 +50,7 @@ SOURCE_SECTIONS = ("scenario", "data", "model", "training")
 
 
 def _write_json(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=1, sort_keys=True)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    write_atomic(path, json.dumps(data, indent=1, sort_keys=True).encode())
 
 
 class RunState:

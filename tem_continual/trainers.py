@@ -9,13 +9,12 @@ uninterrupted one would.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
+from tem_continual.atomic import write_atomic
 from tem_continual.data import Transitions, observations
 from tem_continual.envs import ACTIONS
 from tem_continual.errors import TemContinualError
@@ -94,18 +93,8 @@ class OhTrainer:
 
 def save_oh(model: OhModel, path: Path) -> None:
     """Write an Oh model as safetensors with its architecture JSON in the metadata, atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata={"architecture": json.dumps(model.arch.to_dict())})
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    write_atomic(path, save(tensors, metadata={"architecture": json.dumps(model.arch.to_dict())}))
 
 
 def load_oh(path: Path) -> OhModel:

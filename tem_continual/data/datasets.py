@@ -29,7 +29,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import threading
 import warnings
 from collections.abc import Callable, Sequence
@@ -44,6 +43,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 from tqdm import tqdm
 
+from tem_continual.atomic import write_atomic
 from tem_continual.data.explore import ExplorePolicy, describe_policy
 from tem_continual.envs import cache_root, make_env, map_geometry
 from tem_continual.errors import DatasetError
@@ -481,34 +481,12 @@ def _content_hash(tensors: dict[str, torch.Tensor]) -> str:
     return h.hexdigest()
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    try:
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
-
-
 def _save(path: Path, tensors: dict[str, torch.Tensor], meta: dict[str, str]) -> str:
     meta = {k: v for k, v in meta.items() if k != "sha256"}
     meta["content_sha256"] = _content_hash(tensors)
     data = st_save({k: v.contiguous() for k, v in tensors.items()}, metadata=meta)
     try:
-        _write_atomic(Path(path), data)
+        write_atomic(Path(path), data)
     except OSError as exc:
         raise DatasetError(f"{path}: cannot write dataset: {exc}") from exc
     return hashlib.sha256(data).hexdigest()

@@ -25,12 +25,12 @@ import json
 import os
 import re
 import struct
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from tem_continual.atomic import write_atomic
 from tem_continual.errors import EnvironmentSpecError
 from tem_continual.protocol import Appearance
 
@@ -409,17 +409,7 @@ def appearance_wad(scenario: str, appearance: Appearance, cache: Path | None = N
     if path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data:
         return path
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_atomic(path, data)
     except OSError as exc:
         raise EnvironmentSpecError(f"cannot write the generated WAD {path}: {exc}") from exc
     return path
