@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from tem_continual import HeadStore, load_protocol
 from tem_continual.cli import main
@@ -175,3 +177,40 @@ def test_predict_recreates_a_stored_environment_and_draws_a_strip(finished_run, 
         main, ["predict", "nope", "--store", str(store), "--out", str(png)]
     )
     assert missing.exit_code == 1 and "source, target1" in missing.output
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    env=st.text(max_size=20),
+    version=st.one_of(st.none(), st.integers(-3, 5).map(str), st.text(max_size=4)),
+    steps=st.one_of(st.none(), st.integers(-2, 4).map(str), st.text(max_size=3)),
+)
+def test_any_predict_options_either_work_or_fail_with_a_message(
+    finished_run, env, version, steps
+) -> None:
+    store, _, _ = finished_run
+    args = ["predict", env, "--store", str(store), "--out", str(store.parent / "p.png")]
+    if version is not None:
+        args += ["--version", version]
+    if steps is not None:
+        args += ["--steps", steps]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code in (0, 1, 2), result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
+    if result.exit_code:
+        assert result.output.strip(), "a failure must say why"
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(text=st.text(max_size=120))
+def test_run_with_any_protocol_text_starts_or_fails_with_a_message(tmp_path_factory, text) -> None:
+    folder = tmp_path_factory.mktemp("fuzz")
+    f = folder / "p.yaml"
+    f.write_text(text, encoding="utf-8")
+    result = CliRunner().invoke(
+        main, ["run", str(f), "--store", str(folder / "s"), "--out", str(folder / "o"), "--quiet"]
+    )
+    # Random text is never a complete valid protocol with a sequence, so it must be refused.
+    assert result.exit_code == 1, result.output
+    assert result.output.startswith("error: ") and str(f) in result.output
+    assert not (folder / "s").exists() or not any((folder / "s").rglob("*.safetensors"))
