@@ -11,7 +11,8 @@ model fine-tuned on the same N transitions: its target error and its source erro
 (forgetting; TEM's source error cannot change, the core and Θ_X are frozen, and is checked).
 
     flock /tmp/tem-cpu.lock python benchmarks/adaptation.py protocols/quick.yaml \\
-        [--targets target1,target3] [--budgets 0,10,50,200,1000] [--methods paper,colour,dynamics]
+        [--targets target1,target3] [--budgets 0,10,50,200,1000] \\
+        [--methods paper,colour,dynamics,dynamics:colour]
 
 Writes rows.json and data_efficiency.png into --out; ends with one JSON line of the best
 figures per budget.
@@ -50,7 +51,11 @@ def main() -> None:
     ap.add_argument("protocol")
     ap.add_argument("--targets", default=None, help="comma-separated; default: every target")
     ap.add_argument("--budgets", default="0,10,50,200,1000")
-    ap.add_argument("--methods", default="paper,colour,dynamics")
+    ap.add_argument(
+        "--methods",
+        default="paper,colour,dynamics,dynamics:colour",
+        help="adapt.method names; 'dynamics:colour' trains only colour maps from the transitions",
+    )
     ap.add_argument(
         "--store", default=None, help="store for the source model (default: a folder in --out)"
     )
@@ -100,12 +105,15 @@ def main() -> None:
             f"oh_full {refs['oh_full']['mean_kstep']:.5f} (mean K-step MSE)"
         )
         for budget in budgets:
-            chosen = [m for m in methods if (m in ZERO) == (budget == 0)]
+            chosen = [m for m in methods if (m.split(":")[0] in ZERO) == (budget == 0)]
             if budget > len(d_t):
                 print(f"  budget {budget}: skipped, D_T has {len(d_t)} transitions")
                 continue
             for method in chosen:
-                cfg = dataclasses.replace(p.adapt, method=method, transitions=budget)
+                base, _, head = method.partition(":")
+                cfg = dataclasses.replace(
+                    p.adapt, method=base, transitions=budget, head=head or "full"
+                )
                 trainer = TEMTrainer(dataclasses.replace(p, adapt=cfg), progress)
                 t = time.perf_counter()
                 adaptation = trainer.adapt(source, source_obs, d_t, step=1)

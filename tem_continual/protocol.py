@@ -186,6 +186,10 @@ class AdaptConfig:
         0.0, min=0.0, help="weight of the X->Y->X cycle over source batches (not in the paper)"
     )
 
+    head: Literal["full", "colour"] = field(
+        "full",
+        help="dynamics: train the whole head, or only colour maps around Θ_X (few transitions)",
+    )
     latent_weight: float = field(
         1.0, min=0.0, help="dynamics: weight of the latent consistency term"
     )

@@ -144,3 +144,21 @@ def test_dynamics_method_needs_transitions_and_trains_only_the_head() -> None:
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
     with pytest.raises(TemContinualError, match="needs target transitions"):
         adapt(model, _frames(8, 1), frames[:1], cfg, progress=False)
+
+
+def test_dynamics_with_a_colour_head_changes_only_the_colour_foldable_layers() -> None:
+    from types import SimpleNamespace
+
+    model = _model()
+    frames = _frames(7, 4)
+    data = SimpleNamespace(
+        obs=frames[:-1], next_obs=frames[1:], actions=torch.tensor([0, 1, 2, 0, 1, 2])
+    )
+    cfg = AdaptConfig(method="dynamics", transitions=6, head="colour", epochs=1, batch_size=4)
+    head = adapt(
+        model, _frames(8, 1), frames[:1], cfg, progress=False, target_transitions=data
+    ).head
+    changed = {
+        k for k, v in head.state_dict().items() if not torch.equal(v, model.head.state_dict()[k])
+    }
+    assert changed == {"encoder.net.0.weight", "decoder.net.2.weight", "decoder.net.2.bias"}

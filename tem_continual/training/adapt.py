@@ -218,7 +218,7 @@ def adapt_colour(
 
 def dynamics_loss(
     model: TEM,
-    head_y: Head,
+    head_y: nn.Module,
     o: torch.Tensor,
     a: torch.Tensor,
     o_next: torch.Tensor,
@@ -274,8 +274,14 @@ def adapt_dynamics(
     n = len(act)
     if n == 0:
         raise TemContinualError("adapt.transitions: 'dynamics' needs at least one transition")
-    head_y = init_head(model, cfg.init, seed)
-    head_y.train()
+    head_y: nn.Module
+    if cfg.head == "colour":
+        head_y = ColourMappedHead(model.head)
+        params = head_y.trainable()
+    else:
+        head_y = init_head(model, cfg.init, seed)
+        head_y.train()
+        params = list(head_y.parameters())
 
     def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         i = idx % n
@@ -291,19 +297,10 @@ def adapt_dynamics(
         )
 
     steps_per_epoch = max(n, len(as_tensor(source_observations)))
-    history = _fit(
-        loss_fn,
-        list(head_y.parameters()),
-        steps_per_epoch,
-        model,
-        head_y,
-        cfg,
-        seed,
-        progress,
-        desc,
-    )
-    head_y.eval()
-    return Adaptation(head_y, history, "dynamics", 0, n)
+    history = _fit(loss_fn, params, steps_per_epoch, model, head_y, cfg, seed, progress, desc)
+    head = head_y.materialize() if isinstance(head_y, ColourMappedHead) else head_y
+    head.eval()
+    return Adaptation(head, history, "dynamics", 0, n)
 
 
 METHODS = {"paper": adapt_paper, "colour": adapt_colour, "dynamics": adapt_dynamics}
