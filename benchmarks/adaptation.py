@@ -206,19 +206,20 @@ def _plot(rows: list[dict], targets: list[str], path: Path) -> None:
         mine = [r for r in rows if r["target"] == env]
         if not mine:
             continue
-        dyn = sorted((r for r in mine if r["method"] == "dynamics"), key=lambda r: r["budget"])
-        xs = [max(r["budget"], 1) for r in dyn]
-        if dyn:
-            ax.plot(xs, [r["tem"]["mean_kstep"] for r in dyn], "o-", label="TEM head (dynamics)")
-            ax.plot(
-                xs, [r["oh_finetuned"]["mean_kstep"] for r in dyn], "s-", label="Oh fine-tuned on N"
-            )
-            ax.plot(
-                xs,
-                [r["oh_finetuned"]["source_one_step_after"] for r in dyn],
-                "s:",
-                label="Oh: source 1-step error after",
-            )
+        names = sorted({r["method"] for r in mine if r["budget"] > 0})
+        for k, name in enumerate(names):
+            dyn = sorted((r for r in mine if r["method"] == name), key=lambda r: r["budget"])
+            xs = [r["budget"] for r in dyn]
+            ax.plot(xs, [r["tem"]["mean_kstep"] for r in dyn], "o-", label=f"TEM head ({name})")
+            if k == 0:
+                oh = [r["oh_finetuned"] for r in dyn]
+                ax.plot(xs, [o["mean_kstep"] for o in oh], "s-", label="Oh fine-tuned on N")
+                ax.plot(
+                    xs,
+                    [o["source_one_step_after"] for o in oh],
+                    "s:",
+                    label="Oh: source 1-step error after",
+                )
         for r in mine:
             if r["budget"] == 0:
                 ax.scatter(
