@@ -1,21 +1,25 @@
 """Adaptation methods against target data: what each method buys for how much target data.
 
 For each target of a protocol and each (method, budget): adapt a head Θ_Y on the frozen core
-(budget 0: the zero-interaction methods `paper` and `colour`, from the target's first
-observation; budget N > 0: `dynamics`, from the target's first N transitions), then score it on
-the target's test trajectories: one-step and K-step error (MSE per pixel in [0, 1]) against
-copy-last-frame, the unadapted source Oh model and the Oh model trained on the target's full
-D_T (oh_full); the latent alignment, nearest-latent retrieval (with chance levels) and the
-translation error over pose-paired frames; seconds. Beside each budget N > 0, the source Oh
-model fine-tuned on the same N transitions: its target error and its source error afterwards
-(forgetting; TEM's source error cannot change, the core and Θ_X are frozen, and is checked).
+(budget 0: the zero-interaction methods `paper`, `colour` and `adversarial`, from the target's
+first observation; budget N > 0: `dynamics`, from the target's first N transitions), then score
+it on the target's test trajectories: one-step and K-step error (MSE per pixel in [0, 1])
+against copy-last-frame, the unadapted source Oh model and the oh_full reference (as the
+protocol's `baseline.oh_full` defines it); the latent alignment, nearest-latent retrieval (with
+chance levels) and the translation error over pose-paired frames; seconds. Beside each budget
+N > 0, the source Oh model fine-tuned on the same N transitions with as many updates as on the
+full D_T: its target error and its source error afterwards (forgetting; TEM's source error
+cannot change, the core and Θ_X are frozen, and is checked).
 
     flock /tmp/tem-cpu.lock python benchmarks/adaptation.py protocols/quick.yaml \\
         [--targets target1,target3] [--budgets 0,10,50,200,1000] \\
-        [--methods paper,colour,dynamics,dynamics:colour]
+        [--methods paper,colour,adversarial,dynamics,dynamics:colour] \\
+        [--store DIR] [--run RUN_DIR] [--oh-targets target1]
 
-Writes rows.json and data_efficiency.png into --out; ends with one JSON line of the best
-figures per budget.
+`--run` shares a `tem-continual run` output folder: its source model and Oh baselines are
+reused, and the data-efficiency curve is added to its report. Every finished row and Oh model
+is kept under --out, so an interrupted benchmark resumes. Writes rows.json and
+data_efficiency.png into --out; ends with one JSON line of the best figures per budget.
 """
 
 from __future__ import annotations
@@ -26,24 +30,31 @@ import json
 import time
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-
 from tem_continual.evaluation.alignment import alignment
 from tem_continual.evaluation.continual import score, score_copy_last
+from tem_continual.evaluation.efficiency import attach_to_report, plot_curve
 from tem_continual.family import EnvironmentFamily
 from tem_continual.protocol import load_protocol
 from tem_continual.runner import ContinualRunner
 from tem_continual.store import HeadStore
 from tem_continual.trainers import OhTrainer, TEMTrainer, load_oh, save_oh
 
-ZERO = ("paper", "colour")
+ZERO = ("paper", "colour", "adversarial")
+DEFAULT_METHODS = "paper,colour,adversarial,adversarial:colour,dynamics,dynamics:colour"
 
 
 def _short(s: dict) -> dict:
     return {"one_step": s["one_step"], "mean_kstep": s["mean_kstep"], "last_step": s["kstep"][-1]}
+
+
+def _first(d_t, n: int):
+    return dataclasses.replace(
+        d_t,
+        obs=d_t.obs[:n],
+        actions=d_t.actions[:n],
+        next_obs=d_t.next_obs[:n],
+        poses=d_t.poses[:n],
+    )
 
 
 def main() -> None:
@@ -53,11 +64,15 @@ def main() -> None:
     ap.add_argument("--budgets", default="0,10,50,200,1000")
     ap.add_argument(
         "--methods",
-        default="paper,colour,dynamics,dynamics:colour",
-        help="adapt.method names; 'dynamics:colour' trains only colour maps from the transitions",
+        default=DEFAULT_METHODS,
+        help="adapt.method names; 'name:colour' trains only colour maps around the source head",
     )
     ap.add_argument(
         "--store", default=None, help="store for the source model (default: a folder in --out)"
+    )
+    ap.add_argument("--run", default=None, help="a `tem-continual run` --out folder to share")
+    ap.add_argument(
+        "--oh-targets", default=None, help="targets that get the Oh curve (default: all)"
     )
     ap.add_argument("--out", default=None)
     ap.add_argument("--quiet", action="store_true")
@@ -65,11 +80,14 @@ def main() -> None:
 
     p = load_protocol(args.protocol)
     out = Path(args.out or f"runs/adaptation-{p.name}")
+    (out / "rows").mkdir(parents=True, exist_ok=True)
+    (out / "oh").mkdir(parents=True, exist_ok=True)
     store = HeadStore(args.store or out / "store")
     progress = not args.quiet
     family = EnvironmentFamily(p, progress=progress)
     tem_trainer, oh_trainer = TEMTrainer(p, progress), OhTrainer(p, progress)
-    runner = ContinualRunner(p, store, family, tem_trainer, oh_trainer, out / "run")
+    run_dir = Path(args.run) if args.run else out / "run"
+    runner = ContinualRunner(p, store, family, tem_trainer, oh_trainer, run_dir)
     t = time.perf_counter()
     src = runner.learn_source()
     print(
@@ -83,9 +101,21 @@ def main() -> None:
     tem_source_before = score(source, source_test.frames, source_test.actions)
     oh_source_score = score(load_oh(oh_source_path), source_test.frames, source_test.actions)
 
-    targets = args.targets.split(",") if args.targets else [s.name for s in p.targets]
+    order = [s.name for s in p.sequence]
+    targets = args.targets.split(",") if args.targets else order[1:]
+    oh_targets = set(args.oh_targets.split(",")) if args.oh_targets else set(targets)
     budgets = [int(b) for b in args.budgets.split(",")]
     methods = args.methods.split(",")
+
+    def oh_on(env: str, d_t, n: int) -> Path:
+        """The source Oh model fine-tuned on the first n transitions (kept under --out)."""
+        path = out / "oh" / f"{env}-{n}.safetensors"
+        if not path.exists():
+            oh = load_oh(oh_source_path)
+            oh_trainer.finetune(oh, _first(d_t, n), seed=p.seed + 11, samples_per_epoch=len(d_t))
+            save_oh(oh, path)
+        return path
+
     rows = []
     for env in targets:
         test = family.test(env)
@@ -95,9 +125,13 @@ def main() -> None:
             "copy_last": _short(score_copy_last(test.frames, test.actions)),
             "oh_unadapted": _short(score(load_oh(oh_source_path), test.frames, test.actions)),
         }
-        full_path = runner.state.baseline_path("oh_full", env)
+        full_path = runner.oh_full_path(order.index(env), env)
         if not full_path.exists():
-            save_oh(oh_trainer.train(d_t, seed=p.seed + 7), full_path)
+            if p.baseline.oh_full == "finetuned":
+                full_path = oh_on(env, d_t, len(d_t))  # the chain's step, started from the source
+            else:
+                full_path.parent.mkdir(parents=True, exist_ok=True)
+                save_oh(oh_trainer.train(d_t, seed=p.seed + 7), full_path)
         refs["oh_full"] = _short(score(load_oh(full_path), test.frames, test.actions))
         print(
             f"\n{env}: copy-last {refs['copy_last']['mean_kstep']:.5f}  "
@@ -109,71 +143,56 @@ def main() -> None:
             if budget > len(d_t):
                 print(f"  budget {budget}: skipped, D_T has {len(d_t)} transitions")
                 continue
-            for method in chosen:
-                base, _, head = method.partition(":")
-                cfg = dataclasses.replace(
-                    p.adapt, method=base, transitions=budget, head=head or "full"
-                )
-                trainer = TEMTrainer(dataclasses.replace(p, adapt=cfg), progress)
+            oh_row = None
+            if budget > 0 and env in oh_targets:
                 t = time.perf_counter()
-                adaptation = trainer.adapt(source, source_obs, d_t, step=1)
-                seconds = time.perf_counter() - t
-                model = source.with_head(adaptation.head)
-                s = _short(score(model, test.frames, test.actions, p.evaluation.unroll))
-                a = alignment(source, model, paired.frames, test.frames, seed=p.seed)
-                row = {
-                    "target": env,
-                    "method": method,
-                    "budget": budget,
-                    "tem": s,
-                    "alignment": a,
-                    "seconds": round(seconds, 2),
-                    **refs,
-                }
-                if budget > 0:
-                    oh = load_oh(oh_source_path)
-                    t = time.perf_counter()
-                    sub = dataclasses.replace(
-                        d_t,
-                        obs=d_t.obs[:budget],
-                        actions=d_t.actions[:budget],
-                        next_obs=d_t.next_obs[:budget],
-                        poses=d_t.poses[:budget],
+                oh = load_oh(oh_on(env, d_t, budget))
+                oh_row = _short(score(oh, test.frames, test.actions))
+                oh_row["source_one_step_after"] = score(
+                    oh, source_test.frames, source_test.actions
+                )["one_step"]
+                oh_row["seconds"] = round(time.perf_counter() - t, 2)
+            for method in chosen:
+                cached = out / "rows" / f"{env}-{method.replace(':', '_')}-{budget}.json"
+                if cached.exists():
+                    row = json.loads(cached.read_text())
+                else:
+                    row = _adapt_row(
+                        p, source, source_obs, d_t, test, paired, env, method, budget, progress
                     )
-                    oh_trainer.finetune(oh, sub, seed=p.seed + 11)
-                    row["oh_finetuned"] = _short(score(oh, test.frames, test.actions))
-                    row["oh_finetuned"]["source_one_step_after"] = score(
-                        oh, source_test.frames, source_test.actions
-                    )["one_step"]
-                    row["oh_finetuned"]["seconds"] = round(time.perf_counter() - t, 2)
-                after = score(source, source_test.frames, source_test.actions)
-                row["tem_source_unchanged"] = (
-                    after["predictions_sha256"] == tem_source_before["predictions_sha256"]
-                )
+                    row.update(refs)
+                    after = score(source, source_test.frames, source_test.actions)
+                    row["tem_source_unchanged"] = (
+                        after["predictions_sha256"] == tem_source_before["predictions_sha256"]
+                    )
+                    cached.write_text(json.dumps(row, indent=1) + "\n")
+                if oh_row is not None:
+                    row["oh_finetuned"] = oh_row
                 rows.append(row)
+                s, a = row["tem"], row["alignment"]
                 oh_txt = ""
-                if "oh_finetuned" in row:
-                    o = row["oh_finetuned"]
+                if oh_row is not None:
                     oh_txt = (
-                        f" | Oh fine-tuned on {budget}: {o['mean_kstep']:.5f}, source 1-step "
-                        f"{oh_source_score['one_step']:.5f} -> {o['source_one_step_after']:.5f}"
+                        f" | Oh fine-tuned on {budget}: {oh_row['mean_kstep']:.5f}, source 1-step "
+                        f"{oh_source_score['one_step']:.5f} -> "
+                        f"{oh_row['source_one_step_after']:.5f}"
                     )
                 print(
-                    f"  {method:<9} N={budget:<5} 1-step {s['one_step']:.5f}  "
-                    f"K-step {s['mean_kstep']:.5f}"
-                    f"  last {s['last_step']:.5f}  align {a['latent']:.3f} (chance "
-                    f"{a['latent_chance']:.3f})  retrieval {a['retrieval']:.3f} (chance "
-                    f"{a['retrieval_chance']:.3f})  {seconds:.0f} s{oh_txt}"
+                    f"  {method:<18} N={budget:<5} 1-step {s['one_step']:.5f}  "
+                    f"K-step {s['mean_kstep']:.5f}  last {s['last_step']:.5f}  "
+                    f"align {a['latent']:.3f} (chance {a['latent_chance']:.3f})  "
+                    f"retrieval {a['retrieval']:.3f} (chance {a['retrieval_chance']:.3f})  "
+                    f"{row['seconds']:.0f} s{oh_txt}",
+                    flush=True,
                 )
 
-    out.mkdir(parents=True, exist_ok=True)
     (out / "rows.json").write_text(json.dumps(rows, indent=1) + "\n")
-    _plot(rows, targets, out / "data_efficiency.png")
+    plot_curve(rows, out / "data_efficiency.png")
+    if args.run and attach_to_report(run_dir, rows):
+        print(f"data-efficiency curve added to {run_dir / 'report.md'}")
     best: dict[str, dict] = {}
     for budget in budgets:
         here = [r for r in rows if r["budget"] == budget]
-        if not here:
-            continue
         per_target = {}
         for env in targets:
             mine = [r for r in here if r["target"] == env]
@@ -186,7 +205,8 @@ def main() -> None:
                     "to_copy_last": round(b["tem"]["mean_kstep"] / b["copy_last"]["mean_kstep"], 3),
                     "alignment": round(b["alignment"]["latent"], 3),
                 }
-        best[str(budget)] = per_target
+        if per_target:
+            best[str(budget)] = per_target
     print(
         json.dumps(
             {
@@ -198,50 +218,23 @@ def main() -> None:
     )
 
 
-def _plot(rows: list[dict], targets: list[str], path: Path) -> None:
-    fig, axes = plt.subplots(
-        1, len(targets), figsize=(5 * len(targets), 3.6), dpi=110, squeeze=False
-    )
-    for ax, env in zip(axes[0], targets, strict=True):
-        mine = [r for r in rows if r["target"] == env]
-        if not mine:
-            continue
-        names = sorted({r["method"] for r in mine if r["budget"] > 0})
-        for k, name in enumerate(names):
-            dyn = sorted((r for r in mine if r["method"] == name), key=lambda r: r["budget"])
-            xs = [r["budget"] for r in dyn]
-            ax.plot(xs, [r["tem"]["mean_kstep"] for r in dyn], "o-", label=f"TEM head ({name})")
-            if k == 0:
-                oh = [r["oh_finetuned"] for r in dyn]
-                ax.plot(xs, [o["mean_kstep"] for o in oh], "s-", label="Oh fine-tuned on N")
-                ax.plot(
-                    xs,
-                    [o["source_one_step_after"] for o in oh],
-                    "s:",
-                    label="Oh: source 1-step error after",
-                )
-        for r in mine:
-            if r["budget"] == 0:
-                ax.scatter(
-                    [1],
-                    [r["tem"]["mean_kstep"]],
-                    marker="*",
-                    s=80,
-                    label=f"TEM {r['method']} (no transitions)",
-                )
-        ref = mine[0]
-        for key, style in (("copy_last", "--"), ("oh_full", "-."), ("oh_unadapted", ":")):
-            ax.axhline(ref[key]["mean_kstep"], linestyle=style, color="grey", linewidth=1)
-            ax.annotate(key, (1, ref[key]["mean_kstep"]), fontsize=7, color="grey")
-        ax.set_xscale("log")
-        ax.set_xlabel("target transitions N (0 plotted at 1)")
-        ax.set_ylabel("mean K-step MSE per pixel")
-        ax.set_title(env)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+def _adapt_row(p, source, source_obs, d_t, test, paired, env, method, budget, progress) -> dict:
+    """Adapt one head with (method, budget) and score it; the row without references."""
+    base, _, head = method.partition(":")
+    cfg = dataclasses.replace(p.adapt, method=base, transitions=budget, head=head or "full")
+    trainer = TEMTrainer(dataclasses.replace(p, adapt=cfg), progress)
+    t = time.perf_counter()
+    adaptation = trainer.adapt(source, source_obs, d_t, step=1)
+    seconds = time.perf_counter() - t
+    model = source.with_head(adaptation.head)
+    return {
+        "target": env,
+        "method": method,
+        "budget": budget,
+        "tem": _short(score(model, test.frames, test.actions, p.evaluation.unroll)),
+        "alignment": alignment(source, model, paired.frames, test.frames, seed=p.seed),
+        "seconds": round(seconds, 2),
+    }
 
 
 if __name__ == "__main__":

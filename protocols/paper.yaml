@@ -32,6 +32,9 @@ data:
 # ~22 epochs; predictor trained on 5-step latent unrolls with beta = 0.1); the Oh et al. baseline
 # at its published widths with the 1-, 3-, 5-step curriculum. Epochs and learning rates are
 # this project's (the paper gives none; Oh et al. trained for far more updates than fit here).
+# Fine-tuning on a target is the same curriculum with fewer epochs (it starts from a trained
+# model), and oh_full is the fine-tuned model right after its target: a model trained on that
+# target's full 5000 transitions. Both keep the run at about an hour on 2 CPU cores.
 model:
   latent_dim: 64
   head_channels: 32
@@ -50,3 +53,8 @@ baseline:
     - {steps: 1, epochs: 10, lr: 0.0003, batch_size: 32, schedule: onecycle}
     - {steps: 3, epochs: 2, lr: 0.0001, batch_size: 16}
     - {steps: 5, epochs: 2, lr: 0.00005, batch_size: 16}
+  finetune:
+    - {steps: 1, epochs: 4, lr: 0.0003, batch_size: 32, schedule: onecycle}
+    - {steps: 3, epochs: 1, lr: 0.0001, batch_size: 16}
+    - {steps: 5, epochs: 1, lr: 0.00005, batch_size: 16}
+  oh_full: finetuned

@@ -146,6 +146,12 @@ class BaselineConfig:
     finetune: list[CurriculumStage] | None = field(
         None, help="stages used to fine-tune on a new environment; default: the curriculum"
     )
+    oh_full: Literal["scratch", "finetuned"] = field(
+        "scratch",
+        help="the oh_full reference on a target: an Oh model trained from scratch on its D_T "
+        "(scratch), or the fine-tuned chain's model right after that target (finetuned; "
+        "also trained on the target's full D_T, warm-started, and saves one training per target)",
+    )
 
     def __post_init__(self) -> None:
         if len(self.kernels) != len(self.channels):
@@ -168,8 +174,9 @@ class AdaptConfig:
 
     method: str = field(
         "paper",
-        choices=("paper", "colour", "dynamics"),
+        choices=("paper", "colour", "adversarial", "dynamics"),
         help="paper: Algorithm 1 as published; colour: colour-map head, same loss; "
+        "adversarial: the same loss plus CycleGAN's image discriminators; "
         "dynamics: a head taught by `transitions` target transitions",
     )
     init: Literal["clone", "random"] = field("clone", help="Θ_Y starts as a copy of Θ_X or random")
@@ -188,14 +195,19 @@ class AdaptConfig:
 
     head: Literal["full", "colour"] = field(
         "full",
-        help="dynamics: train the whole head, or only colour maps around Θ_X (few transitions)",
+        help="dynamics and adversarial: train the whole head, or only colour maps around Θ_X",
     )
     latent_weight: float = field(
         1.0, min=0.0, help="dynamics: weight of the latent consistency term"
     )
+    adversarial_weight: float = field(
+        100.0,
+        min=0.0,
+        help="adversarial: weight w of the discriminator terms (eq. 11's losses sum over pixels)",
+    )
 
     def __post_init__(self) -> None:
-        if self.method in ("paper", "colour") and self.transitions:
+        if self.method in ("paper", "colour", "adversarial") and self.transitions:
             raise ProtocolError(
                 f"transitions: method {self.method!r} adapts from observations only, "
                 f"got {self.transitions}"

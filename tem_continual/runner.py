@@ -264,7 +264,7 @@ class ContinualRunner:
             )
             seconds["oh_finetune"] = round(time.perf_counter() - t, 3)
             save_oh(oh, here)
-        full = self.state.baseline_path("oh_full", env)
+        full = self.oh_full_path(i, env)
         if not full.exists():
             t = time.perf_counter()
             save_oh(self.oh_trainer.train(transitions, seed=self.protocol.seed + 7), full)
@@ -276,6 +276,12 @@ class ContinualRunner:
             "tem_version": version,
             "seconds": seconds,
         }
+
+    def oh_full_path(self, i: int, env: str) -> Path:
+        """Where step ``i``'s oh_full reference lives (``baseline.oh_full`` decides which)."""
+        if self.protocol.baseline.oh_full == "finetuned":
+            return self.state.baseline_path("finetuned", str(i))
+        return self.state.baseline_path("oh_full", env)
 
     # Re-testing ---------------------------------------------------------------------------
     def retest(self, i: int, steps: list[dict[str, Any]], record: dict[str, Any]) -> dict[str, Any]:
@@ -296,9 +302,7 @@ class ContinualRunner:
             refs["oh_full"] = oh_scores[env]
             refs["oh_unadapted"] = oh_scores[env]
         else:
-            refs["oh_full"] = score(
-                load_oh(self.state.baseline_path("oh_full", env)), test.frames, test.actions
-            )
+            refs["oh_full"] = score(load_oh(self.oh_full_path(i, env)), test.frames, test.actions)
             refs["oh_unadapted"] = score(
                 load_oh(self.state.baseline_path("finetuned", "0")), test.frames, test.actions
             )

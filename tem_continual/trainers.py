@@ -84,9 +84,19 @@ class OhTrainer:
         model.eval()
         return model
 
-    def finetune(self, model: OhModel, transitions: object, seed: int) -> OhModel:
-        """Fine-tune ``model`` in place on a new environment's D_T (section IV-F)."""
-        finetune(model, transitions, self.protocol.baseline, seed=seed, progress=self.progress)
+    def finetune(
+        self, model: OhModel, transitions: object, seed: int, samples_per_epoch: int = 0
+    ) -> OhModel:
+        """Fine-tune ``model`` in place on a new environment's D_T (section IV-F);
+        ``samples_per_epoch`` gives a small data budget as many updates as a full one."""
+        finetune(
+            model,
+            transitions,
+            self.protocol.baseline,
+            seed=seed,
+            progress=self.progress,
+            samples_per_epoch=samples_per_epoch,
+        )
         model.eval()
         return model
 

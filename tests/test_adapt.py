@@ -162,3 +162,50 @@ def test_dynamics_with_a_colour_head_changes_only_the_colour_foldable_layers() -
         k for k, v in head.state_dict().items() if not torch.equal(v, model.head.state_dict()[k])
     }
     assert changed == {"encoder.net.0.weight", "decoder.net.2.weight", "decoder.net.2.bias"}
+
+
+def test_adversarial_method_trains_only_the_head_and_is_deterministic() -> None:
+    model = _model()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    cfg = AdaptConfig(method="adversarial", epochs=1, batch_size=4)
+    a = adapt(model, _frames(12, 1), _frames(1, 2), cfg, seed=3, progress=False)
+    b = adapt(model, _frames(12, 1), _frames(1, 2), cfg, seed=3, progress=False)
+    assert a.method == "adversarial" and a.transitions == 0 and a.target_observations == 1
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    assert all(p.requires_grad for p in model.parameters())
+    pairs = list(zip(a.head.parameters(), b.head.parameters(), strict=True))
+    assert all(torch.equal(p, q) for p, q in pairs)
+    assert {"adv", "disc", "cycle"} <= set(a.history.epochs[-1])
+    off = adapt(
+        model,
+        _frames(12, 1),
+        _frames(1, 2),
+        dataclasses.replace(cfg, adversarial_weight=0.0),
+        seed=3,
+        progress=False,
+    )
+    pairs = list(zip(a.head.parameters(), off.head.parameters(), strict=True))
+    assert not all(torch.equal(p, q) for p, q in pairs), "the adversarial term had no effect"
+
+
+def test_adversarial_colour_head_changes_only_the_colour_foldable_layers() -> None:
+    model = _model()
+    cfg = AdaptConfig(method="adversarial", head="colour", epochs=1, batch_size=4)
+    head = adapt(model, _frames(8, 1), _frames(1, 2), cfg, progress=False).head
+    changed = {
+        k for k, v in head.state_dict().items() if not torch.equal(v, model.head.state_dict()[k])
+    }
+    assert changed == {"encoder.net.0.weight", "decoder.net.2.weight", "decoder.net.2.bias"}
+
+
+def test_target_augmentation_only_flips_and_shifts_the_observation() -> None:
+    from tem_continual.training.adversarial import augment
+
+    y = to_float(_frames(1, 5))
+    out = augment(y, 16, torch.Generator().manual_seed(0), shift=0)
+    assert out.shape == (16, 3, 32, 32)
+    for img in out:
+        assert torch.equal(img, y[0]) or torch.equal(img, y[0].flip(-1))
+    shifted = augment(y, 8, torch.Generator().manual_seed(1), shift=4)
+    assert shifted.shape == (8, 3, 32, 32)
+    assert set(shifted.unique().tolist()) <= set(y.unique().tolist())

@@ -69,6 +69,32 @@ def test_report_has_the_documented_schema(finished_run) -> None:
         assert fig in md and (out / "figures" / fig).stat().st_size > 0
 
 
+def test_adaptation_benchmark_shares_a_run_and_adds_the_data_efficiency_curve(
+    finished_run, tmp_path: Path
+) -> None:
+    import shutil
+
+    store, out, _ = finished_run
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    bench = Path(__file__).parents[1] / "benchmarks" / "adaptation.py"
+    args = [sys.executable, str(bench), str(TINY), "--store", str(store), "--run", str(run)]
+    args += ["--out", str(tmp_path / "bench"), "--budgets", "0,8", "--quiet"]
+    args += ["--methods", "colour,dynamics:colour"]
+    done = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    figures = json.loads(done.stdout.strip().splitlines()[-1])
+    assert set(figures["best"]) == {"0", "8"} and figures["tem_source_unchanged"] is True
+    report = json.loads((run / "report.json").read_text())
+    curve = report["data_efficiency"]["target1"]
+    assert set(curve["tem"]) == {"colour", "dynamics:colour"}
+    assert set(curve["oh_finetuned"]) == {"8"} and curve["oh_source_after"]["8"] > 0
+    assert "## Data efficiency" in (run / "report.md").read_text()
+    assert (run / "figures" / "data_efficiency.png").stat().st_size > 0
+    rows = sorted(p.name for p in (tmp_path / "bench" / "rows").iterdir())
+    assert rows == ["target1-colour-0.json", "target1-dynamics_colour-8.json"]
+
+
 def test_tem_forgets_nothing_and_its_predictions_stay_bit_identical(finished_run) -> None:
     _, _, report = finished_run
     assert report["forgetting"]["tem"] == {"source": 0.0, "target1": 0.0}

@@ -254,6 +254,17 @@ def test_finetune_continues_from_the_given_model_with_the_finetune_stages() -> N
     assert not all(torch.equal(v, state(model)[k]) for k, v in before.items())
 
 
+def test_a_small_finetune_budget_cycles_its_data_for_as_many_updates_as_a_large_one() -> None:
+    torch.manual_seed(0)
+    model = OhModel.build(TINY_OH, 3, SIZE)
+    small = episodes(n_episodes=1, length=6)
+    stages = [CurriculumStage(steps=1, epochs=2, lr=1e-3, batch_size=8)]
+    plain = finetune(model, small, stages, progress=False)[0]
+    matched = finetune(model, small, stages, progress=False, samples_per_epoch=40)[0]
+    assert plain.samples == 2 * 6
+    assert matched.samples == 2 * 40 and len(matched.steps) == 2 * 5
+
+
 # -- windows of consecutive transitions -----------------------------------------------------
 
 

@@ -150,6 +150,46 @@ def _fmt(v: Any) -> str:
     return "—" if v is None else f"{v:.5f}"
 
 
+def _efficiency_lines(curve: dict[str, Any] | None, figs: Path) -> list[str]:
+    """The data-efficiency section, present once ``benchmarks/adaptation.py --run`` has run."""
+    if not curve:
+        return []
+    lines = [
+        "## Data efficiency",
+        "",
+        "Mean K-step error on each target against the number of target transitions N the head "
+        "(or the fine-tuned Oh model) saw; from `benchmarks/adaptation.py --run`. The Oh row "
+        "'source after' is its one-step error on the source afterwards (forgetting); TEM's "
+        "source predictions cannot change.",
+        "",
+    ]
+    if (figs / "data_efficiency.png").exists():
+        lines += ["![data efficiency](figures/data_efficiency.png)", ""]
+    for env, c in curve.items():
+        budgets = sorted(
+            {int(b) for m in c["tem"].values() for b in m} | {int(b) for b in c["oh_finetuned"]}
+        )
+        lines += [
+            f"### {env}",
+            "",
+            "| model | " + " | ".join(f"N={b}" for b in budgets) + " |",
+            "|---" * (len(budgets) + 1) + "|",
+        ]
+        rows = [(f"TEM {m}", v) for m, v in sorted(c["tem"].items())]
+        rows += [("Oh fine-tuned", c["oh_finetuned"]), ("Oh: source after", c["oh_source_after"])]
+        for name, vals in rows:
+            cells = [_fmt(vals.get(str(b))) for b in budgets]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        refs = c["references"]
+        lines += [
+            "",
+            f"References: copy-last {refs['copy_last']:.5f}, oh_full {refs['oh_full']:.5f}, "
+            f"oh_unadapted {refs['oh_unadapted']:.5f}.",
+            "",
+        ]
+    return lines
+
+
 def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
     """Write report.json and report.md (with its figures) into ``out``."""
     import json
@@ -238,6 +278,7 @@ def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
                 f"![trajectories {env}](figures/trajectories-{env}.png)",
                 "",
             ]
+    lines += _efficiency_lines(report.get("data_efficiency"), figs)
     lines += [
         "## Sizes and time",
         "",

@@ -34,6 +34,7 @@ from tem_continual.models.abstractor import reconstruction_error
 from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM, Head
 from tem_continual.protocol import AdaptConfig
+from tem_continual.training.adversarial import adversarial_head, adversarial_loss_fn
 from tem_continual.training.heads import ColourMappedHead
 from tem_continual.training.loop import History, train
 from tem_continual.training.phases import abstractor_loss
@@ -303,7 +304,41 @@ def adapt_dynamics(
     return Adaptation(head, history, "dynamics", 0, n)
 
 
-METHODS = {"paper": adapt_paper, "colour": adapt_colour, "dynamics": adapt_dynamics}
+def adapt_adversarial(
+    model: TEM,
+    source_observations: Any,
+    target_observations: Any,
+    cfg: AdaptConfig,
+    *,
+    kl_weight: float = 1.0,
+    free_nats: float = 0.0,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "adapt (adversarial)",
+    target_transitions: Any = None,
+) -> Adaptation:
+    """Eq. 11 plus CycleGAN's image discriminators (``training/adversarial.py``), from the
+    target observations alone; ``adapt.head`` picks a whole head or colour maps around Θ_X."""
+    x_frames = as_tensor(source_observations)
+    y_frames = _target_frames(target_observations)
+    y = to_float(y_frames)
+    head_y = adversarial_head(model, cfg, init_head, seed)
+    colour = isinstance(head_y, ColourMappedHead)
+    params = head_y.trainable() if colour else list(head_y.parameters())
+    transfer = _transfer_loss_fn(model, head_y, x_frames, y, cfg, kl_weight, free_nats)
+    loss_fn = adversarial_loss_fn(model, head_y, x_frames, y, cfg, transfer, seed)
+    history = _fit(loss_fn, params, len(x_frames), model, head_y, cfg, seed, progress, desc)
+    head = head_y.materialize() if colour else head_y
+    head.eval()
+    return Adaptation(head, history, "adversarial", len(y_frames), 0)
+
+
+METHODS = {
+    "paper": adapt_paper,
+    "colour": adapt_colour,
+    "adversarial": adapt_adversarial,
+    "dynamics": adapt_dynamics,
+}
 
 
 def adapt(

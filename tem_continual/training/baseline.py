@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from tem_continual.errors import TemContinualError
 from tem_continual.models.abstractor import reconstruction_error
 from tem_continual.models.oh import OhModel
 from tem_continual.protocol import BaselineConfig, CurriculumStage
@@ -67,17 +68,29 @@ def run_curriculum(
     seed: int = 0,
     progress: bool = True,
     desc: str = "oh",
+    samples_per_epoch: int = 0,
 ) -> list[History]:
-    """Train ``model`` in place through ``stages``; ``data`` is Transitions or Trajectories."""
+    """Train ``model`` in place through ``stages``; ``data`` is Transitions or Trajectories.
+
+    An epoch draws ``max(len(windows), samples_per_epoch)`` windows, cycling through small
+    data, so a model fine-tuned on 10 transitions gets as many updates as one on 5000 (the same
+    rule as the TEM dynamics head; a small budget must not mean a small amount of training).
+    """
     histories = []
     model.train()
     for i, stage in enumerate(stages):
         windows = as_windows(data, stage.steps)
+        n = len(windows)
+        if n == 0:
+            raise TemContinualError(
+                f"{desc}: the data holds no {stage.steps}-step window of consecutive transitions"
+            )
+        base = multistep_loss_fn(model, windows)
         histories.append(
             train(
-                multistep_loss_fn(model, windows),
+                (lambda idx, base=base, n=n: base(idx % n)),
                 list(model.parameters()),
-                len(windows),
+                max(n, samples_per_epoch),
                 epochs=stage.epochs,
                 batch_size=stage.batch_size,
                 lr=stage.lr,
@@ -106,8 +119,17 @@ def finetune(
     *,
     seed: int = 0,
     progress: bool = True,
+    samples_per_epoch: int = 0,
 ) -> list[History]:
     """Fine-tune a trained baseline on a new environment's D_T (Transitions, Trajectories or
     Windows), in place, with ``cfg.finetune_stages`` (or the stages given)."""
     stages = cfg.finetune_stages if isinstance(cfg, BaselineConfig) else list(cfg)
-    return run_curriculum(model, data, stages, seed=seed, progress=progress, desc="oh finetune")
+    return run_curriculum(
+        model,
+        data,
+        stages,
+        seed=seed,
+        progress=progress,
+        desc="oh finetune",
+        samples_per_epoch=samples_per_epoch,
+    )
