@@ -72,7 +72,14 @@ def main() -> None:
     )
     ap.add_argument("--run", default=None, help="a `tem-continual run` --out folder to share")
     ap.add_argument(
-        "--oh-targets", default=None, help="targets that get the Oh curve (default: all)"
+        "--oh-targets",
+        default=None,
+        help="comma-separated targets that get the Oh curve (default: all; '' for none)",
+    )
+    ap.add_argument(
+        "--oh-only",
+        action="store_true",
+        help="only fine-tune (and keep) the Oh models of the budgets, e.g. in a second process",
     )
     ap.add_argument("--out", default=None)
     ap.add_argument("--quiet", action="store_true")
@@ -103,18 +110,30 @@ def main() -> None:
 
     order = [s.name for s in p.sequence]
     targets = args.targets.split(",") if args.targets else order[1:]
-    oh_targets = set(args.oh_targets.split(",")) if args.oh_targets else set(targets)
+    oh_targets = set(targets) if args.oh_targets is None else set(args.oh_targets.split(","))
     budgets = [int(b) for b in args.budgets.split(",")]
     methods = args.methods.split(",")
 
     def oh_on(env: str, d_t, n: int) -> Path:
         """The source Oh model fine-tuned on the first n transitions (kept under --out)."""
+        if n == len(d_t) and p.baseline.oh_full == "finetuned" and order.index(env) == 1:
+            chain = runner.state.baseline_path("finetuned", "1")
+            if chain.exists():  # the chain's first fine-tune is this very recipe
+                return chain
         path = out / "oh" / f"{env}-{n}.safetensors"
         if not path.exists():
             oh = load_oh(oh_source_path)
             oh_trainer.finetune(oh, _first(d_t, n), seed=p.seed + 11, samples_per_epoch=len(d_t))
             save_oh(oh, path)
         return path
+
+    if args.oh_only:
+        for env in targets:
+            if env in oh_targets:
+                d_t = family.transitions(env)
+                for n in (b for b in budgets if 0 < b <= len(d_t)):
+                    print(f"{env}: Oh fine-tuned on {n}: {oh_on(env, d_t, n)}", flush=True)
+        return
 
     rows = []
     for env in targets:

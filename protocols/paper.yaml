@@ -58,3 +58,7 @@ baseline:
     - {steps: 3, epochs: 1, lr: 0.0001, batch_size: 16}
     - {steps: 5, epochs: 1, lr: 0.00005, batch_size: 16}
   oh_full: finetuned
+# The paper's recipe (Algorithm 1), from one target observation and no transitions. `method:
+# auto` (the default) would pick the best measured zero-interaction method instead.
+adapt:
+  method: paper

@@ -173,9 +173,10 @@ class AdaptConfig:
     """Adaptation to a target (Algorithm 1): what trains Θ_Y, from how much target data."""
 
     method: str = field(
-        "paper",
-        choices=("paper", "colour", "adversarial", "dynamics"),
-        help="paper: Algorithm 1 as published; colour: colour-map head, same loss; "
+        "auto",
+        choices=("auto", "paper", "colour", "adversarial", "dynamics"),
+        help="auto: the best method measured for the budget `transitions` (docs/results.md); "
+        "paper: Algorithm 1 as published; colour: colour-map head, same loss; "
         "adversarial: the same loss plus CycleGAN's image discriminators; "
         "dynamics: a head taught by `transitions` target transitions",
     )

@@ -35,6 +35,7 @@ from tem_continual.family import EnvironmentFamily
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Protocol
 from tem_continual.trainers import OhTrainer, TEMTrainer, load_oh, save_oh
+from tem_continual.training.adapt import resolve
 
 RUN_SECTIONS = (
     "scenario",
@@ -169,8 +170,9 @@ class ContinualRunner:
                 steps=ev.strip_steps,
                 trajectories=n,
             )
-        a = self.protocol.adapt
+        a = resolve(self.protocol.adapt)
         adaptation = {
+            "head": a.head,
             "method": a.method,
             "target_observations": a.target_observations,
             "transitions": a.transitions,

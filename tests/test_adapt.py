@@ -36,7 +36,7 @@ def test_algorithm1_trains_only_the_new_head() -> None:
         model,
         _frames(24, 1),
         _frames(1, 2),
-        AdaptConfig(epochs=2, batch_size=8, source_cycle=1.0),
+        AdaptConfig(method="paper", epochs=2, batch_size=8, source_cycle=1.0),
         progress=False,
     )
     after = model.state_dict()
@@ -65,7 +65,7 @@ def test_cycle_loss_matches_the_composition_written_out() -> None:
 
 def test_random_initialisation_is_seeded_and_differs_from_the_clone() -> None:
     model = _model()
-    cfg = AdaptConfig(epochs=1, batch_size=8, init="random")
+    cfg = AdaptConfig(method="paper", epochs=1, batch_size=8, init="random")
     a = adapt(model, _frames(8, 1), _frames(1, 2), cfg, seed=5, progress=False).head
     b = adapt(model, _frames(8, 1), _frames(1, 2), cfg, seed=5, progress=False).head
     assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters(), strict=True))
@@ -73,7 +73,7 @@ def test_random_initialisation_is_seeded_and_differs_from_the_clone() -> None:
         model,
         _frames(8, 1),
         _frames(1, 2),
-        AdaptConfig(epochs=1, batch_size=8),
+        AdaptConfig(method="paper", epochs=1, batch_size=8),
         seed=5,
         progress=False,
     ).head
@@ -209,3 +209,18 @@ def test_target_augmentation_only_flips_and_shifts_the_observation() -> None:
     shifted = augment(y, 8, torch.Generator().manual_seed(1), shift=4)
     assert shifted.shape == (8, 3, 32, 32)
     assert set(shifted.unique().tolist()) <= set(y.unique().tolist())
+
+
+def test_auto_picks_the_best_measured_method_for_the_budget() -> None:
+    from tem_continual.training.adapt import BEST_FOR_BUDGET, resolve
+
+    assert resolve(AdaptConfig(method="paper")).method == "paper"
+    for limit, method, head in BEST_FOR_BUDGET:
+        budget = min(limit, 10**6)
+        got = resolve(AdaptConfig(method="auto", transitions=budget))
+        assert (got.method, got.head) == (method, head), budget
+        assert got.transitions == budget
+    result = adapt(
+        _model(), _frames(8, 1), _frames(1, 2), AdaptConfig(epochs=1, batch_size=8), progress=False
+    )
+    assert result.method == resolve(AdaptConfig()).method

@@ -235,7 +235,7 @@ def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
         "",
         "## Transfer to the targets (Fig. 9)",
         "",
-        f"Adaptation: method `{ad.get('method', '?')}`, "
+        f"Adaptation: method `{ad.get('method', '?')}` (head: {ad.get('head', 'full')}), "
         f"{ad.get('target_observations', '?')} target observation(s), "
         f"{ad.get('transitions', 0)} target transition(s).",
         "",

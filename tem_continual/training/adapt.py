@@ -23,6 +23,8 @@ in the paper) adds CycleGAN's other direction ||T_YX(T_XY(x)) - x||² over those
 
 from __future__ import annotations
 
+import dataclasses
+import sys
 from dataclasses import dataclass
 from typing import Any
 
@@ -341,6 +343,27 @@ METHODS = {
 }
 
 
+# What `adapt.method: auto` runs for a budget of target transitions: (up to N transitions,
+# method, head), the best measured by `python benchmarks/adaptation.py` (docs/results.md,
+# "Adaptation methods against target data").
+BEST_FOR_BUDGET: tuple[tuple[int, str, str], ...] = (
+    (0, "colour", "full"),
+    (200, "dynamics", "colour"),
+    (sys.maxsize, "dynamics", "colour"),
+)
+
+
+def resolve(cfg: AdaptConfig) -> AdaptConfig:
+    """``cfg`` with ``method: auto`` replaced by the best measured method (and head) for its
+    budget; any other method is returned as given."""
+    if cfg.method != "auto":
+        return cfg
+    for limit, method, head in BEST_FOR_BUDGET:
+        if cfg.transitions <= limit:
+            return dataclasses.replace(cfg, method=method, head=head)
+    raise AssertionError("BEST_FOR_BUDGET ends with an unbounded entry")
+
+
 def adapt(
     model: TEM,
     source_observations: Any,
@@ -348,7 +371,8 @@ def adapt(
     cfg: AdaptConfig,
     **kwargs: Any,
 ) -> Adaptation:
-    """Run the adaptation method the protocol names (``adapt.method``)."""
+    """Run the adaptation method the protocol names (``adapt.method``; ``auto`` resolved)."""
+    cfg = resolve(cfg)
     try:
         method = METHODS[cfg.method]
     except KeyError:

@@ -26,5 +26,5 @@ baseline:
   curriculum:
     - {steps: 1, epochs: 1, lr: 0.001, batch_size: 16}
     - {steps: 3, epochs: 1, lr: 0.001, batch_size: 8}
-adapt: {epochs: 1, batch_size: 16}
+adapt: {method: paper, epochs: 1, batch_size: 16}
 evaluation: {strips: 1, strip_steps: 3}
