@@ -18,8 +18,10 @@ cannot change, the core and Θ_X are frozen, and is checked).
 
 `--run` shares a `tem-continual run` output folder: its source model and Oh baselines are
 reused, and the data-efficiency curve is added to its report. Every finished row and Oh model
-is kept under --out, so an interrupted benchmark resumes. Writes rows.json and
-data_efficiency.png into --out; ends with one JSON line of the best figures per budget.
+is kept under --out, so an interrupted benchmark resumes. Writes rows.json,
+data_efficiency.png and one translation strip per row (strips/: target frames y, G_X(F_Y(y)),
+the pose-paired source frames x) into --out; ends with one JSON line of the best figures per
+budget.
 """
 
 from __future__ import annotations
@@ -30,9 +32,10 @@ import json
 import time
 from pathlib import Path
 
-from tem_continual.evaluation.alignment import alignment
+from tem_continual.evaluation.alignment import alignment, translation_strip
 from tem_continual.evaluation.continual import score, score_copy_last
 from tem_continual.evaluation.efficiency import attach_to_report, plot_curve
+from tem_continual.evaluation.report import save_png
 from tem_continual.family import EnvironmentFamily
 from tem_continual.protocol import load_protocol
 from tem_continual.runner import ContinualRunner
@@ -179,6 +182,8 @@ def main() -> None:
                     row = _adapt_row(
                         p, source, source_obs, d_t, test, paired, env, method, budget, progress
                     )
+                    strip = out / "strips" / f"{cached.stem}.png"
+                    save_png(row.pop("strip"), strip)
                     row.update(refs)
                     after = score(source, source_test.frames, source_test.actions)
                     row["tem_source_unchanged"] = (
@@ -247,6 +252,7 @@ def _adapt_row(p, source, source_obs, d_t, test, paired, env, method, budget, pr
     seconds = time.perf_counter() - t
     model = source.with_head(adaptation.head)
     return {
+        "strip": translation_strip(source, model, paired.frames, test.frames),
         "target": env,
         "method": method,
         "budget": budget,

@@ -93,6 +93,7 @@ def test_adaptation_benchmark_shares_a_run_and_adds_the_data_efficiency_curve(
     assert (run / "figures" / "data_efficiency.png").stat().st_size > 0
     rows = sorted(p.name for p in (tmp_path / "bench" / "rows").iterdir())
     assert rows == ["target1-colour-0.json", "target1-dynamics_colour-8.json"]
+    assert (tmp_path / "bench" / "strips" / "target1-colour-0.png").stat().st_size > 0
 
 
 def test_tem_forgets_nothing_and_its_predictions_stay_bit_identical(finished_run) -> None:
