@@ -84,6 +84,11 @@ def main() -> None:
         action="store_true",
         help="only fine-tune (and keep) the Oh models of the budgets, e.g. in a second process",
     )
+    ap.add_argument(
+        "--tem-only",
+        action="store_true",
+        help="only adapt (and keep) the TEM rows; a later call adds the references and Oh",
+    )
     ap.add_argument("--out", default=None)
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
@@ -130,19 +135,8 @@ def main() -> None:
             save_oh(oh, path)
         return path
 
-    if args.oh_only:
-        for env in targets:
-            if env in oh_targets:
-                d_t = family.transitions(env)
-                for n in (b for b in budgets if 0 < b <= len(d_t)):
-                    print(f"{env}: Oh fine-tuned on {n}: {oh_on(env, d_t, n)}", flush=True)
-        return
-
-    rows = []
-    for env in targets:
-        test = family.test(env)
-        paired = family.paired_source(env)
-        d_t = family.transitions(env)
+    def references(env: str, test, d_t) -> dict:
+        """copy_last, oh_unadapted and oh_full on the target's test trajectories."""
         refs = {
             "copy_last": _short(score_copy_last(test.frames, test.actions)),
             "oh_unadapted": _short(score(load_oh(oh_source_path), test.frames, test.actions)),
@@ -160,13 +154,29 @@ def main() -> None:
             f"oh_unadapted {refs['oh_unadapted']['mean_kstep']:.5f}  "
             f"oh_full {refs['oh_full']['mean_kstep']:.5f} (mean K-step MSE)"
         )
+        return refs
+
+    if args.oh_only:
+        for env in targets:
+            if env in oh_targets:
+                d_t = family.transitions(env)
+                for n in (b for b in budgets if 0 < b <= len(d_t)):
+                    print(f"{env}: Oh fine-tuned on {n}: {oh_on(env, d_t, n)}", flush=True)
+        return
+
+    rows = []
+    for env in targets:
+        test = family.test(env)
+        paired = family.paired_source(env)
+        d_t = family.transitions(env)
+        refs = {} if args.tem_only else references(env, test, d_t)
         for budget in budgets:
             chosen = [m for m in methods if (m.split(":")[0] in ZERO) == (budget == 0)]
             if budget > len(d_t):
                 print(f"  budget {budget}: skipped, D_T has {len(d_t)} transitions")
                 continue
             oh_row = None
-            if budget > 0 and env in oh_targets:
+            if budget > 0 and env in oh_targets and not args.tem_only:
                 t = time.perf_counter()
                 oh = load_oh(oh_on(env, d_t, budget))
                 oh_row = _short(score(oh, test.frames, test.actions))
@@ -184,31 +194,18 @@ def main() -> None:
                     )
                     strip = out / "strips" / f"{cached.stem}.png"
                     save_png(row.pop("strip"), strip)
-                    row.update(refs)
                     after = score(source, source_test.frames, source_test.actions)
                     row["tem_source_unchanged"] = (
                         after["predictions_sha256"] == tem_source_before["predictions_sha256"]
                     )
                     cached.write_text(json.dumps(row, indent=1) + "\n")
+                row.update(refs)
                 if oh_row is not None:
                     row["oh_finetuned"] = oh_row
                 rows.append(row)
-                s, a = row["tem"], row["alignment"]
-                oh_txt = ""
-                if oh_row is not None:
-                    oh_txt = (
-                        f" | Oh fine-tuned on {budget}: {oh_row['mean_kstep']:.5f}, source 1-step "
-                        f"{oh_source_score['one_step']:.5f} -> "
-                        f"{oh_row['source_one_step_after']:.5f}"
-                    )
-                print(
-                    f"  {method:<18} N={budget:<5} 1-step {s['one_step']:.5f}  "
-                    f"K-step {s['mean_kstep']:.5f}  last {s['last_step']:.5f}  "
-                    f"align {a['latent']:.3f} (chance {a['latent_chance']:.3f})  "
-                    f"retrieval {a['retrieval']:.3f} (chance {a['retrieval_chance']:.3f})  "
-                    f"{row['seconds']:.0f} s{oh_txt}",
-                    flush=True,
-                )
+                _print_row(row, oh_row, oh_source_score)
+    if args.tem_only:
+        return
 
     (out / "rows.json").write_text(json.dumps(rows, indent=1) + "\n")
     plot_curve(rows, out / "data_efficiency.png")
@@ -239,6 +236,24 @@ def main() -> None:
                 "tem_source_unchanged": all(r["tem_source_unchanged"] for r in rows),
             }
         )
+    )
+
+
+def _print_row(row: dict, oh_row: dict | None, oh_source_score: dict) -> None:
+    s, a = row["tem"], row["alignment"]
+    oh_txt = ""
+    if oh_row is not None:
+        oh_txt = (
+            f" | Oh fine-tuned on {row['budget']}: {oh_row['mean_kstep']:.5f}, source 1-step "
+            f"{oh_source_score['one_step']:.5f} -> {oh_row['source_one_step_after']:.5f}"
+        )
+    print(
+        f"  {row['target']:<8} {row['method']:<18} N={row['budget']:<5} "
+        f"1-step {s['one_step']:.5f}  K-step {s['mean_kstep']:.5f}  last {s['last_step']:.5f}  "
+        f"align {a['latent']:.3f} (chance {a['latent_chance']:.3f})  "
+        f"retrieval {a['retrieval']:.3f} (chance {a['retrieval_chance']:.3f})  "
+        f"{row['seconds']:.0f} s{oh_txt}",
+        flush=True,
     )
 
 
