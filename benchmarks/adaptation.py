@@ -85,6 +85,11 @@ def main() -> None:
         help="only fine-tune (and keep) the Oh models of the budgets, e.g. in a second process",
     )
     ap.add_argument(
+        "--assemble",
+        action="store_true",
+        help="train nothing: gather the rows and Oh models earlier calls kept, write the outputs",
+    )
+    ap.add_argument(
         "--tem-only",
         action="store_true",
         help="only adapt (and keep) the TEM rows; a later call adds the references and Oh",
@@ -129,7 +134,7 @@ def main() -> None:
             if chain.exists():  # the chain's first fine-tune is this very recipe
                 return chain
         path = out / "oh" / f"{env}-{n}.safetensors"
-        if not path.exists():
+        if not path.exists() and not args.assemble:
             oh = load_oh(oh_source_path)
             oh_trainer.finetune(oh, _first(d_t, n), seed=p.seed + 11, samples_per_epoch=len(d_t))
             save_oh(oh, path)
@@ -142,6 +147,8 @@ def main() -> None:
             "oh_unadapted": _short(score(load_oh(oh_source_path), test.frames, test.actions)),
         }
         full_path = runner.oh_full_path(order.index(env), env)
+        if not full_path.exists() and args.assemble:
+            raise SystemExit(f"{env}: no oh_full model at {full_path}; run without --assemble")
         if not full_path.exists():
             if p.baseline.oh_full == "finetuned":
                 full_path = oh_on(env, d_t, len(d_t))  # the chain's step, started from the source
@@ -176,7 +183,12 @@ def main() -> None:
                 print(f"  budget {budget}: skipped, D_T has {len(d_t)} transitions")
                 continue
             oh_row = None
-            if budget > 0 and env in oh_targets and not args.tem_only:
+            if (
+                budget > 0
+                and env in oh_targets
+                and not args.tem_only
+                and oh_on(env, d_t, budget).exists()
+            ):
                 t = time.perf_counter()
                 oh = load_oh(oh_on(env, d_t, budget))
                 oh_row = _short(score(oh, test.frames, test.actions))
@@ -188,6 +200,8 @@ def main() -> None:
                 cached = out / "rows" / f"{env}-{method.replace(':', '_')}-{budget}.json"
                 if cached.exists():
                     row = json.loads(cached.read_text())
+                elif args.assemble:
+                    continue
                 else:
                     row = _adapt_row(
                         p, source, source_obs, d_t, test, paired, env, method, budget, progress
