@@ -47,7 +47,12 @@ DEFAULT_METHODS = "paper,colour,adversarial,adversarial:colour,dynamics,dynamics
 
 
 def _short(s: dict) -> dict:
-    return {"one_step": s["one_step"], "mean_kstep": s["mean_kstep"], "last_step": s["kstep"][-1]}
+    return {
+        "one_step": s["one_step"],
+        "mean_kstep": s["mean_kstep"],
+        "last_step": s["kstep"][-1],
+        "kstep": s["kstep"],
+    }
 
 
 def _first(d_t, n: int):
