@@ -344,12 +344,14 @@ METHODS = {
 
 
 # What `adapt.method: auto` runs for a budget of target transitions: (up to N transitions,
-# method, head), the best measured by `python benchmarks/adaptation.py` (docs/results.md,
-# "Adaptation methods against target data").
+# method, head), the lowest mean 30-step error measured at paper scale by
+# `python benchmarks/adaptation.py protocols/paper.yaml` (docs/results.md, section 7): the
+# colour-map head with no transitions (never worse than the paper's recipe on any target),
+# colour maps taught by the predictor at 10 transitions, the whole head from 50 on.
 BEST_FOR_BUDGET: tuple[tuple[int, str, str], ...] = (
     (0, "colour", "full"),
-    (200, "dynamics", "colour"),
-    (sys.maxsize, "dynamics", "colour"),
+    (10, "dynamics", "colour"),
+    (sys.maxsize, "dynamics", "full"),
 )
 
 
