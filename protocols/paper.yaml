@@ -34,7 +34,7 @@ data:
 # this project's (the paper gives none; Oh et al. trained for far more updates than fit here).
 # Fine-tuning on a target is the same curriculum with fewer epochs (it starts from a trained
 # model), and oh_full is the fine-tuned model right after its target: a model trained on that
-# target's full 5000 transitions. Both keep the run at about an hour on 2 CPU cores.
+# target's full 5000 transitions. Both keep the run to about 90 minutes on 2 CPU cores.
 model:
   latent_dim: 64
   head_channels: 32

@@ -346,11 +346,14 @@ METHODS = {
 # What `adapt.method: auto` runs for a budget of target transitions: (up to N transitions,
 # method, head), the lowest mean 30-step error measured at paper scale by
 # `python benchmarks/adaptation.py protocols/paper.yaml` (docs/results.md, section 7): the
-# colour-map head with no transitions (never worse than the paper's recipe on any target),
-# colour maps taught by the predictor at 10 transitions, the whole head from 50 on.
+# colour-map head with no transitions (never worse than the paper's recipe on any target);
+# with transitions, the head variant that won at the nearest measured budget (colour maps at 10
+# and 1000, the whole head at 50-200 and 5000; 10, 50 and 5000 were measured on target1 only).
 BEST_FOR_BUDGET: tuple[tuple[int, str, str], ...] = (
     (0, "colour", "full"),
-    (10, "dynamics", "colour"),
+    (20, "dynamics", "colour"),
+    (400, "dynamics", "full"),
+    (2000, "dynamics", "colour"),
     (sys.maxsize, "dynamics", "full"),
 )
 
