@@ -18,7 +18,6 @@ from typing import Any
 
 import torch
 
-from tem_continual.errors import TemContinualError
 from tem_continual.models.abstractor import reconstruction_error
 from tem_continual.models.oh import OhModel
 from tem_continual.protocol import BaselineConfig, CurriculumStage
@@ -80,11 +79,7 @@ def run_curriculum(
     model.train()
     for i, stage in enumerate(stages):
         windows = as_windows(data, stage.steps)
-        n = len(windows)
-        if n == 0:
-            raise TemContinualError(
-                f"{desc}: the data holds no {stage.steps}-step window of consecutive transitions"
-            )
+        n = len(windows)  # never 0: as_windows refuses data without a k-step window
         base = multistep_loss_fn(model, windows)
         histories.append(
             train(
