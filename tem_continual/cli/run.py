@@ -68,10 +68,11 @@ def register(main: click.Group) -> None:
     ) -> None:
         """Run continual prediction (Algorithm 2) over PROTOCOL's sequence, resumably.
 
-        Trains (or reuses) the source model, adapts a head per target from one observation,
-        stores every head, re-tests every stored environment after each step against the
-        fine-tuned Oh baseline, and writes report.json and report.md. Rerunning the same
-        command after an interruption resumes where it stopped.
+        Trains (or reuses) the source model, adapts a head per target as adapt.method says
+        (by default from one observation, or from adapt.transitions), stores every head,
+        re-tests every stored environment after each step against the fine-tuned Oh baseline,
+        and writes report.json and report.md. Rerunning the same command after an
+        interruption resumes where it stopped.
         """
         from tem_continual.family import EnvironmentFamily
         from tem_continual.protocol import load_protocol
