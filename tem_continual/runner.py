@@ -1,4 +1,4 @@
-"""Continual prediction (paper section III-B, Algorithm 2), resumable step by step.
+"""Continual prediction (paper section III-B, Algorithm 2), resumable.
 
     learn the source model (core + Θ_X) on D^X_T, or reuse it from the store
     for each target Y_i in the sequence:
@@ -8,10 +8,13 @@
     the forgetting baseline walks the same sequence: the Oh model trained on the source, then
     fine-tuned on each target's D_T, re-tested on every previous environment after each step
 
-Each finished step is written to ``<out>/steps/step-<i>.json`` (atomically) and the baseline's
-weights after it to ``<out>/baseline/``; a rerun of the same protocol skips finished steps, and
-heads already stored by this run are found by their recorded ``run_key`` instead of being adapted
-again, so an interrupted run ends with the same report as an uninterrupted one.
+Once the source is learnt, the targets' heads depend on the source only, so the runner adapts
+them as independent pieces (and the oh_full references, and the re-tests of every step); only
+the baseline's fine-tuning chain runs in order. Each finished step is written to
+``<out>/steps/step-<i>.json`` (a :class:`StepRecord`, atomically) and the baseline's weights to
+``<out>/baseline/`` (:class:`BaselineChain`); a rerun of the same protocol skips finished steps,
+and heads already stored by this run are found by their recorded ``run_key`` instead of being
+adapted again, so an interrupted run ends with the same report as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -25,16 +28,27 @@ from typing import Any
 import numpy as np
 
 from tem_continual.atomic import write_atomic
+from tem_continual.baselines import BaselineChain
 from tem_continual.errors import TemContinualError
 from tem_continual.evaluation.alignment import alignment, translation_strip
-from tem_continual.evaluation.continual import score, score_copy_last
+from tem_continual.evaluation.continual import references, score
 from tem_continual.evaluation.metrics import unroll_as, unroll_predictions
 from tem_continual.evaluation.plots import trajectory_strip_png
+from tem_continual.evaluation.records import (
+    AdaptationSummary,
+    Alignment,
+    HeadSize,
+    Report,
+    StepRecord,
+    StepScores,
+    read_record,
+    to_json,
+)
 from tem_continual.evaluation.report import build_report, save_png, write_report
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Protocol
-from tem_continual.trainers import OhTrainer, TEMTrainer, load_oh, save_oh
+from tem_continual.trainers import OhTrainer, TEMTrainer
 from tem_continual.training.adapt import resolve
 
 RUN_SECTIONS = (
@@ -64,7 +78,7 @@ class RunState:
         if marker.exists():
             try:
                 recorded = json.loads(marker.read_text()).get("run_key")
-            except (OSError, ValueError) as exc:
+            except (OSError, ValueError, AttributeError) as exc:
                 raise TemContinualError(f"{marker}: unreadable run marker ({exc})") from None
             if recorded != run_key:
                 raise TemContinualError(
@@ -77,22 +91,12 @@ class RunState:
     def step_path(self, i: int) -> Path:
         return self.out / "steps" / f"step-{i}.json"
 
-    def load(self, i: int) -> dict[str, Any] | None:
+    def load(self, i: int) -> StepRecord | None:
         path = self.step_path(i)
-        if not path.exists():
-            return None
-        try:
-            return json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise TemContinualError(
-                f"{path}: unreadable step record ({exc}); remove it to redo"
-            ) from None
+        return read_record(StepRecord, path) if path.exists() else None
 
-    def save(self, i: int, record: dict[str, Any]) -> None:
-        _write_json(self.step_path(i), record)
-
-    def baseline_path(self, kind: str, name: str) -> Path:
-        return self.out / "baseline" / f"{kind}-{name}.safetensors"
+    def save(self, record: StepRecord) -> None:
+        _write_json(self.step_path(record.step), to_json(record))
 
 
 class ContinualRunner:
@@ -107,7 +111,7 @@ class ContinualRunner:
         oh_trainer: OhTrainer,
         out: Path,
         *,
-        on_step: Callable[[int, str, dict[str, Any]], None] | None = None,
+        on_step: Callable[[int, str, StepRecord], None] | None = None,
     ) -> None:
         self.protocol = protocol
         self.store = store
@@ -117,40 +121,49 @@ class ContinualRunner:
         self.out = Path(out)
         self.run_key = protocol.settings_hash(*RUN_SECTIONS)
         self.state = RunState(self.out, self.run_key, protocol.name)
+        self.baselines = BaselineChain(self.out, protocol, oh_trainer)
         self.on_step = on_step
 
     # Algorithm 2 ---------------------------------------------------------------------
-    def run(self) -> list[dict[str, Any]]:
+    def run(self) -> list[StepRecord]:
         """Run (or resume) every step; returns the step records, in sequence order."""
         envs = self.family.names
-        steps: list[dict[str, Any]] = []
-        for i, env in enumerate(envs):
-            record = self.state.load(i)
-            if record is None:
-                started = time.perf_counter()
-                record = self.learn_source() if i == 0 else self.adapt_target(i, env, steps)
-                record["scores"] = self.retest(i, steps, record)
-                record["seconds"]["evaluate"] = round(
-                    time.perf_counter() - started - sum(record["seconds"].values()), 3
-                )
+        done = {i: r for i in range(len(envs)) if (r := self.state.load(i)) is not None}
+        todo = [i for i in range(len(envs)) if i not in done]
+        if todo:
+            source = done[0] if 0 in done else self.prepare_source()
+            steps = {0: source}
+            targets = [i for i in todo if i > 0]
+            for i, record in zip(targets, self._each(self.adapt_target, targets), strict=True):
+                steps[i] = record
+            for i in targets:
+                steps[i] = steps[i].with_seconds(**self.train_baselines(i))
+            for i in todo:
+                record = self.retest_step(i, steps)
                 self.record_in_store(record)
-                self.state.save(i, record)
-            steps.append(record)
-            if self.on_step is not None:
-                self.on_step(i, env, record)
-        return steps
+                self.state.save(record)
+                done[i] = record
+        records = [done[i] for i in range(len(envs))]
+        if self.on_step is not None:
+            for i, record in enumerate(records):
+                self.on_step(i, record.env, record)
+        return records
 
-    def write_report(self, steps: list[dict[str, Any]]) -> dict[str, Any]:
+    def _each(self, piece: Callable[..., Any], items: list[int], *args: Any) -> list[Any]:
+        """Independent pieces of the run, one per item, results in order."""
+        return [piece(i, *args) for i in items]
+
+    def write_report(self, steps: list[StepRecord]) -> Report:
         """Draw the predicted trajectories (Fig. 10) and write report.json and report.md."""
         ev = self.protocol.evaluation
-        finetuned = load_oh(self.state.baseline_path("finetuned", str(len(steps) - 1)))
+        finetuned = self.baselines.finetuned(len(steps) - 1)
         heads = {}
         core_params = 0
         for record in steps:
-            env = record["env"]
-            model = self.store.load(env, record["tem_version"])
+            env = record.env
+            model = self.store.load(env, record.tem_version)
             split = model.parameter_split()
-            heads[env] = {"version": record["tem_version"], "params": split["head"]}
+            heads[env] = HeadSize(version=record.tem_version, params=split["head"])
             core_params = split["core"]
             test = self.family.test(env)
             n = min(ev.strips, len(test.frames))
@@ -171,13 +184,15 @@ class ContinualRunner:
                 trajectories=n,
             )
         a = resolve(self.protocol.adapt)
-        adaptation = {
-            "head": a.head,
-            "method": a.method,
-            "target_observations": a.target_observations,
-            "transitions": a.transitions,
-        }
-        report = build_report(self.protocol.name, steps, heads, core_params, adaptation)
+        adaptation = AdaptationSummary(
+            head=a.head,
+            method=a.method,
+            target_observations=a.target_observations,
+            transitions=a.transitions,
+        )
+        report = build_report(
+            self.protocol.name, steps, heads, core_params, adaptation, unroll=ev.unroll
+        )
         write_report(report, self.out)
         return report
 
@@ -187,13 +202,17 @@ class ContinualRunner:
         data_hash = self.family.dataset_hashes[self.protocol.source.name]
         return f"{self.protocol.settings_hash(*SOURCE_SECTIONS)}:{data_hash}"
 
-    def learn_source(self) -> dict[str, Any]:
+    def prepare_source(self) -> StepRecord:
+        """Collect every dataset, then learn the source model (or find it in the store) and
+        the source Oh model: everything the targets' pieces need. Not yet re-tested."""
         name = self.protocol.source.name
         seconds: dict[str, float] = {}
         t = time.perf_counter()
+        for env in self.family.names:
+            self.family.transitions(env)
+            self.family.test(env)
         transitions = self.family.transitions(name)
         obs = self.family.observations(name)
-        self.family.test(name)
         seconds["collect"] = round(time.perf_counter() - t, 3)
         key = self.source_key()
         found = self.store.find_source(key, name)
@@ -213,40 +232,37 @@ class ContinualRunner:
                 provenance=self.provenance(name, "source", len(transitions.actions), 0),
             )
             reused = False
-        oh_path = self.state.baseline_path("finetuned", "0")
-        if not oh_path.exists():
-            t = time.perf_counter()
-            oh = self.oh_trainer.train(transitions, seed=self.protocol.seed + 7)
-            seconds["oh_source"] = round(time.perf_counter() - t, 3)
-            save_oh(oh, oh_path)
-        return {
-            "env": name,
-            "step": 0,
-            "core_id": core_id,
-            "tem_version": version,
-            "tem_reused": reused,
-            "seconds": seconds,
-        }
+        oh_seconds = self.baselines.ensure_source(transitions, seed=self.protocol.seed + 7)
+        if oh_seconds:
+            seconds["oh_source"] = oh_seconds
+        return StepRecord(
+            env=name,
+            step=0,
+            core_id=core_id,
+            tem_version=version,
+            tem_reused=reused,
+            seconds=seconds,
+        )
 
     # Steps 1..n: the targets --------------------------------------------------------------
-    def adapt_target(self, i: int, env: str, steps: list[dict[str, Any]]) -> dict[str, Any]:
-        source = steps[0]
+    def adapt_target(self, i: int) -> StepRecord:
+        """Target i's head from the source alone (or found in the store), and its oh_full."""
+        env = self.family.names[i]
+        source = self.source_record()
         seconds: dict[str, float] = {}
-        t = time.perf_counter()
         transitions = self.family.transitions(env)
         source_obs = self.family.observations(self.protocol.source.name)
-        seconds["collect"] = round(time.perf_counter() - t, 3)
         version = self.store.find_head(env, run_key=self.run_key, step=i)
         if version is None:
             t = time.perf_counter()
-            source_model = self.store.load(source["env"], source["tem_version"])
+            source_model = self.store.load(source.env, source.tem_version)
             adaptation = self.tem_trainer.adapt(source_model, source_obs, transitions, step=i)
             seconds["adapt"] = round(time.perf_counter() - t, 3)
             model = source_model.with_head(adaptation.head)
             version = self.store.save_head(
                 env,
                 model,
-                source["core_id"],
+                source.core_id,
                 protocol=self.protocol.to_dict(),
                 provenance=self.provenance(
                     env,
@@ -254,73 +270,94 @@ class ContinualRunner:
                     adaptation.target_observations,
                     adaptation.transitions,
                     step=i,
-                    cloned_from=f"{source['env']}@{source['tem_version']}",
+                    cloned_from=f"{source.env}@{source.tem_version}",
                 ),
             )
-        prev = self.state.baseline_path("finetuned", str(i - 1))
-        here = self.state.baseline_path("finetuned", str(i))
-        if not here.exists():
-            t = time.perf_counter()
-            oh = self.oh_trainer.finetune(
-                load_oh(prev), transitions, seed=self.protocol.seed + 7 + i
-            )
-            seconds["oh_finetune"] = round(time.perf_counter() - t, 3)
-            save_oh(oh, here)
-        full = self.oh_full_path(i, env)
-        if not full.exists():
-            t = time.perf_counter()
-            save_oh(self.oh_trainer.train(transitions, seed=self.protocol.seed + 7), full)
-            seconds["oh_full"] = round(time.perf_counter() - t, 3)
-        return {
-            "env": env,
-            "step": i,
-            "core_id": source["core_id"],
-            "tem_version": version,
-            "seconds": seconds,
-        }
+        oh_full = self.baselines.ensure_oh_full(i, env, transitions, seed=self.protocol.seed + 7)
+        if oh_full:
+            seconds["oh_full"] = oh_full
+        return StepRecord(
+            env=env, step=i, core_id=source.core_id, tem_version=version, seconds=seconds
+        )
 
-    def oh_full_path(self, i: int, env: str) -> Path:
-        """Where step ``i``'s oh_full reference lives (``baseline.oh_full`` decides which)."""
+    def source_record_or_learn(self) -> StepRecord:
+        """The source's step record if this run has one, else :meth:`prepare_source`."""
+        return self.state.load(0) or self.prepare_source()
+
+    def train_references(self, i: int) -> None:
+        """Make target i's oh_full exist (with ``oh_full: finetuned``, the chain up to i)."""
+        env = self.family.names[i]
         if self.protocol.baseline.oh_full == "finetuned":
-            return self.state.baseline_path("finetuned", str(i))
-        return self.state.baseline_path("oh_full", env)
+            for j in range(1, i + 1):
+                self.train_baselines(j)
+        else:
+            self.baselines.ensure_oh_full(
+                i, env, self.family.transitions(env), seed=self.protocol.seed + 7
+            )
+
+    def train_baselines(self, i: int) -> dict[str, float]:
+        """The forgetting baseline's step i: fine-tune the chain on target i (in order)."""
+        env = self.family.names[i]
+        seconds = self.baselines.ensure_finetuned(
+            i, self.family.transitions(env), seed=self.protocol.seed + 7 + i
+        )
+        return {"oh_finetune": seconds} if seconds else {}
+
+    def source_record(self) -> StepRecord:
+        """The source's step record: from the run folder, else from the store by its key."""
+        record = self.state.load(0)
+        if record is not None:
+            return record
+        found = self.store.find_source(self.source_key(), self.protocol.source.name)
+        if found is None:
+            raise TemContinualError(
+                f"{self.out}: the source model is not learnt yet; run prepare_source() first"
+            )
+        core_id, version = found
+        return StepRecord(
+            env=self.protocol.source.name, step=0, core_id=core_id, tem_version=version
+        )
 
     # Re-testing ---------------------------------------------------------------------------
-    def retest(self, i: int, steps: list[dict[str, Any]], record: dict[str, Any]) -> dict[str, Any]:
-        """Every environment so far: TEM loaded back from the store, the fine-tuned baseline."""
+    def retest_step(self, i: int, steps: dict[int, StepRecord]) -> StepRecord:
+        """Step i's scores: every environment so far, TEM loaded back from the store and the
+        baseline chain's model after step i; the references and alignment on step i's env."""
+        started = time.perf_counter()
+        record = steps[i]
         unroll = self.protocol.evaluation.unroll
-        done = [*steps, record]
-        finetuned = load_oh(self.state.baseline_path("finetuned", str(i)))
+        finetuned = self.baselines.finetuned(i)
         tem_scores, oh_scores = {}, {}
-        for past in done:
-            test = self.family.test(past["env"])
-            model = self.store.load(past["env"], past["tem_version"])
-            tem_scores[past["env"]] = score(model, test.frames, test.actions, unroll)
-            oh_scores[past["env"]] = score(finetuned, test.frames, test.actions)
-        env = record["env"]
+        for j in range(i + 1):
+            past = steps[j] if j in steps else self.state.load(j)
+            if past is None:
+                raise TemContinualError(f"{self.out}: step {j} has no record to re-test from")
+            test = self.family.test(past.env)
+            model = self.store.load(past.env, past.tem_version)
+            tem_scores[past.env] = score(model, test.frames, test.actions, unroll)
+            oh_scores[past.env] = score(finetuned, test.frames, test.actions)
+        env = record.env
         test = self.family.test(env)
-        refs = {"copy_last": score_copy_last(test.frames, test.actions)}
         if i == 0:
-            refs["oh_full"] = oh_scores[env]
-            refs["oh_unadapted"] = oh_scores[env]
+            oh_full, oh_unadapted = finetuned, finetuned
         else:
-            refs["oh_full"] = score(load_oh(self.oh_full_path(i, env)), test.frames, test.actions)
-            refs["oh_unadapted"] = score(
-                load_oh(self.state.baseline_path("finetuned", "0")), test.frames, test.actions
-            )
-            record["alignment"] = self.align(env, record, steps[0])
-        return {"tem": tem_scores, "finetuned": oh_scores, "references": refs}
+            oh_full, oh_unadapted = self.baselines.oh_full(i, env), self.baselines.source()
+        refs = references(test.frames, test.actions, oh_full, oh_unadapted)
+        found = None if i == 0 else self.align(env, record, steps.get(0))
+        scores = StepScores(tem=tem_scores, finetuned=oh_scores, references=refs)
+        record = record.with_scores(scores, found)
+        return record.with_seconds(evaluate=round(time.perf_counter() - started, 3))
 
-    def align(self, env: str, record: dict[str, Any], source: dict[str, Any]) -> dict[str, float]:
+    def align(self, env: str, record: StepRecord, source: StepRecord | None) -> Alignment:
         """Latent alignment and translation error over pose-paired test frames."""
-        source_model: TEM = self.store.load(source["env"], source["tem_version"])
-        target_model: TEM = self.store.load(env, record["tem_version"])
+        source = source or self.source_record()
+        source_model: TEM = self.store.load(source.env, source.tem_version)
+        target_model: TEM = self.store.load(env, record.tem_version)
         y = self.family.test(env).frames
         x = self.family.paired_source(env).frames
         figures = alignment(source_model, target_model, x, y, seed=self.protocol.seed)
         strip = translation_strip(source_model, target_model, x, y)
         save_png(strip, self.out / "figures" / f"alignment-{env}.png")
-        return figures
+        return Alignment(**figures)
 
     # Bookkeeping -------------------------------------------------------------------------
     def provenance(
@@ -345,16 +382,15 @@ class ContinualRunner:
             "cloned_from": cloned_from,
         }
 
-    def record_in_store(self, record: dict[str, Any]) -> None:
-        env = record["env"]
-        s = record["scores"]["tem"][env]
+    def record_in_store(self, record: StepRecord) -> None:
+        s = record.scored.tem[record.env]
         self.store.record_metrics(
-            env,
-            record["tem_version"],
+            record.env,
+            record.tem_version,
             {
                 "protocol": self.protocol.name,
-                "one_step_mse": s["one_step"],
-                "mean_kstep_mse": s["mean_kstep"],
-                "horizon": len(s["kstep"]),
+                "one_step_mse": s.one_step,
+                "mean_kstep_mse": s.mean_kstep,
+                "horizon": len(s.kstep),
             },
         )

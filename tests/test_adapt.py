@@ -211,15 +211,29 @@ def test_target_augmentation_only_flips_and_shifts_the_observation() -> None:
     assert set(shifted.unique().tolist()) <= set(y.unique().tolist())
 
 
-def test_auto_picks_the_best_measured_method_for_the_budget() -> None:
-    from tem_continual.training.adapt import BEST_FOR_BUDGET, resolve
+def test_auto_picks_the_best_measured_method_for_the_budget(tmp_path) -> None:
+    import json
+
+    from tem_continual.training.adapt import AUTO_TABLE, auto_choices, resolve
 
     assert resolve(AdaptConfig(method="paper")).method == "paper"
-    for limit, method, head in BEST_FOR_BUDGET:
-        budget = min(limit, 10**6)
+    table = json.loads(AUTO_TABLE.read_text())
+    assert table["protocol"] and table["commit"] and table["rows"]
+    for budget, (method, head) in auto_choices().items():
         got = resolve(AdaptConfig(method="auto", transitions=budget))
         assert (got.method, got.head) == (method, head), budget
         assert got.transitions == budget
+        assert (method == "dynamics") == (budget > 0)
+    # The choice is read from the rows: make another method win at 0 and auto follows it.
+    rows = [r for r in table["rows"] if r["budget"] > 0]
+    rows += [{"target": "t", "method": "paper", "budget": 0, "to_oh_full": 0.5},
+             {"target": "t", "method": "colour", "budget": 0, "to_oh_full": 0.9}]  # fmt: skip
+    other = tmp_path / "auto.json"
+    other.write_text(json.dumps({**table, "rows": rows}))
+    assert resolve(AdaptConfig(method="auto"), other).method == "paper"
+    other.write_text("{not json")
+    with pytest.raises(TemContinualError, match=r"auto\.json"):
+        resolve(AdaptConfig(method="auto"), other)
     result = adapt(
         _model(), _frames(8, 1), _frames(1, 2), AdaptConfig(epochs=1, batch_size=8), progress=False
     )

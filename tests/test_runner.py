@@ -132,7 +132,7 @@ def test_a_run_killed_mid_way_resumes_to_the_same_report(finished_run, tmp_path:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
-    while not (out / "steps" / "step-0.json").exists():
+    while not (out / "baseline" / "finetuned-0.safetensors").exists():
         assert proc.poll() is None, "the run ended before it could be interrupted"
         assert time.monotonic() < deadline
         time.sleep(0.05)
@@ -187,9 +187,9 @@ def test_the_finetuned_baseline_forgets_the_source() -> None:
     trainer = OhTrainer(p, progress=False)
     test = family.test("source")
     oh = trainer.train(family.transitions("source"), seed=1)
-    before = score(oh, test.frames, test.actions)["one_step"]
+    before = score(oh, test.frames, test.actions).one_step
     trainer.finetune(oh, family.transitions("white"), seed=2)
-    after = score(oh, test.frames, test.actions)["one_step"]
+    after = score(oh, test.frames, test.actions).one_step
     assert after > 1.5 * before, (before, after)
 
 

@@ -3,34 +3,38 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
+if TYPE_CHECKING:
+    from tem_continual.evaluation.records import Report, StepRecord
 
-def _summary(report: dict) -> list[str]:
-    envs = report["envs"]
+
+def _summary(report: Report) -> list[str]:
+    envs = report.envs
     lines = [
-        f"protocol {report['protocol']}: {' -> '.join(envs)}",
+        f"protocol {report.protocol}: {' -> '.join(envs)}",
         "forgetting (one-step MSE now minus right after learning; + is worse):",
     ]
     for env in envs:
         lines.append(
-            f"  {env:<12} TEM {report['forgetting']['tem'][env]:+.6f} "
-            f"(bit-identical: {report['bit_identical']['tem'][env]})   "
-            f"Oh fine-tuned {report['forgetting']['finetuned'][env]:+.6f}"
+            f"  {env:<12} TEM {report.forgetting['tem'][env]:+.6f} "
+            f"(bit-identical: {report.bit_identical['tem'][env]})   "
+            f"Oh fine-tuned {report.forgetting['finetuned'][env]:+.6f}"
         )
-    ad = report.get("adaptation", {})
+    ad = report.adaptation
     lines.append(
-        f"transfer to the targets, adapt.method {ad.get('method')!r} "
-        f"({ad.get('transitions', 0)} target transitions; mean K-step MSE):"
+        f"transfer to the targets, adapt.method {ad.method!r} "
+        f"({ad.transitions} target transitions; mean K-step MSE):"
     )
     for env in envs[1:]:
-        m = report["transfer"][env]["mean_kstep"]
+        m = report.transfer[env].mean_kstep
         lines.append(
             f"  {env:<12} TEM {m['tem']:.5f}  Oh full {m['oh_full']:.5f}  "
             f"Oh unadapted {m['oh_unadapted']:.5f}  copy-last {m['copy_last']:.5f}"
         )
-    total = sum(report["seconds"].values())
+    total = sum(report.seconds.values())
     lines.append(f"time: {total:.0f} s in all")
     return lines
 
@@ -85,11 +89,11 @@ def register(main: click.Group) -> None:
         store = HeadStore(store_location, blob_dir=blob_dir)
         progress = not quiet
 
-        def on_step(i: int, env: str, record: dict) -> None:
-            s = record["scores"]["tem"][env]
+        def on_step(i: int, env: str, record: StepRecord) -> None:
+            s = record.scored.tem[env]
             click.echo(
-                f"[{i + 1}/{len(p.sequence)}] {env}: TEM head v{record['tem_version']}, "
-                f"one-step MSE {s['one_step']:.5f}",
+                f"[{i + 1}/{len(p.sequence)}] {env}: TEM head v{record.tem_version}, "
+                f"one-step MSE {s.one_step:.5f}",
                 err=True,
             )
 

@@ -8,73 +8,76 @@ Errors are MSE per pixel, pixels in [0, 1].
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from tem_continual.evaluation.records import EfficiencyCurve, SweepRow
 
-def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """{target: {"tem": {method: {budget: mean K-step}}, "oh_finetuned": {budget: ...},
-    "oh_source_after": {budget: one-step}, "references": {...}}} from benchmark rows."""
-    out: dict[str, Any] = {}
+
+def summarise(rows: list[SweepRow]) -> dict[str, EfficiencyCurve]:
+    """Per target: TEM's mean K-step error per method and budget, the Oh model fine-tuned on the
+    same budget and its source error afterwards, and the references, from sweep rows."""
+    tem: dict[str, dict[str, dict[str, float]]] = {}
+    oh: dict[str, dict[str, float]] = {}
+    after: dict[str, dict[str, float]] = {}
+    refs: dict[str, dict[str, float]] = {}
     for r in rows:
-        t = out.setdefault(
-            r["target"],
-            {
-                "tem": {},
-                "oh_finetuned": {},
-                "oh_source_after": {},
-                "references": {
-                    k: r[k]["mean_kstep"] for k in ("copy_last", "oh_full", "oh_unadapted")
-                },
-            },
+        if r.target not in refs:
+            ref = {"copy_last": r.copy_last, "oh_full": r.oh_full, "oh_unadapted": r.oh_unadapted}
+            refs[r.target] = {k: c.mean_kstep for k, c in ref.items() if c is not None}
+            tem[r.target], oh[r.target], after[r.target] = {}, {}, {}
+        tem[r.target].setdefault(r.method, {})[str(r.budget)] = r.tem.mean_kstep
+        if r.oh_finetuned is not None:
+            oh[r.target][str(r.budget)] = r.oh_finetuned.mean_kstep
+            after[r.target][str(r.budget)] = r.oh_finetuned.source_one_step_after
+    return {
+        env: EfficiencyCurve(
+            tem=tem[env], oh_finetuned=oh[env], oh_source_after=after[env], references=refs[env]
         )
-        t["tem"].setdefault(r["method"], {})[str(r["budget"])] = r["tem"]["mean_kstep"]
-        if "oh_finetuned" in r:
-            t["oh_finetuned"][str(r["budget"])] = r["oh_finetuned"]["mean_kstep"]
-            t["oh_source_after"][str(r["budget"])] = r["oh_finetuned"]["source_one_step_after"]
-    return out
+        for env in refs
+    }
 
 
-def plot_curve(rows: list[dict[str, Any]], path: Path) -> Path:
+def plot_curve(rows: list[SweepRow], path: Path) -> Path:
     """One panel per target: TEM heads and Oh fine-tuned against N (log axis; N = 0 at 1)."""
-    targets = list(dict.fromkeys(r["target"] for r in rows))
+    targets = list(dict.fromkeys(r.target for r in rows))
     fig, axes = plt.subplots(
         1, len(targets), figsize=(5 * len(targets), 3.8), dpi=110, squeeze=False
     )
     for ax, env in zip(axes[0], targets, strict=True):
-        mine = [r for r in rows if r["target"] == env]
-        for name in sorted({r["method"] for r in mine if r["budget"] > 0}):
-            dyn = sorted((r for r in mine if r["method"] == name), key=lambda r: r["budget"])
+        mine = [r for r in rows if r.target == env]
+        for name in sorted({r.method for r in mine if r.budget > 0}):
+            dyn = sorted((r for r in mine if r.method == name), key=lambda r: r.budget)
             ax.plot(
-                [r["budget"] for r in dyn],
-                [r["tem"]["mean_kstep"] for r in dyn],
+                [r.budget for r in dyn],
+                [r.tem.mean_kstep for r in dyn],
                 "o-",
                 label=f"TEM head ({name})",
             )
-        oh = {r["budget"]: r["oh_finetuned"] for r in mine if "oh_finetuned" in r}
+        oh = {r.budget: r.oh_finetuned for r in mine if r.oh_finetuned is not None}
         if oh:
             xs = sorted(oh)
-            ax.plot(xs, [oh[n]["mean_kstep"] for n in xs], "s-", color="k", label="Oh fine-tuned")
+            ax.plot(xs, [oh[n].mean_kstep for n in xs], "s-", color="k", label="Oh fine-tuned")
             ax.plot(
                 xs,
-                [oh[n]["source_one_step_after"] for n in xs],
+                [oh[n].source_one_step_after for n in xs],
                 "s:",
                 color="k",
                 label="Oh: source 1-step error after",
             )
         for r in mine:
-            if r["budget"] == 0:
-                ax.scatter([1], [r["tem"]["mean_kstep"]], marker="*", s=80, label=r["method"])
+            if r.budget == 0:
+                ax.scatter([1], [r.tem.mean_kstep], marker="*", s=80, label=r.method)
         ref = mine[0]
         for key, style in (("copy_last", "--"), ("oh_full", "-."), ("oh_unadapted", ":")):
-            ax.axhline(ref[key]["mean_kstep"], linestyle=style, color="grey", linewidth=1)
-            ax.annotate(key, (1, ref[key]["mean_kstep"]), fontsize=7, color="grey")
+            curve = getattr(ref, key)
+            if curve is not None:
+                ax.axhline(curve.mean_kstep, linestyle=style, color="grey", linewidth=1)
+                ax.annotate(key, (1, curve.mean_kstep), fontsize=7, color="grey")
         ax.set_xscale("log")
         ax.set_xlabel("target transitions N (0 plotted at 1)")
         ax.set_ylabel("mean K-step MSE per pixel")
@@ -88,16 +91,15 @@ def plot_curve(rows: list[dict[str, Any]], path: Path) -> Path:
     return path
 
 
-def attach_to_report(run_dir: Path, rows: list[dict[str, Any]]) -> bool:
+def attach_to_report(run_dir: Path, rows: list[SweepRow]) -> bool:
     """Add the curve to ``run_dir``'s report (report.json key ``data_efficiency`` and a section
     of report.md). Returns False when the run has no report yet."""
-    from tem_continual.evaluation.report import write_report
+    from tem_continual.evaluation.report import read_report, write_report
 
     path = run_dir / "report.json"
     if not path.exists():
         return False
-    report = json.loads(path.read_text())
-    report["data_efficiency"] = summarise(rows)
+    report = read_report(path).with_efficiency(summarise(rows))
     plot_curve(rows, run_dir / "figures" / "data_efficiency.png")
     write_report(report, run_dir)
     return True

@@ -17,6 +17,16 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from tem_continual.evaluation.continual import bit_identical, forgetting, one_step_matrix
+from tem_continual.evaluation.records import (
+    AdaptationSummary,
+    EfficiencyCurve,
+    HeadSize,
+    Report,
+    StepRecord,
+    Transfer,
+    read_record,
+    to_json,
+)
 
 METRIC = "mean squared error per pixel, pixels in [0, 1]"
 _ALIGN = (
@@ -41,14 +51,15 @@ def save_png(image: np.ndarray, path: Path, scale: int = 2) -> Path:
 
 def build_report(
     protocol_name: str,
-    steps: list[dict[str, Any]],
-    heads: dict[str, dict[str, int]],
+    steps: list[StepRecord],
+    heads: dict[str, HeadSize],
     core_params: int,
-    adaptation: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """report.json's content from the step records (one per environment, in sequence order)."""
-    envs = [s["env"] for s in steps]
-    last = steps[-1]["scores"]
+    adaptation: AdaptationSummary,
+    unroll: str = "pixel",
+) -> Report:
+    """The report from the step records (one per environment, in sequence order)."""
+    envs = [s.env for s in steps]
+    last = steps[-1].scored
     m_tem = one_step_matrix(steps, envs, "tem")
     m_oh = one_step_matrix(steps, envs, "finetuned")
     kstep: dict[str, dict[str, list[float]]] = {
@@ -59,46 +70,47 @@ def build_report(
         "copy_last": {},
     }
     for j, env in enumerate(envs):
-        refs = steps[j]["scores"]["references"]
-        kstep["tem"][env] = last["tem"][env]["kstep"]
-        kstep["finetuned"][env] = last["finetuned"][env]["kstep"]
-        kstep["oh_full"][env] = refs["oh_full"]["kstep"]
-        kstep["oh_unadapted"][env] = refs["oh_unadapted"]["kstep"]
-        kstep["copy_last"][env] = refs["copy_last"]["kstep"]
+        refs = steps[j].scored.references
+        kstep["tem"][env] = last.tem[env].kstep
+        kstep["finetuned"][env] = last.finetuned[env].kstep
+        kstep["oh_full"][env] = refs.oh_full.kstep
+        kstep["oh_unadapted"][env] = refs.oh_unadapted.kstep
+        kstep["copy_last"][env] = refs.copy_last.kstep
     seconds: dict[str, float] = {}
     for s in steps:
-        for phase, value in s["seconds"].items():
+        for phase, value in s.seconds.items():
             seconds[phase] = round(seconds.get(phase, 0.0) + value, 3)
     transfer = {}
     for env in envs[1:]:
         mean = {k: float(np.mean(kstep[k][env])) for k in kstep}
-        transfer[env] = {
-            "mean_kstep": mean,
-            "tem_to_oh_full": mean["tem"] / max(mean["oh_full"], 1e-12),
-            "tem_to_copy_last": mean["tem"] / max(mean["copy_last"], 1e-12),
-            "tem_to_oh_unadapted": mean["tem"] / max(mean["oh_unadapted"], 1e-12),
-        }
-    return {
-        "protocol": protocol_name,
-        "metric": METRIC,
-        "envs": envs,
-        "one_step": {"tem": m_tem, "finetuned": m_oh},
-        "kstep": kstep,
-        "forgetting": {"tem": forgetting(m_tem, envs), "finetuned": forgetting(m_oh, envs)},
-        "bit_identical": {
+        transfer[env] = Transfer(
+            mean_kstep=mean,
+            tem_to_oh_full=mean["tem"] / max(mean["oh_full"], 1e-12),
+            tem_to_copy_last=mean["tem"] / max(mean["copy_last"], 1e-12),
+            tem_to_oh_unadapted=mean["tem"] / max(mean["oh_unadapted"], 1e-12),
+        )
+    return Report(
+        protocol=protocol_name,
+        metric=METRIC,
+        envs=envs,
+        one_step={"tem": m_tem, "finetuned": m_oh},
+        kstep=kstep,
+        forgetting={"tem": forgetting(m_tem, envs), "finetuned": forgetting(m_oh, envs)},
+        bit_identical={
             "tem": bit_identical(steps, envs, "tem"),
             "finetuned": bit_identical(steps, envs, "finetuned"),
         },
-        "alignment": {s["env"]: s["alignment"] for s in steps if "alignment" in s},
-        "transfer": transfer,
-        "adaptation": adaptation or {},
-        "heads": heads,
-        "core_params": core_params,
-        "seconds": seconds,
-    }
+        alignment={s.env: s.alignment for s in steps if s.alignment is not None},
+        transfer=transfer,
+        adaptation=adaptation,
+        heads=heads,
+        core_params=core_params,
+        seconds=seconds,
+        unroll=unroll,
+    )
 
 
-def _plot_transfer(report: dict[str, Any], env: str, path: Path) -> Path:
+def _plot_transfer(report: Report, env: str, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(5.6, 3.6), dpi=110)
     styles = {
         "tem": {"label": "TEM (adapted head)", "linewidth": 2.2},
@@ -112,7 +124,7 @@ def _plot_transfer(report: dict[str, Any], env: str, path: Path) -> Path:
         "copy_last": {"label": "copy last frame", "linestyle": "--", "color": "grey"},
     }
     for key, style in styles.items():
-        values = report["kstep"][key][env]
+        values = report.kstep[key][env]
         ax.plot(np.arange(1, len(values) + 1), values, **style)
     ax.set_xlabel("prediction step k")
     ax.set_ylabel("MSE per pixel")
@@ -126,11 +138,11 @@ def _plot_transfer(report: dict[str, Any], env: str, path: Path) -> Path:
     return path
 
 
-def _plot_continual(report: dict[str, Any], path: Path) -> Path:
-    envs = report["envs"]
+def _plot_continual(report: Report, path: Path) -> Path:
+    envs = report.envs
     fig, axes = plt.subplots(1, 2, figsize=(9.6, 3.6), dpi=110, sharey=True)
     for ax, key, title in zip(axes, ("tem", "finetuned"), ("TEM", "Oh fine-tuned"), strict=True):
-        m = report["one_step"][key]
+        m = report.one_step[key]
         for j, env in enumerate(envs):
             xs = [i for i in range(len(m)) if m[i][j] is not None]
             ax.plot(xs, [m[i][j] for i in xs], marker="o", label=env)
@@ -150,7 +162,7 @@ def _fmt(v: Any) -> str:
     return "—" if v is None else f"{v:.5f}"
 
 
-def _efficiency_lines(curve: dict[str, Any] | None, figs: Path) -> list[str]:
+def _efficiency_lines(curve: dict[str, EfficiencyCurve] | None, figs: Path) -> list[str]:
     """The data-efficiency section, present once ``benchmarks/adaptation.py --run`` has run."""
     if not curve:
         return []
@@ -167,7 +179,7 @@ def _efficiency_lines(curve: dict[str, Any] | None, figs: Path) -> list[str]:
         lines += ["![data efficiency](figures/data_efficiency.png)", ""]
     for env, c in curve.items():
         budgets = sorted(
-            {int(b) for m in c["tem"].values() for b in m} | {int(b) for b in c["oh_finetuned"]}
+            {int(b) for m in c.tem.values() for b in m} | {int(b) for b in c.oh_finetuned}
         )
         lines += [
             f"### {env}",
@@ -175,12 +187,12 @@ def _efficiency_lines(curve: dict[str, Any] | None, figs: Path) -> list[str]:
             "| model | " + " | ".join(f"N={b}" for b in budgets) + " |",
             "|---" * (len(budgets) + 1) + "|",
         ]
-        rows = [(f"TEM {m}", v) for m, v in sorted(c["tem"].items())]
-        rows += [("Oh fine-tuned", c["oh_finetuned"]), ("Oh: source after", c["oh_source_after"])]
+        rows = [(f"TEM {m}", v) for m, v in sorted(c.tem.items())]
+        rows += [("Oh fine-tuned", c.oh_finetuned), ("Oh: source after", c.oh_source_after)]
         for name, vals in rows:
             cells = [_fmt(vals.get(str(b))) for b in budgets]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
-        refs = c["references"]
+        refs = c.references
         lines += [
             "",
             f"References: copy-last {refs['copy_last']:.5f}, oh_full {refs['oh_full']:.5f}, "
@@ -190,19 +202,20 @@ def _efficiency_lines(curve: dict[str, Any] | None, figs: Path) -> list[str]:
     return lines
 
 
-def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
+def write_report(report: Report, out: Path) -> tuple[Path, Path]:
     """Write report.json and report.md (with its figures) into ``out``."""
     import json
 
     out.mkdir(parents=True, exist_ok=True)
     json_path = out / "report.json"
-    json_path.write_text(json.dumps(report, indent=1, sort_keys=True) + "\n")
+    json_path.write_text(json.dumps(to_json(report), indent=1, sort_keys=True) + "\n")
     figs = out / "figures"
-    envs = report["envs"]
+    envs = report.envs
+    through = "pixels (the paper's)" if report.unroll == "pixel" else "latent space"
     lines = [
-        f"# Continual prediction: protocol `{report['protocol']}`",
+        f"# Continual prediction: protocol `{report.protocol}`",
         "",
-        f"Errors are {METRIC}. TEM's K-step unroll goes through pixels (the paper's).",
+        f"Errors are {METRIC}. TEM's K-step unroll goes through {through}.",
         "",
     ]
     _plot_continual(report, figs / "continual.png")
@@ -214,7 +227,7 @@ def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
             "| after | " + " | ".join(envs) + " |",
             "|---" * (len(envs) + 1) + "|",
         ]
-        for i, row in enumerate(report["one_step"][key]):
+        for i, row in enumerate(report.one_step[key]):
             lines.append(f"| {envs[i]} | " + " | ".join(_fmt(v) for v in row) + " |")
         lines.append("")
     lines += [
@@ -227,17 +240,17 @@ def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
         "|---|---|---|---|",
     ]
     for env in envs:
-        f_tem, f_oh = report["forgetting"]["tem"][env], report["forgetting"]["finetuned"][env]
-        same = report["bit_identical"]["tem"][env]
+        f_tem, f_oh = report.forgetting["tem"][env], report.forgetting["finetuned"][env]
+        same = report.bit_identical["tem"][env]
         lines.append(f"| {env} | {f_tem:+.6f} | {same} | {f_oh:+.6f} |")
-    ad = report.get("adaptation", {})
+    ad = report.adaptation
     lines += [
         "",
         "## Transfer to the targets (Fig. 9)",
         "",
-        f"Adaptation: method `{ad.get('method', '?')}` (head: {ad.get('head', 'full')}), "
-        f"{ad.get('target_observations', '?')} target observation(s), "
-        f"{ad.get('transitions', 0)} target transition(s).",
+        f"Adaptation: method `{ad.method}` (head: {ad.head}), "
+        f"{ad.target_observations} target observation(s), "
+        f"{ad.transitions} target transition(s).",
         "",
     ]
     if len(envs) > 1:
@@ -247,12 +260,13 @@ def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
             "|---|---|---|---|---|---|---|---|---|",
         ]
     for env in envs[1:]:
-        t = report["transfer"][env]
-        m = t["mean_kstep"]
-        a = {k: float("nan") for k in _ALIGN} | report["alignment"].get(env, {})
+        t = report.transfer[env]
+        m = t.mean_kstep
+        found = report.alignment.get(env)
+        a = {k: float("nan") for k in _ALIGN} | (to_json(found) if found else {})
         lines.append(
             f"| {env} | {m['tem']:.5f} | {m['oh_full']:.5f} | {m['oh_unadapted']:.5f} | "
-            f"{m['copy_last']:.5f} | {t['tem_to_oh_full']:.2f} | "
+            f"{m['copy_last']:.5f} | {t.tem_to_oh_full:.2f} | "
             f"{a['latent']:.3f} ({a['latent_chance']:.3f}) | "
             f"{a['retrieval']:.3f} ({a['retrieval_chance']:.3f}) | "
             f"{a['translation']:.4f} ({a['translation_identity']:.4f}) |"
@@ -278,19 +292,24 @@ def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
                 f"![trajectories {env}](figures/trajectories-{env}.png)",
                 "",
             ]
-    lines += _efficiency_lines(report.get("data_efficiency"), figs)
+    lines += _efficiency_lines(report.data_efficiency, figs)
     lines += [
         "## Sizes and time",
         "",
-        f"Core parameters: {report['core_params']}",
+        f"Core parameters: {report.core_params}",
         "",
         "| environment | head version | head parameters |",
         "|---|---|---|",
     ]
-    for env, h in report["heads"].items():
-        lines.append(f"| {env} | {h['version']} | {h['params']} |")
+    for env, h in report.heads.items():
+        lines.append(f"| {env} | {h.version} | {h.params} |")
     lines += ["", "| phase | seconds |", "|---|---|"]
-    lines += [f"| {k} | {v:.1f} |" for k, v in sorted(report["seconds"].items())]
+    lines += [f"| {k} | {v:.1f} |" for k, v in sorted(report.seconds.items())]
     md_path = out / "report.md"
     md_path.write_text("\n".join(lines) + "\n")
     return json_path, md_path
+
+
+def read_report(path: Path) -> Report:
+    """A run's report.json, validated (for the CLI summary, benchmarks, re-rendering)."""
+    return read_record(Report, path)

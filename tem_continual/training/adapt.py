@@ -24,8 +24,10 @@ in the paper) adds CycleGAN's other direction ||T_YX(T_XY(x)) - x||² over those
 from __future__ import annotations
 
 import dataclasses
-import sys
+import json
+import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -343,30 +345,47 @@ METHODS = {
 }
 
 
-# What `adapt.method: auto` runs for a budget of target transitions: (up to N transitions,
-# method, head), the lowest mean 30-step error measured at paper scale by
-# `python benchmarks/adaptation.py protocols/paper.yaml` (docs/results.md, section 7): the
-# colour-map head with no transitions (never worse than the paper's recipe on any target);
-# with transitions, the head variant that won at the nearest measured budget (colour maps at 10
-# and 1000, the whole head at 50-200 and 5000; 10, 50 and 5000 were measured on target1 only).
-BEST_FOR_BUDGET: tuple[tuple[int, str, str], ...] = (
-    (0, "colour", "full"),
-    (20, "dynamics", "colour"),
-    (400, "dynamics", "full"),
-    (2000, "dynamics", "colour"),
-    (sys.maxsize, "dynamics", "full"),
-)
+# What `adapt.method: auto` runs is read from measured rows: `python benchmarks/adaptation.py
+# PROTOCOL --auto-table tem_continual/training/auto_methods.json` writes them (with the protocol
+# and the commit they came from); docs/results.md section 7 shows the sweep behind them.
+AUTO_TABLE = Path(__file__).with_name("auto_methods.json")
 
 
-def resolve(cfg: AdaptConfig) -> AdaptConfig:
-    """``cfg`` with ``method: auto`` replaced by the best measured method (and head) for its
-    budget; any other method is returned as given."""
+def auto_choices(path: Path = AUTO_TABLE) -> dict[int, tuple[str, str]]:
+    """budget -> (method, head): at each measured budget, the method whose mean over the
+    measured targets of TEM's mean K-step error / oh_full's is lowest."""
+    try:
+        rows = json.loads(path.read_text())["rows"]
+        ratios: dict[int, dict[str, list[float]]] = {}
+        for r in rows:
+            ratios.setdefault(int(r["budget"]), {}).setdefault(str(r["method"]), []).append(
+                float(r["to_oh_full"])
+            )
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise TemContinualError(f"{path}: unreadable auto-method table ({exc})") from None
+    choices = {}
+    for budget, methods in ratios.items():
+        best = min(methods, key=lambda m: sum(methods[m]) / len(methods[m]))
+        method, _, head = best.partition(":")
+        choices[budget] = (method, head or "full")
+    if 0 not in choices or not any(b > 0 for b in choices):
+        raise TemContinualError(f"{path}: needs rows at budget 0 and at some budget above 0")
+    return choices
+
+
+def resolve(cfg: AdaptConfig, table: Path = AUTO_TABLE) -> AdaptConfig:
+    """``cfg`` with ``method: auto`` replaced by the best measured method (and head): at budget 0
+    the best zero-interaction method, else the one that won at the measured budget nearest to
+    ``adapt.transitions`` on a log scale. Any other method is returned as given."""
     if cfg.method != "auto":
         return cfg
-    for limit, method, head in BEST_FOR_BUDGET:
-        if cfg.transitions <= limit:
-            return dataclasses.replace(cfg, method=method, head=head)
-    raise AssertionError("BEST_FOR_BUDGET ends with an unbounded entry")
+    choices = auto_choices(table)
+    budget = 0
+    if cfg.transitions:
+        measured = [b for b in choices if b > 0]
+        budget = min(measured, key=lambda b: abs(math.log1p(b) - math.log1p(cfg.transitions)))
+    method, head = choices[budget]
+    return dataclasses.replace(cfg, method=method, head=head)
 
 
 def adapt(

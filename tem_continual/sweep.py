@@ -1,0 +1,240 @@
+"""The adaptation sweep: what each adaptation method buys for how much target data.
+
+For each target and each (method, budget): adapt a head Θ_Y on the frozen core (budget 0: the
+zero-interaction methods from the target's first observation; budget N > 0: ``dynamics`` from
+its first N transitions) and score it with the one scorer (evaluation/continual.py) against the
+references the continual run uses (copy-last, oh_unadapted, oh_full, all through the run's
+:class:`BaselineChain`), with alignment and a translation strip. Beside each N > 0 the source Oh
+model fine-tuned on the same N transitions, with as many updates as on the full D_T: its target
+error and its source error afterwards (forgetting; TEM's source predictions cannot change, the
+core and Θ_X are frozen, and that is checked per row).
+
+Every row and Oh model is kept under ``out``, so an interrupted sweep resumes; ``phase`` splits
+the work across processes (``tem``: heads only, ``oh``: Oh models only, ``assemble``: train
+nothing). :func:`auto_table` turns rows into the table ``adapt.method: auto`` reads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from tem_continual.atomic import write_atomic
+from tem_continual.data import Transitions
+from tem_continual.errors import TemContinualError
+from tem_continual.evaluation.alignment import alignment, translation_strip
+from tem_continual.evaluation.continual import references, score
+from tem_continual.evaluation.efficiency import attach_to_report, plot_curve
+from tem_continual.evaluation.records import (
+    Alignment,
+    Curve,
+    EnvScore,
+    OhCurve,
+    SweepRow,
+    read_record,
+    to_json,
+)
+from tem_continual.evaluation.report import save_png
+from tem_continual.runner import ContinualRunner
+from tem_continual.trainers import TEMTrainer, load_oh, save_oh
+
+ZERO = ("paper", "colour", "adversarial")
+Phase = Literal["all", "tem", "oh", "assemble"]
+
+
+@dataclass(frozen=True)
+class SweepPlan:
+    targets: list[str]
+    budgets: list[int]
+    methods: list[str]
+    oh_targets: set[str]
+
+
+def first(d_t: Transitions, n: int) -> Transitions:
+    """The first ``n`` transitions of a D_T."""
+    return dataclasses.replace(
+        d_t,
+        obs=d_t.obs[:n],
+        actions=d_t.actions[:n],
+        next_obs=d_t.next_obs[:n],
+        poses=d_t.poses[:n],
+    )
+
+
+class AdaptationSweep:
+    """Method x budget x target over one run's source model and baselines."""
+
+    def __init__(self, runner: ContinualRunner, out: Path, progress: bool = True) -> None:
+        self.runner = runner
+        self.p = runner.protocol
+        self.out = Path(out)
+        self.progress = progress
+        self.order = runner.family.names
+
+    def run(self, plan: SweepPlan, phase: Phase = "all", log: Any = print) -> list[SweepRow]:
+        family = self.runner.family
+        source_record = self.runner.source_record_or_learn()
+        source = self.runner.store.load(source_record.env, source_record.tem_version)
+        src_test = family.test(self.p.source.name)
+        before = score(source, src_test.frames, src_test.actions)
+        rows = []
+        for env in plan.targets:
+            d_t, test = family.transitions(env), family.test(env)
+            budgets = [b for b in plan.budgets if b <= len(d_t)]
+            with_oh = env in plan.oh_targets and phase != "tem"
+            if phase == "oh":
+                for n in (b for b in budgets if b > 0 and with_oh):
+                    log(f"{env}: Oh fine-tuned on {n}: {self.oh_model(env, d_t, n)}")
+                continue
+            refs = {} if phase == "tem" else self.references(env, test, d_t, phase)
+            for budget in budgets:
+                oh = self.oh_curve(env, d_t, budget, phase) if budget and with_oh else None
+                for method in plan.methods:
+                    if (method.split(":")[0] in ZERO) != (budget == 0):
+                        continue
+                    row = self.tem_row(source, before, env, method, budget, phase)
+                    if row is not None:
+                        rows.append(row.with_references(refs, oh))
+                        log(describe(rows[-1]))
+        return rows
+
+    # Pieces ---------------------------------------------------------------------------
+    def references(self, env: str, test: Any, d_t: Transitions, phase: Phase) -> dict[str, Curve]:
+        """copy-last, oh_unadapted and oh_full on the target's test trajectories."""
+        i, chain = self.order.index(env), self.runner.baselines
+        if not chain.oh_full_path(i, env).exists():
+            if phase == "assemble":
+                raise TemContinualError(f"{env}: no oh_full model at {chain.oh_full_path(i, env)}")
+            self.runner.train_references(i)
+        refs = references(test.frames, test.actions, chain.oh_full(i, env), chain.source())
+        return {k: Curve.of(getattr(refs, k)) for k in ("copy_last", "oh_full", "oh_unadapted")}
+
+    def oh_model(self, env: str, d_t: Transitions, n: int) -> Path:
+        """The source Oh model fine-tuned on the first n transitions (kept under out/oh)."""
+        path = self.out / "oh" / f"{env}-{n}.safetensors"
+        if not path.exists():
+            oh = self.runner.oh_trainer.finetune(
+                self.runner.baselines.source(),
+                first(d_t, n),
+                seed=self.p.seed + 11,
+                samples_per_epoch=len(d_t),
+            )
+            save_oh(oh, path)
+        return path
+
+    def oh_curve(self, env: str, d_t: Transitions, n: int, phase: Phase) -> OhCurve | None:
+        path = self.out / "oh" / f"{env}-{n}.safetensors"
+        if phase == "assemble" and not path.exists():
+            return None
+        oh = load_oh(self.oh_model(env, d_t, n))
+        src, test = self.runner.family.test(self.p.source.name), self.runner.family.test(env)
+        s = Curve.of(score(oh, test.frames, test.actions))
+        after = score(oh, src.frames, src.actions).one_step
+        return OhCurve(**dataclasses.asdict(s), source_one_step_after=after)
+
+    def tem_row(
+        self, source: Any, before: EnvScore, env: str, method: str, budget: int, phase: Phase
+    ) -> SweepRow | None:
+        """Adapt one head with (method, budget) and score it; kept under out/rows."""
+        cached = self.out / "rows" / f"{env}-{method.replace(':', '_')}-{budget}.json"
+        if cached.exists():
+            return read_record(SweepRow, cached)
+        if phase == "assemble":
+            return None
+        family = self.runner.family
+        base, _, head = method.partition(":")
+        cfg = dataclasses.replace(
+            self.p.adapt, method=base, transitions=budget, head=head or "full"
+        )
+        trainer = TEMTrainer(dataclasses.replace(self.p, adapt=cfg), self.progress)
+        d_t, test, paired = family.transitions(env), family.test(env), family.paired_source(env)
+        t = time.perf_counter()
+        adaptation = trainer.adapt(source, family.observations(self.p.source.name), d_t, step=1)
+        seconds = round(time.perf_counter() - t, 2)
+        model = source.with_head(adaptation.head)
+        save_png(
+            translation_strip(source, model, paired.frames, test.frames),
+            self.out / "strips" / f"{cached.stem}.png",
+        )
+        src = family.test(self.p.source.name)
+        after = score(source, src.frames, src.actions)
+        row = SweepRow(
+            target=env,
+            method=method,
+            budget=budget,
+            seconds=seconds,
+            tem=Curve.of(score(model, test.frames, test.actions, self.p.evaluation.unroll)),
+            alignment=Alignment(
+                **alignment(source, model, paired.frames, test.frames, self.p.seed)
+            ),
+            tem_source_unchanged=after.predictions_sha256 == before.predictions_sha256,
+        )
+        write_atomic(cached, json.dumps(to_json(row), indent=1).encode())
+        return row
+
+    # Outputs --------------------------------------------------------------------------
+    def write(self, rows: list[SweepRow], run_dir: Path | None = None) -> bool:
+        """rows.json and data_efficiency.png under out; the curve added to a run's report."""
+        write_atomic(
+            self.out / "rows.json", json.dumps([to_json(r) for r in rows], indent=1).encode()
+        )
+        plot_curve(rows, self.out / "data_efficiency.png")
+        return run_dir is not None and attach_to_report(run_dir, rows)
+
+
+def describe(row: SweepRow) -> str:
+    s, a, oh = row.tem, row.alignment, row.oh_finetuned
+    text = (
+        f"  {row.target:<8} {row.method:<18} N={row.budget:<5} 1-step {s.one_step:.5f}  "
+        f"K-step {s.mean_kstep:.5f}  last {s.last_step:.5f}  align {a.latent:.3f} "
+        f"(chance {a.latent_chance:.3f})  retrieval {a.retrieval:.3f} "
+        f"(chance {a.retrieval_chance:.3f})  {row.seconds:.0f} s"
+    )
+    if oh is not None:
+        after = oh.source_one_step_after
+        text += f" | Oh on {row.budget}: {oh.mean_kstep:.5f}, source after {after:.5f}"
+    return text
+
+
+def best_per_budget(rows: list[SweepRow]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per budget and target: the method with the lowest mean K-step error, with its ratios."""
+    best: dict[str, dict[str, dict[str, Any]]] = {}
+    for r in rows:
+        here = best.setdefault(str(r.budget), {})
+        if r.target not in here or r.tem.mean_kstep < here[r.target]["mean_kstep"]:
+            here[r.target] = {
+                "method": r.method,
+                "mean_kstep": round(r.tem.mean_kstep, 6),
+                "to_oh_full": round(r.to_oh_full(), 3) if r.oh_full else None,
+                "to_copy_last": round(r.tem.mean_kstep / r.copy_last.mean_kstep, 3)
+                if r.copy_last
+                else None,
+                "alignment": round(r.alignment.latent, 3),
+            }
+    return best
+
+
+def auto_table(rows: list[SweepRow], protocol: str, commit: str, command: str) -> dict[str, Any]:
+    """What ``adapt.method: auto`` reads (training/auto_methods.json): per row the target, the
+    method, the budget and TEM's mean K-step error over oh_full's, with where they came from."""
+    kept = [r for r in rows if r.oh_full is not None]
+    if not kept:
+        raise TemContinualError("auto table: no row has an oh_full reference")
+    return {
+        "protocol": protocol,
+        "commit": commit,
+        "command": command,
+        "rows": [
+            {
+                "target": r.target,
+                "method": r.method,
+                "budget": r.budget,
+                "to_oh_full": round(r.to_oh_full(), 6),
+            }
+            for r in kept
+        ],
+    }
