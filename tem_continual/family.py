@@ -1,11 +1,11 @@
 """The environment family of a protocol, as the runner sees it: cached datasets per environment.
 
 Seeds are fixed by the protocol so that a run (or a resumed run) always sees the same data:
-environment i's D_T is explored from ``seed + 1000 * i``; every environment's test trajectories
-use the same engine seeds (``seed + t``; training episodes draw theirs from a disjoint range,
-see :func:`tem_continual.data.train_seed`), so every environment's test trajectory t starts
-at the same spot. ``paired_source``
-replays a target's test trajectories in the source to make those pairs explicitly.
+environment i's D_T is explored from ``seed_for("explore", seed, env=i)`` (seeds.py); every
+environment's test trajectories use the same engine seeds (``seed + t``; training episodes
+draw theirs from a disjoint range, see :func:`tem_continual.data.train_seed`), so every
+environment's test trajectory t starts at the same spot. ``paired_source`` replays a target's
+test trajectories in the source to make those pairs explicitly.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from tem_continual.data import (
     replay,
 )
 from tem_continual.protocol import EnvSpec, Protocol
+from tem_continual.seeds import seed_for
 
 
 class EnvironmentFamily:
@@ -55,7 +56,7 @@ class EnvironmentFamily:
             self._transitions[key] = load_or_collect_transitions(
                 self.spec(name),
                 n,
-                self.protocol.seed + 1000 * self.index(name),
+                seed_for("explore", self.protocol.seed, env=self.index(name)),
                 self.protocol.data.explore,
                 cache_dir=self.cache_dir,
                 progress=self.progress,

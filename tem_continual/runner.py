@@ -48,6 +48,7 @@ from tem_continual.evaluation.report import build_report, save_png, write_report
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Protocol
+from tem_continual.seeds import seed_for
 from tem_continual.trainers import OhTrainer, TEMTrainer
 from tem_continual.training.adapt import resolve
 
@@ -232,7 +233,7 @@ class ContinualRunner:
                 provenance=self.provenance(name, "source", len(transitions.actions), 0),
             )
             reused = False
-        oh_seconds = self.baselines.ensure_source(transitions, seed=self.protocol.seed + 7)
+        oh_seconds = self.baselines.ensure_source(transitions, seed=self._seed("oh_source"))
         if oh_seconds:
             seconds["oh_source"] = oh_seconds
         return StepRecord(
@@ -273,7 +274,9 @@ class ContinualRunner:
                     cloned_from=f"{source.env}@{source.tem_version}",
                 ),
             )
-        oh_full = self.baselines.ensure_oh_full(i, env, transitions, seed=self.protocol.seed + 7)
+        oh_full = self.baselines.ensure_oh_full(
+            i, env, transitions, seed=self._seed("oh_full", step=i)
+        )
         if oh_full:
             seconds["oh_full"] = oh_full
         return StepRecord(
@@ -292,14 +295,14 @@ class ContinualRunner:
                 self.train_baselines(j)
         else:
             self.baselines.ensure_oh_full(
-                i, env, self.family.transitions(env), seed=self.protocol.seed + 7
+                i, env, self.family.transitions(env), seed=self._seed("oh_full", step=i)
             )
 
     def train_baselines(self, i: int) -> dict[str, float]:
         """The forgetting baseline's step i: fine-tune the chain on target i (in order)."""
         env = self.family.names[i]
         seconds = self.baselines.ensure_finetuned(
-            i, self.family.transitions(env), seed=self.protocol.seed + 7 + i
+            i, self.family.transitions(env), seed=self._seed("oh_finetune", step=i)
         )
         return {"oh_finetune": seconds} if seconds else {}
 
@@ -354,12 +357,15 @@ class ContinualRunner:
         target_model: TEM = self.store.load(env, record.tem_version)
         y = self.family.test(env).frames
         x = self.family.paired_source(env).frames
-        figures = alignment(source_model, target_model, x, y, seed=self.protocol.seed)
+        figures = alignment(source_model, target_model, x, y, seed=self._seed("alignment"))
         strip = translation_strip(source_model, target_model, x, y)
         save_png(strip, self.out / "figures" / f"alignment-{env}.png")
         return Alignment(**figures)
 
     # Bookkeeping -------------------------------------------------------------------------
+    def _seed(self, stream: str, **index: int) -> int:
+        return seed_for(stream, self.protocol.seed, **index)
+
     def provenance(
         self,
         env: str,

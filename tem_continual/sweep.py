@@ -40,6 +40,7 @@ from tem_continual.evaluation.records import (
 )
 from tem_continual.evaluation.report import save_png
 from tem_continual.runner import ContinualRunner
+from tem_continual.seeds import seed_for
 from tem_continual.trainers import TEMTrainer, load_oh, save_oh
 
 ZERO = ("paper", "colour", "adversarial")
@@ -120,7 +121,7 @@ class AdaptationSweep:
             oh = self.runner.oh_trainer.finetune(
                 self.runner.baselines.source(),
                 first(d_t, n),
-                seed=self.p.seed + 11,
+                seed=seed_for("oh_budget", self.p.seed, budget=n),
                 samples_per_epoch=len(d_t),
             )
             save_oh(oh, path)
@@ -153,7 +154,8 @@ class AdaptationSweep:
         trainer = TEMTrainer(dataclasses.replace(self.p, adapt=cfg), self.progress)
         d_t, test, paired = family.transitions(env), family.test(env), family.paired_source(env)
         t = time.perf_counter()
-        adaptation = trainer.adapt(source, family.observations(self.p.source.name), d_t, step=1)
+        step = self.order.index(env)
+        adaptation = trainer.adapt(source, family.observations(self.p.source.name), d_t, step=step)
         seconds = round(time.perf_counter() - t, 2)
         model = source.with_head(adaptation.head)
         save_png(
@@ -169,7 +171,9 @@ class AdaptationSweep:
             seconds=seconds,
             tem=Curve.of(score(model, test.frames, test.actions, self.p.evaluation.unroll)),
             alignment=Alignment(
-                **alignment(source, model, paired.frames, test.frames, self.p.seed)
+                **alignment(
+                    source, model, paired.frames, test.frames, seed_for("alignment", self.p.seed)
+                )
             ),
             tem_source_unchanged=after.predictions_sha256 == before.predictions_sha256,
         )

@@ -2,7 +2,7 @@
 
 Each trainer is a small object holding the protocol's settings, so the runner can be handed
 another one (a test hands in tiny or deliberately forgetful ones) without the runner changing.
-Seeds derive from the protocol's seed and the step, so a resumed run trains exactly what an
+Seeds are named streams of the protocol's seed (seeds.py), so a resumed run trains exactly what an
 uninterrupted one would.
 """
 
@@ -21,6 +21,7 @@ from tem_continual.errors import TemContinualError
 from tem_continual.models.oh import OhArchitecture, OhModel
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Protocol
+from tem_continual.seeds import seed_for, seed_torch
 from tem_continual.training.adapt import Adaptation, adapt
 from tem_continual.training.baseline import finetune, train_oh
 from tem_continual.training.phases import train_phase1, train_phase2
@@ -35,11 +36,12 @@ class TEMTrainer:
 
     def train_source(self, observations: torch.Tensor, transitions: object) -> TEM:
         p = self.protocol
-        torch.manual_seed(p.seed)
+        seed_torch(seed_for("tem_init", p.seed))
         model = TEM.build(p.model, len(ACTIONS), p.data.frame_size)
         model.unroll = p.evaluation.unroll
-        train_phase1(model, observations, p.training.phase1, seed=p.seed, progress=self.progress)
-        train_phase2(model, transitions, p.training.phase2, seed=p.seed + 1, progress=self.progress)
+        phase1, phase2 = seed_for("phase1", p.seed), seed_for("phase2", p.seed)
+        train_phase1(model, observations, p.training.phase1, seed=phase1, progress=self.progress)
+        train_phase2(model, transitions, p.training.phase2, seed=phase2, progress=self.progress)
         model.eval()
         return model
 
@@ -60,7 +62,7 @@ class TEMTrainer:
             p.adapt,
             kl_weight=p.training.phase1.kl_weight,
             free_nats=p.training.phase1.free_nats,
-            seed=p.seed + 100 + step,
+            seed=seed_for("adapt", p.seed, step=step),
             progress=self.progress,
             target_transitions=target_transitions,
         )
@@ -74,7 +76,7 @@ class OhTrainer:
         self.progress = progress
 
     def new(self, seed: int) -> OhModel:
-        torch.manual_seed(seed)
+        seed_torch(seed)
         return OhModel.build(self.protocol.baseline, len(ACTIONS), self.protocol.data.frame_size)
 
     def train(self, transitions: object, seed: int) -> OhModel:

@@ -146,6 +146,22 @@ def test_a_run_killed_mid_way_resumes_to_the_same_report(finished_run, tmp_path:
     assert HeadStore(store).versions("target1") == [1], "a resumed step must not add a version"
 
 
+def test_another_seed_gives_another_report(finished_run, tmp_path: Path) -> None:
+    """Same protocol, same report (the resume test above); another ``seed:``, other numbers."""
+    _, _, expected = finished_run
+    other = tmp_path / "seed1.yaml"
+    other.write_text(TINY.read_text().replace("seed: 0", "seed: 1"))
+    store, out = tmp_path / "store", tmp_path / "out"
+    args = ["run", str(other), "--store", str(store), "--out", str(out), "--quiet"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["envs"] == expected["envs"]
+    for model in ("tem", "finetuned", "oh_full", "copy_last"):
+        assert report["kstep"][model] != expected["kstep"][model], model
+    assert report["forgetting"]["tem"] == {"source": 0.0, "target1": 0.0}
+
+
 def test_an_output_folder_of_another_protocol_is_refused(finished_run, tmp_path: Path) -> None:
     store, out, _ = finished_run
     other = tmp_path / "other.yaml"
