@@ -37,10 +37,11 @@ from tem_continual.evaluation.continual import score, score_copy_last
 from tem_continual.evaluation.efficiency import attach_to_report, plot_curve
 from tem_continual.evaluation.report import save_png
 from tem_continual.family import EnvironmentFamily
+from tem_continual.models import OhModel, checkpoint
 from tem_continual.protocol import load_protocol
 from tem_continual.runner import ContinualRunner
 from tem_continual.store import HeadStore
-from tem_continual.trainers import OhTrainer, TEMTrainer, load_oh, save_oh
+from tem_continual.trainers import OhTrainer, TEMTrainer
 
 ZERO = ("paper", "colour", "adversarial")
 DEFAULT_METHODS = "paper,colour,adversarial,adversarial:colour,dynamics,dynamics:colour"
@@ -124,7 +125,9 @@ def main() -> None:
     source_test = family.test(p.source.name)
     source_obs = family.observations(p.source.name)
     tem_source_before = score(source, source_test.frames, source_test.actions)
-    oh_source_score = score(load_oh(oh_source_path), source_test.frames, source_test.actions)
+    oh_source_score = score(
+        checkpoint.load(oh_source_path, OhModel), source_test.frames, source_test.actions
+    )
 
     order = [s.name for s in p.sequence]
     targets = args.targets.split(",") if args.targets else order[1:]
@@ -140,16 +143,18 @@ def main() -> None:
                 return chain
         path = out / "oh" / f"{env}-{n}.safetensors"
         if not path.exists() and not args.assemble:
-            oh = load_oh(oh_source_path)
+            oh = checkpoint.load(oh_source_path, OhModel)
             oh_trainer.finetune(oh, _first(d_t, n), seed=p.seed + 11, samples_per_epoch=len(d_t))
-            save_oh(oh, path)
+            checkpoint.save(oh, path)
         return path
 
     def references(env: str, test, d_t) -> dict:
         """copy_last, oh_unadapted and oh_full on the target's test trajectories."""
         refs = {
             "copy_last": _short(score_copy_last(test.frames, test.actions)),
-            "oh_unadapted": _short(score(load_oh(oh_source_path), test.frames, test.actions)),
+            "oh_unadapted": _short(
+                score(checkpoint.load(oh_source_path, OhModel), test.frames, test.actions)
+            ),
         }
         full_path = runner.oh_full_path(order.index(env), env)
         if not full_path.exists() and args.assemble:
@@ -159,8 +164,10 @@ def main() -> None:
                 full_path = oh_on(env, d_t, len(d_t))  # the chain's step, started from the source
             else:
                 full_path.parent.mkdir(parents=True, exist_ok=True)
-                save_oh(oh_trainer.train(d_t, seed=p.seed + 7), full_path)
-        refs["oh_full"] = _short(score(load_oh(full_path), test.frames, test.actions))
+                checkpoint.save(oh_trainer.train(d_t, seed=p.seed + 7), full_path)
+        refs["oh_full"] = _short(
+            score(checkpoint.load(full_path, OhModel), test.frames, test.actions)
+        )
         print(
             f"\n{env}: copy-last {refs['copy_last']['mean_kstep']:.5f}  "
             f"oh_unadapted {refs['oh_unadapted']['mean_kstep']:.5f}  "
@@ -195,7 +202,7 @@ def main() -> None:
                 and oh_on(env, d_t, budget).exists()
             ):
                 t = time.perf_counter()
-                oh = load_oh(oh_on(env, d_t, budget))
+                oh = checkpoint.load(oh_on(env, d_t, budget), OhModel)
                 oh_row = _short(score(oh, test.frames, test.actions))
                 oh_row["source_one_step_after"] = score(
                     oh, source_test.frames, source_test.actions

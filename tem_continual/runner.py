@@ -32,9 +32,10 @@ from tem_continual.evaluation.metrics import unroll_as, unroll_predictions
 from tem_continual.evaluation.plots import trajectory_strip_png
 from tem_continual.evaluation.report import build_report, save_png, write_report
 from tem_continual.family import EnvironmentFamily
+from tem_continual.models import OhModel, checkpoint
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Protocol
-from tem_continual.trainers import OhTrainer, TEMTrainer, load_oh, save_oh
+from tem_continual.trainers import OhTrainer, TEMTrainer
 from tem_continual.training.adapt import resolve
 
 RUN_SECTIONS = (
@@ -143,7 +144,9 @@ class ContinualRunner:
     def write_report(self, steps: list[dict[str, Any]]) -> dict[str, Any]:
         """Draw the predicted trajectories (Fig. 10) and write report.json and report.md."""
         ev = self.protocol.evaluation
-        finetuned = load_oh(self.state.baseline_path("finetuned", str(len(steps) - 1)))
+        finetuned = checkpoint.load(
+            self.state.baseline_path("finetuned", str(len(steps) - 1)), OhModel
+        )
         heads = {}
         core_params = 0
         for record in steps:
@@ -218,7 +221,7 @@ class ContinualRunner:
             t = time.perf_counter()
             oh = self.oh_trainer.train(transitions, seed=self.protocol.seed + 7)
             seconds["oh_source"] = round(time.perf_counter() - t, 3)
-            save_oh(oh, oh_path)
+            checkpoint.save(oh, oh_path)
         return {
             "env": name,
             "step": 0,
@@ -262,14 +265,14 @@ class ContinualRunner:
         if not here.exists():
             t = time.perf_counter()
             oh = self.oh_trainer.finetune(
-                load_oh(prev), transitions, seed=self.protocol.seed + 7 + i
+                checkpoint.load(prev, OhModel), transitions, seed=self.protocol.seed + 7 + i
             )
             seconds["oh_finetune"] = round(time.perf_counter() - t, 3)
-            save_oh(oh, here)
+            checkpoint.save(oh, here)
         full = self.oh_full_path(i, env)
         if not full.exists():
             t = time.perf_counter()
-            save_oh(self.oh_trainer.train(transitions, seed=self.protocol.seed + 7), full)
+            checkpoint.save(self.oh_trainer.train(transitions, seed=self.protocol.seed + 7), full)
             seconds["oh_full"] = round(time.perf_counter() - t, 3)
         return {
             "env": env,
@@ -290,7 +293,7 @@ class ContinualRunner:
         """Every environment so far: TEM loaded back from the store, the fine-tuned baseline."""
         unroll = self.protocol.evaluation.unroll
         done = [*steps, record]
-        finetuned = load_oh(self.state.baseline_path("finetuned", str(i)))
+        finetuned = checkpoint.load(self.state.baseline_path("finetuned", str(i)), OhModel)
         tem_scores, oh_scores = {}, {}
         for past in done:
             test = self.family.test(past["env"])
@@ -304,9 +307,13 @@ class ContinualRunner:
             refs["oh_full"] = oh_scores[env]
             refs["oh_unadapted"] = oh_scores[env]
         else:
-            refs["oh_full"] = score(load_oh(self.oh_full_path(i, env)), test.frames, test.actions)
+            refs["oh_full"] = score(
+                checkpoint.load(self.oh_full_path(i, env), OhModel), test.frames, test.actions
+            )
             refs["oh_unadapted"] = score(
-                load_oh(self.state.baseline_path("finetuned", "0")), test.frames, test.actions
+                checkpoint.load(self.state.baseline_path("finetuned", "0"), OhModel),
+                test.frames,
+                test.actions,
             )
             record["alignment"] = self.align(env, record, steps[0])
         return {"tem": tem_scores, "finetuned": oh_scores, "references": refs}

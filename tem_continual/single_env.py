@@ -5,8 +5,8 @@
 Writes into ``--out``: ``metrics.json`` (K-step and one-step MSE per pixel in [0, 1], PSNR,
 SSIM for TEM's pixel and latent unrolls, the Oh baseline and the two trivial predictors, the
 ratios, wall times, the parameter split and the training histories), ``curves.png`` (Fig. 8a),
-``strip.png`` (Fig. 8b) and each model as ``<name>.safetensors`` + ``<name>.json`` (its
-architecture), so it can be rebuilt without pickle.
+``strip.png`` (Fig. 8b) and each model as ``<name>.safetensors``, a checkpoint with its
+architecture inside (:mod:`tem_continual.models.checkpoint`), so it can be rebuilt without pickle.
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 
+from tem_continual.errors import TemContinualError
 from tem_continual.evaluation.metrics import evaluate, unroll_as, unroll_predictions
 from tem_continual.evaluation.plots import error_curves_png, trajectory_strip_png
-from tem_continual.models import TEM, OhArchitecture, OhModel, TEMArchitecture
+from tem_continual.models import TEM, OhModel, checkpoint
 from tem_continual.protocol import EnvSpec, Protocol
 from tem_continual.training.baseline import train_oh
 from tem_continual.training.phases import train_phase1, train_phase2
@@ -30,22 +30,18 @@ from tem_continual.training.phases import train_phase1, train_phase2
 N_ACTIONS = 3
 
 
-def save_model(model: TEM | OhModel, out: Path, name: str) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.contiguous() for k, v in model.state_dict().items()}
-    save_file(tensors, str(out / f"{name}.safetensors"))
-    (out / f"{name}.json").write_text(json.dumps(model.arch.to_dict(), indent=2) + "\n")
-
-
-def load_model(out: Path, name: str) -> TEM | OhModel:
-    arch_data = json.loads((out / f"{name}.json").read_text())
-    model: TEM | OhModel
-    if arch_data.get("kind") == "oh":
-        model = OhModel(OhArchitecture.from_dict(arch_data, source=str(out / f"{name}.json")))
-    else:
-        model = TEM(TEMArchitecture.from_dict(arch_data, source=str(out / f"{name}.json")))
-    model.load_state_dict(load_file(str(out / f"{name}.safetensors")))
-    return model.eval()
+def load_trained(out: Path, name: str) -> TEM | OhModel:
+    """A model an earlier ``train`` wrote into ``out``; refuses the old sidecar-JSON layout."""
+    path = out / f"{name}.safetensors"
+    try:
+        return checkpoint.load(path)
+    except TemContinualError as exc:
+        if (out / f"{name}.json").exists():
+            raise TemContinualError(
+                f"{path}: written by an older tem-continual train (architecture in {name}.json); "
+                f"run train again without --reuse to retrain it ({exc})"
+            ) from None
+        raise
 
 
 def train_and_evaluate(
@@ -73,7 +69,7 @@ def train_and_evaluate(
     if "tem" in models:
         if reuse and (out / "tem.safetensors").exists():
             log(f"reusing {out / 'tem.safetensors'}")
-            trained["tem"] = load_model(out, "tem")
+            trained["tem"] = load_trained(out, "tem")
             _carry_over(previous, "tem", timings, histories)
         else:
             torch.manual_seed(seed)
@@ -94,12 +90,12 @@ def train_and_evaluate(
             timings["tem_phase2_s"] = time.perf_counter() - start
             log(f"phase II: {timings['tem_phase2_s']:.0f} s, last epoch {_fmt(h2.epochs[-1])}")
             histories["tem"] = [h1.to_dict(), h2.to_dict()]
-            save_model(tem, out, "tem")
+            _save(tem, out, "tem")
             trained["tem"] = tem.eval()
     if "oh" in models:
         if reuse and (out / "oh.safetensors").exists():
             log(f"reusing {out / 'oh.safetensors'}")
-            trained["oh"] = load_model(out, "oh")
+            trained["oh"] = load_trained(out, "oh")
             _carry_over(previous, "oh", timings, histories)
         else:
             torch.manual_seed(seed)
@@ -112,7 +108,7 @@ def train_and_evaluate(
                 if h.epochs:
                     log(f"{h.desc}: {h.seconds:.0f} s, last epoch {_fmt(h.epochs[-1])}")
             histories["oh"] = [h.to_dict() for h in hs]
-            save_model(oh, out, "oh")
+            _save(oh, out, "oh")
             trained["oh"] = oh.eval()
 
     frames = np.asarray(trajectories.frames)
@@ -157,6 +153,11 @@ def train_and_evaluate(
             trajectories=n,
         )  # fmt: skip
     return metrics
+
+
+def _save(model: TEM | OhModel, out: Path, name: str) -> None:
+    checkpoint.save(model, out / f"{name}.safetensors")
+    (out / f"{name}.json").unlink(missing_ok=True)  # the sidecar of the old layout, now stale
 
 
 def _previous_metrics(out: Path) -> dict[str, Any]:

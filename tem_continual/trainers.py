@@ -8,17 +8,11 @@ uninterrupted one would.
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import torch
-from safetensors.torch import load_file, save
 
-from tem_continual.atomic import write_atomic
 from tem_continual.data import Transitions, observations
 from tem_continual.envs import ACTIONS
-from tem_continual.errors import TemContinualError
-from tem_continual.models.oh import OhArchitecture, OhModel
+from tem_continual.models.oh import OhModel
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Protocol
 from tem_continual.training.adapt import Adaptation, adapt
@@ -99,25 +93,3 @@ class OhTrainer:
         )
         model.eval()
         return model
-
-
-def save_oh(model: OhModel, path: Path) -> None:
-    """Write an Oh model as safetensors with its architecture JSON in the metadata, atomically."""
-    tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-    write_atomic(path, save(tensors, metadata={"architecture": json.dumps(model.arch.to_dict())}))
-
-
-def load_oh(path: Path) -> OhModel:
-    """Read a model written by :func:`save_oh` (no pickle)."""
-    from safetensors import safe_open
-
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-        arch = OhArchitecture.from_dict(json.loads(meta["architecture"]), source=str(path))
-        model = OhModel(arch)
-        model.load_state_dict(load_file(str(path)))
-    except (OSError, KeyError, ValueError, RuntimeError) as exc:
-        raise TemContinualError(f"{path}: cannot load the baseline checkpoint ({exc})") from None
-    model.eval()
-    return model

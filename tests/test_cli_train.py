@@ -11,7 +11,7 @@ import yaml
 from click.testing import CliRunner
 
 from tem_continual.cli import main
-from tem_continual.single_env import load_model
+from tem_continual.models import OhModel, checkpoint
 
 SIZE = 16
 TINY = {
@@ -63,8 +63,7 @@ def test_train_writes_curves_strip_metrics_and_both_models(tmp_path: Path, fake_
     result = CliRunner().invoke(main, ["train", str(_protocol(tmp_path)), "--out", str(out),
                                        "--quiet"])  # fmt: skip
     assert result.exit_code == 0, result.output
-    for name in ("metrics.json", "curves.png", "strip.png", "tem.safetensors", "tem.json",
-                 "oh.safetensors", "oh.json"):  # fmt: skip
+    for name in ("metrics.json", "curves.png", "strip.png", "tem.safetensors", "oh.safetensors"):
         assert (out / name).is_file(), name
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["models"]) == {"tem", "tem_latent", "oh", "copy_last_frame", "mean_image"}
@@ -74,7 +73,8 @@ def test_train_writes_curves_strip_metrics_and_both_models(tmp_path: Path, fake_
     assert fake_data[0][:2] == ("transitions", "source")
     assert fake_data[1][0] == "trajectories" and fake_data[1][3] == 4
     obs = np.zeros((SIZE, SIZE, 3), np.uint8)
-    assert load_model(out, "oh").predict(obs, [0, 1]).shape == (2, SIZE, SIZE, 3)
+    oh = checkpoint.load(out / "oh.safetensors", OhModel)
+    assert oh.predict(obs, [0, 1]).shape == (2, SIZE, SIZE, 3)
 
 
 def test_reuse_loads_the_models_and_keeps_their_training_times(tmp_path, fake_data) -> None:

@@ -136,17 +136,16 @@ def tensor_digest(data: bytes, architecture_json: str) -> str:
 
 #: The one safetensors metadata key the store writes: a JSON object (format, core_id,
 #: architecture, and env for heads). One key, because safetensors writes several metadata keys
-#: in no fixed order, and a blob's name must be the same for the same tensors.
+#: in no fixed order, and a blob's name must be the same for the same tensors. The same key
+#: and encoding as :mod:`tem_continual.models.checkpoint` (kept here so checks need no torch).
 META_KEY = "tem-continual"
 
 
 def encode(tensors: Mapping[str, Any], info: Mapping[str, Any]) -> bytes:
     """torch tensors -> safetensors bytes, deterministic for the same tensors and ``info``."""
-    from safetensors.torch import save
+    from tem_continual.models.checkpoint import encode_tensors  # the one encoding; needs torch
 
-    plain = {k: v.detach().to("cpu").contiguous().clone() for k, v in tensors.items()}
-    meta = {META_KEY: json.dumps(dict(info), sort_keys=True, separators=(",", ":"))}
-    return save(plain, metadata=meta)
+    return encode_tensors(tensors, info)
 
 
 def file_info(meta: Mapping[str, str]) -> dict[str, Any]:
@@ -160,9 +159,9 @@ def file_info(meta: Mapping[str, str]) -> dict[str, Any]:
 
 def decode(data: bytes) -> dict[str, Any]:
     """safetensors bytes (already checked with :func:`parse_header`) -> torch tensors."""
-    from safetensors.torch import load
+    from tem_continual.models.checkpoint import decode_tensors
 
-    return load(data)
+    return decode_tensors(data, "blob")[0]
 
 
 def _fsync_dir(path: Path) -> None:
