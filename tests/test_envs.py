@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tem_continual.envs import ACTIONS, make_env, map_geometry, wad
+from tem_continual.envs import ACTIONS, make_env, map_geometry, pwad, textmap
 from tem_continual.errors import EnvironmentSpecError, ProtocolError, TemContinualError
 from tem_continual.protocol import Appearance, EnvSpec
 from tem_continual.typed import from_mapping
@@ -201,7 +201,7 @@ def test_unknown_texture_names_it_and_suggests_close_matches():
 
 def test_texture_not_in_the_scenario_is_an_error():
     with pytest.raises(EnvironmentSpecError, match=r"'BIGBRIK' is not a texture.*BIGBRIK1"):
-        wad.check_appearance("my_way_home", Appearance(textures={"BIGBRIK": "STONE2"}))
+        textmap.check_appearance("my_way_home", Appearance(textures={"BIGBRIK": "STONE2"}))
 
 
 def test_unknown_scenario_lists_the_bundled_ones():
@@ -210,19 +210,19 @@ def test_unknown_scenario_lists_the_bundled_ones():
 
 
 def test_flats_and_wall_textures_come_from_freedoom2():
-    assert {"STONE2", "PBLUE", "BIGBRIK1"} <= wad.wall_texture_names()
-    assert {"FLAT1_1", "FLOOR1_7", "NUKAGE1"} <= wad.flat_names()
+    assert {"STONE2", "PBLUE", "BIGBRIK1"} <= pwad.wall_texture_names()
+    assert {"FLAT1_1", "FLOOR1_7", "NUKAGE1"} <= pwad.flat_names()
 
 
 def test_unchanged_repack_is_byte_identical():
-    original = wad.scenario_wad("my_way_home").read_bytes()
-    assert wad.Wad.read(original).pack() == original
-    assert wad.build_wad("my_way_home", Appearance()) == original
+    original = pwad.scenario_wad("my_way_home").read_bytes()
+    assert pwad.Wad.read(original).pack() == original
+    assert textmap.build_wad("my_way_home", Appearance()) == original
 
 
 def test_rewrite_touches_only_texture_names_and_light():
-    original = wad.Wad.read(wad.scenario_wad("my_way_home").read_bytes())
-    new = wad.Wad.read(wad.build_wad("my_way_home", TARGET.appearance))
+    original = pwad.Wad.read(pwad.scenario_wad("my_way_home").read_bytes())
+    new = pwad.Wad.read(textmap.build_wad("my_way_home", TARGET.appearance))
     assert [n for n, _ in new.lumps] == [n for n, _ in original.lumps]
     for (name, a), (_, b) in zip(original.lumps, new.lumps, strict=True):
         if name != "TEXTMAP":
@@ -235,9 +235,9 @@ def test_rewrite_touches_only_texture_names_and_light():
 
 
 def test_generated_wads_are_cached_by_a_hash_of_the_appearance(tmp_path):
-    a = wad.appearance_wad("my_way_home", TARGET.appearance, cache=tmp_path)
-    b = wad.appearance_wad("my_way_home", TARGET.appearance, cache=tmp_path)
-    c = wad.appearance_wad("my_way_home", Appearance(light=100), cache=tmp_path)
+    a = textmap.appearance_wad("my_way_home", TARGET.appearance, cache=tmp_path)
+    b = textmap.appearance_wad("my_way_home", TARGET.appearance, cache=tmp_path)
+    c = textmap.appearance_wad("my_way_home", Appearance(light=100), cache=tmp_path)
     assert a == b != c
     assert a.parent == tmp_path / "wads"
     assert sorted(p.name for p in (tmp_path / "wads").iterdir()) == sorted([a.name, c.name])
@@ -254,7 +254,7 @@ def test_map_geometry_has_the_maze_layout():
 
 # --- property tests: any appearance either loads or raises a TemContinualError ---------------
 
-_KNOWN = [*sorted(wad.scenario_textures("my_way_home")), "STONE2", "PBLUE", "FLOOR1_7", "SKY1"]
+_KNOWN = [*sorted(textmap.scenario_textures("my_way_home")), "STONE2", "PBLUE", "FLOOR1_7", "SKY1"]
 _names = st.one_of(st.sampled_from(_KNOWN), st.text(max_size=12))
 _lights = st.one_of(
     st.none(), st.integers(-5, 300), st.booleans(), st.floats(allow_nan=True), st.text(max_size=3)
@@ -265,11 +265,11 @@ _lights = st.one_of(
 @given(textures=st.dictionaries(_names, _names, max_size=4), light=_lights)
 def test_any_appearance_builds_or_raises_a_clear_error(textures, light):
     try:
-        data = wad.build_wad("my_way_home", Appearance(textures=textures, light=light))
+        data = textmap.build_wad("my_way_home", Appearance(textures=textures, light=light))
     except TemContinualError as exc:
         assert str(exc)
     else:
-        assert wad.Wad.read(data).lump("TEXTMAP")
+        assert pwad.Wad.read(data).lump("TEXTMAP")
 
 
 @settings(max_examples=200, deadline=None)
@@ -287,7 +287,7 @@ def test_any_appearance_builds_or_raises_a_clear_error(textures, light):
 def test_any_appearance_mapping_validates_or_raises_a_clear_error(data):
     try:
         appearance = from_mapping(Appearance, data, source="test.yaml", path="appearance")
-        wad.check_appearance("my_way_home", appearance)
+        textmap.check_appearance("my_way_home", appearance)
     except (ProtocolError, EnvironmentSpecError) as exc:
         assert str(exc)
 
@@ -296,7 +296,7 @@ def test_any_appearance_mapping_validates_or_raises_a_clear_error(data):
 @given(st.binary(max_size=200))
 def test_any_bytes_read_as_a_wad_or_raise_a_clear_error(data):
     try:
-        w = wad.Wad.read(data)
+        w = pwad.Wad.read(data)
     except EnvironmentSpecError as exc:
         assert str(exc)
     else:

@@ -44,8 +44,9 @@ from safetensors.torch import save as st_save
 from tqdm import tqdm
 
 from tem_continual.atomic import write_atomic
+from tem_continual.cache import cache_root
 from tem_continual.data.explore import ExplorePolicy, describe_policy
-from tem_continual.envs import cache_root, make_env, map_geometry
+from tem_continual.envs import make_env, map_geometry
 from tem_continual.errors import DatasetError
 from tem_continual.protocol import EnvSpec, ExploreConfig
 

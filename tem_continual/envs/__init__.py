@@ -8,15 +8,11 @@ observation taken at rest. See :mod:`tem_continual.envs.vizdoom` and ``docs/envi
 
 from __future__ import annotations
 
+from tem_continual.envs.colours import texture_colours
+from tem_continual.envs.geometry import MapGeometry, map_geometry
+from tem_continual.envs.pwad import available_scenarios
+from tem_continual.envs.textmap import check_appearance
 from tem_continual.envs.vizdoom import ACTIONS, FORWARD, TURN_LEFT, TURN_RIGHT, VizdoomEnv
-from tem_continual.envs.wad import (
-    MapGeometry,
-    available_scenarios,
-    cache_root,
-    check_appearance,
-    map_geometry,
-    texture_colours,
-)
 from tem_continual.protocol import EnvSpec
 
 __all__ = [
@@ -27,7 +23,6 @@ __all__ = [
     "MapGeometry",
     "VizdoomEnv",
     "available_scenarios",
-    "cache_root",
     "check_appearance",
     "make_env",
     "map_geometry",

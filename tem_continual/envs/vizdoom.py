@@ -45,7 +45,8 @@ import gymnasium as gym
 import numpy as np
 import vizdoom as vzd
 
-from tem_continual.envs import wad
+from tem_continual.envs.pwad import freedoom_path, scenario_cfg
+from tem_continual.envs.textmap import appearance_wad
 from tem_continual.errors import EnvironmentSpecError
 from tem_continual.protocol import EnvSpec
 
@@ -98,13 +99,13 @@ def _start_game(
 
     ``buttons`` exists for the benchmark that compares against Doom's ordinary held keys.
     """
-    cfg = wad.scenario_cfg(spec.scenario)
-    wad_path = wad.appearance_wad(spec.scenario, spec.appearance)
+    cfg = scenario_cfg(spec.scenario)
+    wad_path = appearance_wad(spec.scenario, spec.appearance)
     folder = tempfile.mkdtemp(prefix="tem-vizdoom-")
     game = vzd.DoomGame()
     try:
         game.load_config(str(cfg))
-        game.set_doom_game_path(str(wad.freedoom_path()))
+        game.set_doom_game_path(str(freedoom_path()))
         game.set_doom_scenario_path(str(wad_path))
         game.set_doom_config_path(os.path.join(folder, "_vizdoom.ini"))
         game.set_window_visible(False)
