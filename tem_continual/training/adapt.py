@@ -37,7 +37,7 @@ from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM, Head
 from tem_continual.protocol import AdaptConfig
 from tem_continual.training.adversarial import adversarial_head, adversarial_loss_fn
-from tem_continual.training.heads import ColourMappedHead
+from tem_continual.training.heads import ColourMappedHead, init_head
 from tem_continual.training.loop import History, train
 from tem_continual.training.phases import abstractor_loss
 from tem_continual.training.windows import as_tensor
@@ -70,17 +70,6 @@ def source_cycle_loss(model: TEM, head_y: Head, x: torch.Tensor) -> torch.Tensor
     t_xy = model.decode(model.encode(x), head_y)
     back = model.decode(model.encode(t_xy, head_y))
     return reconstruction_error(back, x).mean()
-
-
-def init_head(model: TEM, init: str, seed: int) -> Head:
-    """Θ_Y's starting point: a copy of Θ_X (``clone``) or a fresh random head (``random``)."""
-    if init == "clone":
-        return model.clone_head()
-    if init == "random":
-        with torch.random.fork_rng():
-            torch.manual_seed(seed)
-            return model.new_head()
-    raise TemContinualError(f"adapt.init: expected 'clone' or 'random', got {init!r}")
 
 
 def _transfer_loss_fn(
@@ -324,7 +313,7 @@ def adapt_adversarial(
     x_frames = as_tensor(source_observations)
     y_frames = _target_frames(target_observations)
     y = to_float(y_frames)
-    head_y = adversarial_head(model, cfg, init_head, seed)
+    head_y = adversarial_head(model, cfg, seed)
     colour = isinstance(head_y, ColourMappedHead)
     params = head_y.trainable() if colour else list(head_y.parameters())
     transfer = _transfer_loss_fn(model, head_y, x_frames, y, cfg, kl_weight, free_nats)

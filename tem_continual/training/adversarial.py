@@ -25,7 +25,7 @@ from torch import nn
 from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import AdaptConfig
-from tem_continual.training.heads import ColourMappedHead
+from tem_continual.training.heads import ColourMappedHead, init_head
 
 
 class PatchDiscriminator(nn.Module):
@@ -113,7 +113,7 @@ def adversarial_loss_fn(
     return loss_fn
 
 
-def adversarial_head(model: TEM, cfg: AdaptConfig, init_head: Any, seed: int) -> nn.Module:
+def adversarial_head(model: TEM, cfg: AdaptConfig, seed: int) -> nn.Module:
     """Θ_Y for this method: colour maps around Θ_X (``head: colour``) or a whole head."""
     if cfg.head == "colour":
         return ColourMappedHead(model.head)

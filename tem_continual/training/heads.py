@@ -1,4 +1,5 @@
-"""Restricted parametrisations of a new head Θ_Y, each folding back into a plain ``Head``.
+"""A new head Θ_Y's starting point (:func:`init_head`) and its restricted parametrisations,
+each folding back into a plain ``Head``.
 
 A *colour-mapped head* keeps Θ_X's weights and learns only two 3x3 colour maps: C_in applied
 to the input pixels before f_X, and (C_out, b_out) applied to g_X's output before its sigmoid.
@@ -17,7 +18,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from tem_continual.models.tem import Head
+from tem_continual.errors import TemContinualError
+from tem_continual.models.tem import TEM, Head
 
 
 class _MappedEncoder(nn.Module):
@@ -91,3 +93,14 @@ class ColourMappedHead(nn.Module):
         for p in head.parameters():
             p.requires_grad_(True)
         return head
+
+
+def init_head(model: TEM, init: str, seed: int) -> Head:
+    """Θ_Y's starting point: a copy of Θ_X (``clone``) or a fresh random head (``random``)."""
+    if init == "clone":
+        return model.clone_head()
+    if init == "random":
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            return model.new_head()
+    raise TemContinualError(f"adapt.init: expected 'clone' or 'random', got {init!r}")
