@@ -22,6 +22,7 @@ TINY_ARCH = TEMArchitecture(TINY, n_actions=3, frame_size=16)
 PRELOAD = [
     "torch",
     "tem_continual.models.tem",
+    "tem_continual.models.checkpoint",
     "tem_continual.store",
     "alembic.command",
     "alembic.config",

@@ -29,6 +29,7 @@ def _frames(n: int, seed: int) -> torch.Tensor:
     return torch.randint(0, 256, (n, 32, 32, 3), dtype=torch.uint8, generator=g)
 
 
+@pytest.mark.slow
 def test_algorithm1_trains_only_the_new_head() -> None:
     model = _model()
     before = {k: v.clone() for k, v in model.state_dict().items()}
@@ -164,6 +165,7 @@ def test_dynamics_with_a_colour_head_changes_only_the_colour_foldable_layers() -
     assert changed == {"encoder.net.0.weight", "decoder.net.2.weight", "decoder.net.2.bias"}
 
 
+@pytest.mark.slow
 def test_adversarial_method_trains_only_the_head_and_is_deterministic() -> None:
     model = _model()
     before = {k: v.clone() for k, v in model.state_dict().items()}
@@ -188,6 +190,7 @@ def test_adversarial_method_trains_only_the_head_and_is_deterministic() -> None:
     assert not all(torch.equal(p, q) for p, q in pairs), "the adversarial term had no effect"
 
 
+@pytest.mark.slow
 def test_adversarial_colour_head_changes_only_the_colour_foldable_layers() -> None:
     model = _model()
     cfg = AdaptConfig(method="adversarial", head="colour", epochs=1, batch_size=4)

@@ -35,6 +35,7 @@ def protocol(tmp_path):
     return path
 
 
+@pytest.mark.slow
 def test_envs_show_writes_the_family_picture(tmp_path, protocol):
     out = tmp_path / "fig" / "family.png"
     result = CliRunner().invoke(
@@ -45,6 +46,7 @@ def test_envs_show_writes_the_family_picture(tmp_path, protocol):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_collect_caches_every_dataset_and_reuses_it(tmp_path, protocol):
     args = ["collect", str(protocol), "--cache-dir", str(tmp_path / "c"), "--quiet", "--json"]
     first = CliRunner().invoke(main, args)
@@ -61,6 +63,7 @@ def test_collect_caches_every_dataset_and_reuses_it(tmp_path, protocol):
     assert [r["sha256"] for r in second] == [r["sha256"] for r in rows]
 
 
+@pytest.mark.slow
 def test_collect_prints_a_table_by_default(tmp_path, protocol):
     result = CliRunner().invoke(
         main, ["collect", str(protocol), "--cache-dir", str(tmp_path / "c"), "--quiet"]

@@ -179,6 +179,7 @@ def test_every_command_has_help() -> None:
         assert r.exit_code == 0 and "Usage:" in r.stdout
 
 
+@pytest.mark.slow
 def test_the_console_script_runs_in_a_real_process(filled: StoreLocation) -> None:
     code = "from tem_continual.cli import main; main()"
     r = subprocess.run(

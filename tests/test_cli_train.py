@@ -58,6 +58,7 @@ def _protocol(tmp_path: Path) -> Path:
     return f
 
 
+@pytest.mark.slow
 def test_train_writes_curves_strip_metrics_and_both_models(tmp_path: Path, fake_data) -> None:
     out = tmp_path / "out"
     result = CliRunner().invoke(main, ["train", str(_protocol(tmp_path)), "--out", str(out),
@@ -77,6 +78,7 @@ def test_train_writes_curves_strip_metrics_and_both_models(tmp_path: Path, fake_
     assert oh.predict(obs, [0, 1]).shape == (2, SIZE, SIZE, 3)
 
 
+@pytest.mark.slow
 def test_reuse_loads_the_models_and_keeps_their_training_times(tmp_path, fake_data) -> None:
     out = tmp_path / "r"
     base = ["train", str(_protocol(tmp_path)), "--out", str(out), "--quiet"]
@@ -90,6 +92,7 @@ def test_reuse_loads_the_models_and_keeps_their_training_times(tmp_path, fake_da
     assert "oh_s" in metrics["wall_seconds"] and "c1_tem_over_oh" in metrics
 
 
+@pytest.mark.slow
 def test_train_on_a_named_target_with_one_model_uses_that_horizon(tmp_path, fake_data) -> None:
     out = tmp_path / "o"
     args = ["train", str(_protocol(tmp_path)), "--env", "other", "--models", "tem", "--out",
@@ -101,6 +104,7 @@ def test_train_on_a_named_target_with_one_model_uses_that_horizon(tmp_path, fake
     assert fake_data[0] == ("transitions", "other", 48, 1000)  # seed + 1000 * position
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_train_runs_on_real_vizdoom_frames(tmp_path: Path) -> None:
     pytest.importorskip("vizdoom")

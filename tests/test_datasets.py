@@ -63,6 +63,7 @@ def test_next_observation_is_the_following_observation_within_an_episode(d_t):
     assert not torch.equal(d_t.next_obs[29], d_t.obs[30])
 
 
+@pytest.mark.slow
 def test_collection_is_bit_identical_for_any_number_of_workers(d_t):
     again = collect_transitions(SOURCE, 70, 0, EXPLORE, progress=False, workers=1)
     assert _equal(d_t, again, TFIELDS)
@@ -80,6 +81,7 @@ def test_test_seeds_are_disjoint_from_training_seeds():
         collect_trajectories(SOURCE, 2, 4, 2**31 - 1, EXPLORE, progress=False)
 
 
+@pytest.mark.slow
 def test_replay_in_another_variant_gives_the_same_poses_and_other_frames():
     traj = collect_trajectories(SOURCE, 2, 6, 0, EXPLORE, progress=False)
     same = replay(SOURCE, traj.seeds, traj.actions)
@@ -150,6 +152,7 @@ def test_flipped_bytes_are_detected_by_the_content_hash(tmp_path):
         load_transitions(path)
 
 
+@pytest.mark.slow
 def test_corrupt_cache_is_collected_again_with_a_warning(tmp_path, d_t):
     path = _cached_file(tmp_path)
     path.write_bytes(b"garbage")
@@ -161,6 +164,7 @@ def test_corrupt_cache_is_collected_again_with_a_warning(tmp_path, d_t):
     assert load_transitions(path).meta["sha256"] == again.meta["sha256"]
 
 
+@pytest.mark.slow
 def test_cache_file_of_another_dataset_is_not_trusted(tmp_path):
     path = _cached_file(tmp_path)
     other = dataset_path(SOURCE, "transitions", 1, EXPLORE, tmp_path, count=70)

@@ -24,6 +24,8 @@ from tem_continual.models import TEM
 from tem_continual.protocol import protocol_from_mapping
 from tem_continual.trainers import OhTrainer
 
+pytestmark = pytest.mark.slow  # every test here runs Algorithm 2 for real, most in a subprocess
+
 HERE = Path(__file__).parent
 TINY = HERE / "protocols" / "tiny_run.yaml"
 

@@ -81,6 +81,7 @@ def _kill_writers(loc: StoreLocation, env: str, kills: int, rng: random.Random) 
     return reported
 
 
+@pytest.mark.slow
 def test_writers_killed_mid_save_leave_only_whole_versions(loc: StoreLocation) -> None:
     rng = random.Random(4)
     with loc.open() as s:  # the store exists; writers open it, save the core again, add heads
@@ -95,6 +96,7 @@ def test_writers_killed_mid_save_leave_only_whole_versions(loc: StoreLocation) -
         assert store.verify() == []
 
 
+@pytest.mark.slow
 def test_writers_killed_while_creating_a_store_leave_a_usable_store(tmp_path, loc) -> None:
     rng = random.Random(5)
     ctx = context()
@@ -118,6 +120,7 @@ def test_writers_killed_while_creating_a_store_leave_a_usable_store(tmp_path, lo
             assert same_tensors(store.load("a", v).head, tiny_head(k + 100))
 
 
+@pytest.mark.slow
 def test_two_writers_for_one_environment_get_distinct_versions(loc: StoreLocation) -> None:
     """Both also race to create the store and to save the same core first."""
     ctx = context()

@@ -155,6 +155,7 @@ def test_training_leaves_weights_contiguous_for_storage() -> None:
 # -- phase I, phase II ----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_phase1_lowers_the_abstractor_loss() -> None:
     model = tiny_tem()
     cfg = Phase1Config(epochs=8, batch_size=16, lr=3e-3)
@@ -162,6 +163,7 @@ def test_phase1_lowers_the_abstractor_loss() -> None:
     assert h.epochs[-1]["recon_mse"] < 0.5 * h.epochs[0]["recon_mse"]
 
 
+@pytest.mark.slow
 def test_phase1_trains_the_abstractor_and_not_the_predictor() -> None:
     model = tiny_tem()
     pred0, head0 = state(model.core.predictor), state(model.head)
@@ -170,6 +172,7 @@ def test_phase1_trains_the_abstractor_and_not_the_predictor() -> None:
     assert not all(torch.equal(v, state(model.head)[k]) for k, v in head0.items())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("unroll", [1, 3])
 def test_phase2_keeps_the_abstractor_bit_identical_and_trains_the_predictor(unroll: int) -> None:
     model = tiny_tem()
@@ -187,6 +190,7 @@ def test_phase2_keeps_the_abstractor_bit_identical_and_trains_the_predictor(unro
     assert all(p.requires_grad for p in model.parameters())  # flags restored
 
 
+@pytest.mark.slow
 def test_phase2_lowers_the_prediction_loss() -> None:
     model = tiny_tem()
     data = episodes()
@@ -197,6 +201,7 @@ def test_phase2_lowers_the_prediction_loss() -> None:
     assert h.epochs[-1]["loss"] < h.epochs[0]["loss"]
 
 
+@pytest.mark.slow
 def test_training_is_deterministic_for_a_seed() -> None:
     data = episodes(2)
     runs = []
@@ -235,6 +240,7 @@ def test_oh_rollout_feeds_back_quantised_predictions() -> None:
         torch.testing.assert_close(out[:, 1], quantize(model.step(first, a[:, 1])))
 
 
+@pytest.mark.slow
 def test_oh_curriculum_runs_every_stage_and_lowers_the_loss() -> None:
     torch.manual_seed(0)
     model = OhModel.build(TINY_OH, 3, SIZE)
@@ -243,6 +249,7 @@ def test_oh_curriculum_runs_every_stage_and_lowers_the_loss() -> None:
     assert hs[0].epochs[-1]["loss"] < hs[0].epochs[0]["loss"]
 
 
+@pytest.mark.slow
 def test_finetune_continues_from_the_given_model_with_the_finetune_stages() -> None:
     torch.manual_seed(0)
     model = OhModel.build(TINY_OH, 3, SIZE)
@@ -254,6 +261,7 @@ def test_finetune_continues_from_the_given_model_with_the_finetune_stages() -> N
     assert not all(torch.equal(v, state(model)[k]) for k, v in before.items())
 
 
+@pytest.mark.slow
 def test_a_small_finetune_budget_cycles_its_data_for_as_many_updates_as_a_large_one() -> None:
     torch.manual_seed(0)
     model = OhModel.build(TINY_OH, 3, SIZE)
