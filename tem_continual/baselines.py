@@ -16,9 +16,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 from tem_continual.data import Transitions
+from tem_continual.models import checkpoint
 from tem_continual.models.oh import OhModel
 from tem_continual.protocol import Protocol
-from tem_continual.trainers import OhTrainer, load_oh, save_oh
+from tem_continual.trainers import OhTrainer
 
 
 class BaselineChain:
@@ -43,13 +44,13 @@ class BaselineChain:
         return self.path("oh_full", env)
 
     def finetuned(self, i: int) -> OhModel:
-        return load_oh(self.finetuned_path(i))
+        return checkpoint.load(self.finetuned_path(i), OhModel)
 
     def source(self) -> OhModel:
         return self.finetuned(0)
 
     def oh_full(self, i: int, env: str) -> OhModel:
-        return load_oh(self.oh_full_path(i, env))
+        return checkpoint.load(self.oh_full_path(i, env), OhModel)
 
     # Training on first use; each returns the seconds it spent (0.0 when the file existed) ----
     def ensure_source(self, transitions: Transitions, seed: int) -> float:
@@ -77,5 +78,5 @@ class BaselineChain:
         t = time.perf_counter()
         model = train()
         seconds = round(time.perf_counter() - t, 3)
-        save_oh(model, path)
+        checkpoint.save(model, path)
         return seconds

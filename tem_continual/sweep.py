@@ -39,9 +39,10 @@ from tem_continual.evaluation.records import (
     to_json,
 )
 from tem_continual.evaluation.report import save_png
+from tem_continual.models import OhModel, checkpoint
 from tem_continual.runner import ContinualRunner
 from tem_continual.seeds import seed_for
-from tem_continual.trainers import TEMTrainer, load_oh, save_oh
+from tem_continual.trainers import TEMTrainer
 
 ZERO = ("paper", "colour", "adversarial")
 Phase = Literal["all", "tem", "oh", "assemble"]
@@ -124,14 +125,14 @@ class AdaptationSweep:
                 seed=seed_for("oh_budget", self.p.seed, budget=n),
                 samples_per_epoch=len(d_t),
             )
-            save_oh(oh, path)
+            checkpoint.save(oh, path)
         return path
 
     def oh_curve(self, env: str, d_t: Transitions, n: int, phase: Phase) -> OhCurve | None:
         path = self.out / "oh" / f"{env}-{n}.safetensors"
         if phase == "assemble" and not path.exists():
             return None
-        oh = load_oh(self.oh_model(env, d_t, n))
+        oh = checkpoint.load(self.oh_model(env, d_t, n), OhModel)
         src, test = self.runner.family.test(self.p.source.name), self.runner.family.test(env)
         s = Curve.of(score(oh, test.frames, test.actions))
         after = score(oh, src.frames, src.actions).one_step

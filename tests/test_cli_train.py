@@ -11,7 +11,7 @@ import yaml
 from click.testing import CliRunner
 
 from tem_continual.cli import main
-from tem_continual.single_env import load_model
+from tem_continual.models import OhModel, checkpoint
 
 SIZE = 16
 TINY = {
@@ -58,13 +58,13 @@ def _protocol(tmp_path: Path) -> Path:
     return f
 
 
+@pytest.mark.slow
 def test_train_writes_curves_strip_metrics_and_both_models(tmp_path: Path, fake_data) -> None:
     out = tmp_path / "out"
     result = CliRunner().invoke(main, ["train", str(_protocol(tmp_path)), "--out", str(out),
                                        "--quiet"])  # fmt: skip
     assert result.exit_code == 0, result.output
-    for name in ("metrics.json", "curves.png", "strip.png", "tem.safetensors", "tem.json",
-                 "oh.safetensors", "oh.json"):  # fmt: skip
+    for name in ("metrics.json", "curves.png", "strip.png", "tem.safetensors", "oh.safetensors"):
         assert (out / name).is_file(), name
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["models"]) == {"tem", "tem_latent", "oh", "copy_last_frame", "mean_image"}
@@ -74,9 +74,11 @@ def test_train_writes_curves_strip_metrics_and_both_models(tmp_path: Path, fake_
     assert fake_data[0][:2] == ("transitions", "source")
     assert fake_data[1][0] == "trajectories" and fake_data[1][3] == 4
     obs = np.zeros((SIZE, SIZE, 3), np.uint8)
-    assert load_model(out, "oh").predict(obs, [0, 1]).shape == (2, SIZE, SIZE, 3)
+    oh = checkpoint.load(out / "oh.safetensors", OhModel)
+    assert oh.predict(obs, [0, 1]).shape == (2, SIZE, SIZE, 3)
 
 
+@pytest.mark.slow
 def test_reuse_loads_the_models_and_keeps_their_training_times(tmp_path, fake_data) -> None:
     out = tmp_path / "r"
     base = ["train", str(_protocol(tmp_path)), "--out", str(out), "--quiet"]
@@ -90,6 +92,7 @@ def test_reuse_loads_the_models_and_keeps_their_training_times(tmp_path, fake_da
     assert "oh_s" in metrics["wall_seconds"] and "c1_tem_over_oh" in metrics
 
 
+@pytest.mark.slow
 def test_train_on_a_named_target_with_one_model_uses_that_horizon(tmp_path, fake_data) -> None:
     out = tmp_path / "o"
     args = ["train", str(_protocol(tmp_path)), "--env", "other", "--models", "tem", "--out",
@@ -101,6 +104,7 @@ def test_train_on_a_named_target_with_one_model_uses_that_horizon(tmp_path, fake
     assert fake_data[0] == ("transitions", "other", 48, 1000)  # seed + 1000 * position
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_train_runs_on_real_vizdoom_frames(tmp_path: Path) -> None:
     pytest.importorskip("vizdoom")
