@@ -33,6 +33,7 @@ from safetensors.torch import save
 
 from tem_continual.models.tem import TEM, Head, TEMArchitecture
 from tem_continual.protocol import ModelConfig, load_protocol
+from tem_continual.seeds import seed_torch
 from tem_continual.store import HeadStore
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,7 +83,7 @@ def time_loads(store: HeadStore, n_heads: int, samples: int, rng: random.Random)
 
 def head_and_model_bytes(protocol: Path, heads: int, tmp: Path) -> dict[str, int]:
     p = load_protocol(protocol)
-    torch.manual_seed(0)
+    seed_torch(0)
     model = TEM.build(p.model, n_actions=3, frame_size=p.data.frame_size)
     where = tmp / "sizes"
     with HeadStore(where) as store:
@@ -117,7 +118,7 @@ def main() -> None:
     args = ap.parse_args()
     counts = sorted(int(c) for c in args.counts.split(","))
     torch.set_num_threads(1)
-    torch.manual_seed(args.seed)
+    seed_torch(args.seed)
     rng = random.Random(args.seed)
     p50: dict[str, float] = {}
     p95: dict[str, float] = {}

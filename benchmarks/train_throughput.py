@@ -28,6 +28,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from tem_continual.models import TEM, OhModel
 from tem_continual.protocol import load_protocol
+from tem_continual.seeds import generator, seed_torch
 from tem_continual.training.baseline import multistep_loss_fn
 from tem_continual.training.loop import channels_last, only_trainable, train
 from tem_continual.training.phases import (
@@ -77,7 +78,7 @@ def timed(loss_fn, params, model, available: int, n: int, batch: int, lr: float,
 
 
 def synthetic(n: int, size: int, seed: int = 0) -> SimpleNamespace:
-    g = torch.Generator().manual_seed(seed)
+    g = generator(seed)
     frames = torch.randint(0, 256, (n + 1, size, size, 3), dtype=torch.uint8, generator=g)
     actions = torch.randint(0, N_ACTIONS, (n,), generator=g)
     return SimpleNamespace(obs=frames[:-1], next_obs=frames[1:], actions=actions, meta={})
@@ -94,7 +95,7 @@ def main() -> None:
     size = protocol.data.frame_size
     p1, p2 = protocol.training.phase1, protocol.training.phase2
     stage = protocol.baseline.curriculum[0]
-    torch.manual_seed(0)
+    seed_torch(0)
 
     gflops = matmul_gflops()
     print(f"float32 {2048}x{2048} matmul: {gflops:.1f} GFLOP/s on {args.threads} threads")

@@ -17,13 +17,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from tem_continual.errors import TemContinualError
 from tem_continual.evaluation.metrics import evaluate, unroll_as, unroll_predictions
 from tem_continual.evaluation.plots import error_curves_png, trajectory_strip_png
 from tem_continual.models import TEM, OhModel, checkpoint
 from tem_continual.protocol import EnvSpec, Protocol
+from tem_continual.seeds import seed_for, seed_torch
 from tem_continual.training.baseline import train_oh
 from tem_continual.training.phases import train_phase1, train_phase2
 
@@ -72,7 +72,7 @@ def train_and_evaluate(
             trained["tem"] = load_trained(out, "tem")
             _carry_over(previous, "tem", timings, histories)
         else:
-            torch.manual_seed(seed)
+            seed_torch(seed_for("tem_init", seed))
             tem = TEM.build(protocol.model, N_ACTIONS, size)
             split = tem.parameter_split()
             log(
@@ -80,13 +80,17 @@ def train_and_evaluate(
                 f"({split['head'] / split['total']:.1%}), core {split['core']:,}"
             )
             start = time.perf_counter()
-            h1 = train_phase1(tem, observations, protocol.training.phase1, seed=seed,
-                              progress=progress)  # fmt: skip
+            s1 = seed_for("phase1", seed)
+            h1 = train_phase1(
+                tem, observations, protocol.training.phase1, seed=s1, progress=progress
+            )
             timings["tem_phase1_s"] = time.perf_counter() - start
             log(f"phase I: {timings['tem_phase1_s']:.0f} s, last epoch {_fmt(h1.epochs[-1])}")
             start = time.perf_counter()
-            h2 = train_phase2(tem, transitions, protocol.training.phase2, seed=seed,
-                              progress=progress)  # fmt: skip
+            s2 = seed_for("phase2", seed)
+            h2 = train_phase2(
+                tem, transitions, protocol.training.phase2, seed=s2, progress=progress
+            )
             timings["tem_phase2_s"] = time.perf_counter() - start
             log(f"phase II: {timings['tem_phase2_s']:.0f} s, last epoch {_fmt(h2.epochs[-1])}")
             histories["tem"] = [h1.to_dict(), h2.to_dict()]
@@ -98,11 +102,12 @@ def train_and_evaluate(
             trained["oh"] = load_trained(out, "oh")
             _carry_over(previous, "oh", timings, histories)
         else:
-            torch.manual_seed(seed)
+            s_oh = seed_for("oh_source", seed)
+            seed_torch(s_oh)
             oh = OhModel.build(protocol.baseline, N_ACTIONS, size)
             log(f"Oh et al. baseline: {oh.parameter_count():,} parameters")
             start = time.perf_counter()
-            hs = train_oh(oh, transitions, protocol.baseline, seed=seed, progress=progress)
+            hs = train_oh(oh, transitions, protocol.baseline, seed=s_oh, progress=progress)
             timings["oh_s"] = time.perf_counter() - start
             for h in hs:
                 if h.epochs:

@@ -12,6 +12,7 @@ from click.testing import CliRunner
 
 from tem_continual.cli import main
 from tem_continual.models import OhModel, checkpoint
+from tem_continual.seeds import seed_for
 
 SIZE = 16
 TINY = {
@@ -101,7 +102,8 @@ def test_train_on_a_named_target_with_one_model_uses_that_horizon(tmp_path, fake
     assert result.exit_code == 0, result.output
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["horizon"] == 3 and "oh" not in metrics["models"]
-    assert fake_data[0] == ("transitions", "other", 48, 1000)  # seed + 1000 * position
+    explore = seed_for("explore", 0, env=1)  # the runner's stream for sequence position 1
+    assert fake_data[0] == ("transitions", "other", 48, explore)
 
 
 @pytest.mark.slow

@@ -21,6 +21,7 @@ import torch
 
 from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM
+from tem_continual.seeds import generator
 
 
 @torch.no_grad()
@@ -61,7 +62,7 @@ def alignment(
     zy = _encode(target, y)
     norm = zx.pow(2).sum().clamp_min(1e-12)
     latent = float((zy - zx).pow(2).sum() / norm)
-    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    perm = torch.randperm(n, generator=generator(seed))
     chance = float((zy - zx[perm]).pow(2).sum() / norm)
     translated = _translate(source, target, y)
     xf = to_float(x)

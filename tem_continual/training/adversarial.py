@@ -25,6 +25,8 @@ from torch import nn
 from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import AdaptConfig
+from tem_continual.seeds import generator as seeded_generator
+from tem_continual.seeds import seed_for, seed_torch
 from tem_continual.training.heads import ColourMappedHead, init_head
 
 
@@ -78,11 +80,11 @@ def adversarial_loss_fn(
     L_transfer plus the adversarial terms.
     """
     with torch.random.fork_rng():
-        torch.manual_seed(seed + 31)
+        seed_torch(seed_for("adversarial_init", seed))
         d_x, d_y = PatchDiscriminator(), PatchDiscriminator()
     d_params = [*d_x.parameters(), *d_y.parameters()]
     d_opt = torch.optim.Adam(d_params, lr=2e-4, betas=(0.5, 0.999))
-    generator = torch.Generator().manual_seed(seed + 37)
+    generator = seeded_generator(seed_for("adversarial_batches", seed))
 
     def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         # Images are float (n, 3, S, S) in [0, 1] throughout.

@@ -21,6 +21,7 @@ import torch
 from tem_continual.models.abstractor import reconstruction_error
 from tem_continual.models.oh import OhModel
 from tem_continual.protocol import BaselineConfig, CurriculumStage
+from tem_continual.seeds import seed_for
 from tem_continual.training.loop import History, LossFn, train
 from tem_continual.training.windows import (
     Windows,
@@ -90,7 +91,7 @@ def run_curriculum(
                 batch_size=stage.batch_size,
                 lr=stage.lr,
                 schedule=stage.schedule,
-                seed=seed + i,
+                seed=seed_for("curriculum_stage", seed, stage=i),
                 model=model,
                 desc=f"{desc} {stage.steps}-step",
                 progress=progress,

@@ -20,6 +20,7 @@ from torch.nn import functional as F
 
 from tem_continual.errors import TemContinualError
 from tem_continual.models.tem import TEM, Head
+from tem_continual.seeds import seed_torch
 
 
 class _MappedEncoder(nn.Module):
@@ -101,6 +102,6 @@ def init_head(model: TEM, init: str, seed: int) -> Head:
         return model.clone_head()
     if init == "random":
         with torch.random.fork_rng():
-            torch.manual_seed(seed)
+            seed_torch(seed)
             return model.new_head()
     raise TemContinualError(f"adapt.init: expected 'clone' or 'random', got {init!r}")

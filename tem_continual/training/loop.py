@@ -2,7 +2,7 @@
 
 A phase hands in what differs: a loss function of a minibatch of dataset indices, the trainable
 parameters, the number of samples, and the optimiser settings. The loop owns everything else:
-seeding (``torch.manual_seed`` for the model's own sampling, a seeded ``torch.Generator`` for
+seeding (seeds.py: the global generator for the model's own sampling, a private one for
 the shuffle, so a run is bit-for-bit repeatable on CPU for a seed and thread count), freezing
 every other parameter of the model for the run, Adam with a one-cycle or constant learning rate,
 a tqdm progress bar and the loss history.
@@ -22,6 +22,8 @@ from torch import nn
 from tqdm import tqdm
 
 from tem_continual.errors import TemContinualError
+from tem_continual.seeds import generator as seeded_generator
+from tem_continual.seeds import seed_torch
 
 LossFn = Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, float]]]
 """Maps a minibatch of sample indices (B,) to (scalar loss, named terms as floats for logging)."""
@@ -126,8 +128,8 @@ def train(
         return history
     if threads is not None:
         torch.set_num_threads(threads)
-    torch.manual_seed(seed)
-    generator = torch.Generator().manual_seed(seed)
+    seed_torch(seed)
+    generator = seeded_generator(seed)
     optimiser = torch.optim.Adam(params, lr=lr)
     per_epoch = math.ceil(n_samples / batch_size)
     total = epochs * per_epoch
