@@ -50,6 +50,7 @@ class StoreLocation:
     root: Path
 
     def open(self, **kwargs: Any) -> HeadStore:
+        kwargs.setdefault("create", True)  # the tests write into a fresh location
         return HeadStore(self.location, self.blob_dir, **kwargs)
 
     @property

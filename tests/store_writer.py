@@ -60,7 +60,7 @@ def writer(
     each save_head returned (so after its commit). Killed at any moment by the tests.
     """
     torch.set_num_threads(1)
-    store = HeadStore(location, blob_dir)
+    store = HeadStore(location, blob_dir, create=True)
     core_id = store.save_core(tiny_model(0), key="writer")
     if barrier is not None:
         barrier.wait()

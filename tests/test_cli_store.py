@@ -153,9 +153,9 @@ def test_store_upgrade_migrates_an_old_store(filled: StoreLocation) -> None:
     old = run("ls", *filled.cli_args())
     assert old.exit_code == 1 and "tem-continual store upgrade" in old.stderr
     r = run("store", "upgrade", *filled.cli_args())
-    assert r.exit_code == 0 and "from schema version 1 to 2" in r.stdout
+    assert r.exit_code == 0 and "from schema version 1 to 3" in r.stdout
     assert run("ls", *filled.cli_args()).exit_code == 0
-    assert "is at schema version 2" in run("store", "upgrade", *filled.cli_args()).stdout
+    assert "is at schema version 3" in run("store", "upgrade", *filled.cli_args()).stdout
 
 
 def test_a_missing_store_exits_1_and_creates_nothing(tmp_path: Path) -> None:
@@ -166,7 +166,7 @@ def test_a_missing_store_exits_1_and_creates_nothing(tmp_path: Path) -> None:
 
 
 def test_the_default_store_comes_from_the_environment(tmp_path: Path, monkeypatch) -> None:
-    with HeadStore(tmp_path / "env-store") as s:
+    with HeadStore(tmp_path / "env-store", create=True) as s:
         s.save_core(tiny_model(0))
         s.save_head("x", tiny_model(0))
     monkeypatch.setenv("TEM_CONTINUAL_STORE", str(tmp_path / "env-store"))
@@ -201,7 +201,7 @@ def test_the_console_script_runs_in_a_real_process(filled: StoreLocation) -> Non
 @pytest.fixture(scope="module")
 def cli_store(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("cli") / "store"
-    with HeadStore(root) as s:
+    with HeadStore(root, create=True) as s:
         core_id = s.save_core(tiny_model(0))
         s.save_head("a", tiny_head(0), core_id)
         s.save_head("a", tiny_head(1), core_id)

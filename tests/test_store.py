@@ -94,7 +94,7 @@ def test_loaded_model_is_in_eval_mode_with_a_frozen_core(store: HeadStore, model
 def test_load_on_the_class_opens_the_default_store(tmp_path: Path, monkeypatch, model) -> None:
     monkeypatch.setenv("TEM_CONTINUAL_STORE", str(tmp_path / "default"))
     monkeypatch.setattr(HeadStore, "_defaults", {})
-    with HeadStore() as s:
+    with HeadStore(create=True) as s:
         s.save_core(model)
         s.save_head("target2", model)
     loaded = HeadStore.load("target2")
@@ -140,10 +140,17 @@ def test_saving_the_same_core_twice_stores_it_once(store: HeadStore, loc, model)
     assert len(list(loc.blobs.rglob("*.safetensors"))) == 1
 
 
-def test_the_same_head_is_written_to_the_same_file(store: HeadStore, model) -> None:
+def test_each_version_has_its_own_file_naming_its_row(store: HeadStore, model) -> None:
     core_id = store.save_core(model)
-    files = {store.show("a", store.save_head("a", tiny_head(1), core_id)).file for _ in range(5)}
-    assert len(files) == 1
+    versions = [store.save_head("a", tiny_head(1), core_id) for _ in range(3)]
+    infos = [store.show("a", v) for v in versions]
+    assert len({i.file for i in infos}) == 3
+    for v, info in zip(versions, infos, strict=True):
+        with safe_open(info.file, "pt") as f:
+            meta = json.loads(f.metadata()["tem-continual"])
+        assert (meta["env"], meta["version"], meta["core_id"]) == ("a", v, core_id)
+        assert len(meta["row_digest"]) == 64
+        assert same_tensors(store.load("a", v).head, tiny_head(1))
 
 
 def test_core_id_is_a_sha256_that_changes_with_any_weight(store: HeadStore, model) -> None:
@@ -449,7 +456,7 @@ def test_files_load_with_plain_safetensors_load_file(store: HeadStore, model) ->
 
 
 def test_the_database_opens_with_the_sqlite3_shell(tmp_path: Path, model) -> None:
-    with HeadStore(tmp_path / "s") as s:
+    with HeadStore(tmp_path / "s", create=True) as s:
         s.save_core(model)
         s.save_head("target2", model)
     path = tmp_path / "s" / "store.db"
@@ -465,7 +472,7 @@ def test_the_database_opens_with_the_sqlite3_shell(tmp_path: Path, model) -> Non
 
 
 def test_sqlite_connections_use_wal_a_busy_timeout_and_foreign_keys(tmp_path, model) -> None:
-    with HeadStore(tmp_path / "s") as s, s._engine.connect() as conn:
+    with HeadStore(tmp_path / "s", create=True) as s, s._engine.connect() as conn:
         assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
         assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() >= 10_000
@@ -547,7 +554,7 @@ def test_an_old_store_says_how_to_upgrade_and_upgrades_keeping_its_heads(loc, mo
         s.save_core(model)
         s.save_head("a", model)
     _downgrade(loc, "0001")
-    with pytest.raises(SchemaVersionError, match=r"schema version 1.*needs 2.*store upgrade"):
+    with pytest.raises(SchemaVersionError, match=r"schema version 1.*needs 3.*store upgrade"):
         loc.open()
     with loc.open(upgrade=True) as s:
         assert s.upgraded_from == 1
@@ -584,8 +591,8 @@ def test_the_migrated_database_matches_the_declared_tables(loc: StoreLocation) -
 def test_schema_version_table_records_each_migration(store: HeadStore) -> None:
     with store._engine.connect() as conn:
         rows = conn.execute(text("SELECT version, revision FROM schema_version")).all()
-    assert [tuple(r) for r in rows] == [(1, "0001"), (2, "0002")]
-    assert store.schema_version == SCHEMA_VERSION == 2
+    assert [tuple(r) for r in rows] == [(1, "0001"), (2, "0002"), (3, "0003")]
+    assert store.schema_version == SCHEMA_VERSION == 3
 
 
 # Properties ---------------------------------------------------------------------------
@@ -594,7 +601,7 @@ def test_schema_version_table_records_each_migration(store: HeadStore) -> None:
 @pytest.fixture(scope="module")
 def shared_store(tmp_path_factory):
     root = tmp_path_factory.mktemp("names")
-    s = HeadStore(root / "store")
+    s = HeadStore(root / "store", create=True)
     core_id = s.save_core(tiny_model(0))
     yield s, core_id, root
     s.close()
@@ -653,12 +660,12 @@ def test_any_location_either_opens_or_raises_a_store_error(location: str) -> Non
 def test_the_class_level_store_follows_a_replaced_database(tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("TEM_CONTINUAL_STORE", str(tmp_path / "s"))
     monkeypatch.setattr(HeadStore, "_defaults", {})
-    with HeadStore() as s:
+    with HeadStore(create=True) as s:
         s.save_core(tiny_model(0))
         s.save_head("a", tiny_model(0))
     assert same_tensors(HeadStore.load("a"), tiny_model(0))
     shutil.rmtree(tmp_path / "s")
-    with HeadStore() as s:
+    with HeadStore(create=True) as s:
         s.save_core(tiny_model(1))
         s.save_head("a", tiny_model(1))
     assert same_tensors(HeadStore.load("a"), tiny_model(1))

@@ -233,7 +233,7 @@ def _url(store: HeadStore) -> str:
 def _point_version_at(store: HeadStore, data: bytes, env: str = "target2", v: int = 2) -> None:
     """Replace a version's file by ``data``, recording its hash, as a bad writer would."""
     sha, size = store.blobs.put(data)
-    with store._engine.begin() as conn:
+    with store._writer().begin() as conn:
         conn.execute(
             update(heads)
             .where(heads.c.env == env, heads.c.version == v)

@@ -135,9 +135,39 @@ def tensor_digest(data: bytes, architecture_json: str) -> str:
 
 
 #: The one safetensors metadata key the store writes: a JSON object (format, core_id,
-#: architecture, and env for heads). One key, because safetensors writes several metadata keys
-#: in no fixed order, and a blob's name must be the same for the same tensors.
+#: architecture; for heads also env, version and row_digest, the digest of the catalogue row
+#: the file belongs to). One key, because safetensors writes several metadata keys in no fixed
+#: order, and a blob's name must be the same for the same tensors.
 META_KEY = "tem-continual"
+
+
+def head_info(
+    core_id: str, architecture: Any, env: str, version: int, row_digest: str
+) -> dict[str, Any]:
+    """The metadata of a head's file: the format and the row (env, version, digest) it is for."""
+    return {
+        "format": "tem-continual/head",
+        "core_id": core_id,
+        "architecture": architecture,
+        "env": env,
+        "version": version,
+        "row_digest": row_digest,
+    }
+
+
+def owner_problem(info: Mapping[str, Any], env: str, version: int, row_digest: str) -> str | None:
+    """Why a head file's metadata does not name the row (env, version, digest), or None.
+
+    Files written before schema 3 name their environment and core but no version or digest;
+    what they do name must match.
+    """
+    if info.get("env") != env:
+        return f"file belongs to environment {info.get('env')!r}, not to {env!r}"
+    if "version" in info and info["version"] != version:
+        return f"file belongs to version {info['version']!r} of {env!r}, not to {version}"
+    if "row_digest" in info and info["row_digest"] != row_digest:
+        return "file names another row (its row_digest differs from the version's)"
+    return None
 
 
 def encode(tensors: Mapping[str, Any], info: Mapping[str, Any]) -> bytes:
@@ -214,30 +244,39 @@ class BlobDir:
         _fsync_dir(shard)
         return sha, len(data)
 
-    def read(self, sha: str, size: int, what: str) -> bytes:
-        """The verified bytes of a blob; ``what`` names its owner in errors (env and version)."""
+    def fetch(self, sha: str, size: int) -> tuple[bytes, str | None]:
+        """(bytes, None) for an intact blob, else (b"", what is wrong): the one blob check."""
+        if not is_sha256(sha):
+            return b"", f"recorded sha256 {str(sha)[:80]!r} is malformed"
         path = self.path(sha)
         try:
             data = path.read_bytes()
         except FileNotFoundError:
-            raise IntegrityError(f"{what}: file {path} is missing") from None
+            return b"", "missing"
         except OSError as exc:
-            raise IntegrityError(f"{what}: file {path} cannot be read ({exc})") from None
+            return b"", f"cannot be read ({exc})"
         problem = check_bytes(data, sha, size)
+        return (b"", problem) if problem else (data, None)
+
+    def read(self, sha: str, size: int, what: str) -> bytes:
+        """The verified bytes of a blob; ``what`` names its owner in errors (env and version)."""
+        data, problem = self.fetch(sha, size)
         if problem:
-            raise IntegrityError(f"{what}: file {path}: {problem}")
+            shown = self.path(sha) if is_sha256(sha) else "(none)"
+            raise IntegrityError(f"{what}: file {shown}: {problem}")
         return data
 
     def problem(self, sha: str, size: int) -> str | None:
         """What is wrong with a stored blob, or None when it is present and intact."""
-        path = self.path(sha)
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError:
-            return "missing"
-        except OSError as exc:
-            return f"cannot be read ({exc})"
-        return check_bytes(data, sha, size)
+        return self.fetch(sha, size)[1]
+
+    def temporaries(self) -> Iterator[Path]:
+        """Leftover temporary files of interrupted writes (harmless; ``clean`` removes them)."""
+        if not self.root.is_dir():
+            return
+        for shard in sorted(self.root.iterdir()):
+            if shard.is_dir():
+                yield from sorted(shard.glob(f".*{TMP_SUFFIX}"))
 
     def files(self) -> Iterator[Path]:
         """Every finished blob file (temporary leftovers of interrupted writes excluded)."""

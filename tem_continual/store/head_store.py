@@ -36,8 +36,9 @@ from tem_continual.errors import (
     TemContinualError,
 )
 from tem_continual.names import check_name
-from tem_continual.store import blobs, db
+from tem_continual.store import blobs, db, digests
 from tem_continual.store.schema import SCHEMA_VERSION, core_keys, cores, environments, heads
+from tem_continual.store.urls import mask_secrets
 from tem_continual.typed import field, from_mapping
 
 if TYPE_CHECKING:
@@ -49,6 +50,11 @@ DEFAULT_LOCATION = "store"
 DB_FILE = "store.db"
 BLOB_DIR = "blobs"
 _LIST_LIMIT = 20
+#: Versions are 32-bit integers in the database (PostgreSQL's INTEGER).
+MAX_VERSION = 2**31 - 1
+#: ``clean`` removes orphan blobs and temporary files only when older than this (a writer
+#: puts its file before committing its row, so a younger orphan may be about to be named).
+CLEAN_MIN_AGE_S = 600.0
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -128,9 +134,13 @@ class HeadInfo:
     blob_sha256: str
     blob_size: int
     file: str
+    #: What is wrong with the row (unreadable JSON, a digest that does not match); show(...,
+    #: strict=False) reports a damaged row so instead of raising.
+    problems: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
+        d["problems"] = list(self.problems)
         d["parent"] = (
             None if self.parent is None else {"env": self.parent[0], "version": self.parent[1]}
         )
@@ -156,27 +166,44 @@ class EnvironmentInfo:
     head_params: int | None
     latest_metrics: dict[str, Any]
     created_at: str
+    #: Damaged rows of this environment, one line each (the rest of the listing is still true).
+    problems: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        d["problems"] = list(self.problems)
+        return d
 
 
 @dataclass(frozen=True)
 class Problem:
-    """One thing ``verify`` found wrong; ``str()`` is the line the CLI prints."""
+    """One thing ``verify`` found wrong; ``str()`` is the line the CLI prints.
+
+    ``table`` is set for a problem of a catalogue row (``file`` is then the database), unset
+    for a problem of a blob file; ``key`` names a core key or the database check concerned.
+    """
 
     file: str
     reason: str
     env: str | None = None
     version: int | None = None
     core_id: str | None = None
+    table: str | None = None
+    key: str | None = None
 
     def __str__(self) -> str:
         if self.env is not None:
-            who = f"environment {self.env!r} version {self.version}"
-        else:
+            who = f"environment {self.env!r}" + (
+                f" version {self.version}" if self.version is not None else ""
+            )
+        elif self.key is not None and self.table == "core_keys":
+            who = f"core key {self.key!r} of core {self.core_id}"
+        elif self.core_id is not None:
             who = f"core {self.core_id}"
-        return f"{who}: file {self.file}: {self.reason}"
+        else:
+            who = "store"
+        where = f"table {self.table} in {self.file}" if self.table else f"file {self.file}"
+        return f"{who}: {where}: {self.reason}"
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "message": str(self)}
@@ -200,6 +227,34 @@ def _loads(text: str | None) -> Any:
     return None if text is None else json.loads(text)
 
 
+def _json_problem(value: Any, column: str, *, nullable: bool = False) -> str | None:
+    """What is wrong with a JSON-object column's text, or None (the one JSON column check)."""
+    if value is None and nullable:
+        return None
+    if not isinstance(value, str):
+        return f"column {column} is {type(value).__name__}, not JSON text"
+    try:
+        parsed = json.loads(value)
+    except (ValueError, RecursionError) as exc:
+        return f"column {column} is not valid JSON ({_short(str(exc))})"
+    if not isinstance(parsed, dict):
+        return f"column {column} is not a JSON object"
+    return None
+
+
+def _json_or(value: Any, default: Any) -> Any:
+    """A JSON column's value, or ``default`` when it is damaged (the problem is reported)."""
+    try:
+        parsed = json.loads(value)
+    except (TypeError, ValueError, RecursionError):
+        return default
+    return parsed if isinstance(parsed, dict) else default
+
+
+def _short(text: str, limit: int = 120) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _listing(items: builtins.list[str], limit: int = _LIST_LIMIT) -> str:
     if not items:
         return "none"
@@ -208,8 +263,13 @@ def _listing(items: builtins.list[str], limit: int = _LIST_LIMIT) -> str:
 
 
 def _check_version(version: object, what: str = "version") -> int:
-    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
-        raise StoreError(f"{what}: expected a positive integer, got {version!r}")
+    if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= MAX_VERSION:
+        shown: Any = version
+        if isinstance(version, int) and abs(version) > 10**20:
+            shown = f"an integer of {version.bit_length()} bits"
+        elif not isinstance(version, int):
+            shown = _short(repr(version), 60)
+        raise StoreError(f"{what}: expected an integer from 1 to {MAX_VERSION}, got {shown}")
     return version
 
 
@@ -223,10 +283,12 @@ def _guarded(method: F) -> F:
         except TemContinualError:
             raise
         except sa_exc.SQLAlchemyError as exc:
-            detail = getattr(exc, "orig", None) or exc
+            detail = mask_secrets(str(getattr(exc, "orig", None) or exc))
+            if "readonly database" in detail or "read-only" in detail:
+                detail += " (the store is read-only for this user; reading works, writing not)"
             raise StoreError(f"store {self.location}: database error: {detail}") from exc
         except OSError as exc:
-            raise StoreError(f"store {self.location}: {exc}") from exc
+            raise StoreError(f"store {self.location}: {mask_secrets(str(exc))}") from exc
 
     return wrapper  # type: ignore[return-value]
 
@@ -372,10 +434,14 @@ class HeadStore:
     """Cores and versioned heads in a database (SQLite or any SQLAlchemy URL) plus blob files.
 
     ``location``: a directory (``store.db`` and ``blobs/`` inside it) or a SQLAlchemy URL, then
-    with ``blob_dir``. Default: ``$TEM_CONTINUAL_STORE``, else ``./store``. ``create=False``
-    refuses a location that holds no store yet instead of creating one; ``upgrade=True``
-    migrates an older schema on open (otherwise an older store raises SchemaVersionError that
-    says how to upgrade it).
+    with ``blob_dir``. Default: ``$TEM_CONTINUAL_STORE``, else ``./store``. A location that
+    holds no store yet raises NotFoundError and nothing is created, unless ``create=True`` (what
+    writers such as ``tem-continual run`` ask for); ``upgrade=True`` migrates an older schema on
+    open (otherwise an older store raises SchemaVersionError that says how to upgrade it).
+
+    Reading never writes: the catalogue is read through a read-only connection, so a store
+    owned by another user (or on a read-only file system) reads as its owner's does; the
+    read-write connection is opened on the first write.
 
     A store instance caches each core it has loaded: after the first ``load`` only the head's
     blob is read, and models loaded from one store share one frozen core module.
@@ -389,7 +455,7 @@ class HeadStore:
         location: str | os.PathLike[str] | None = None,
         blob_dir: str | os.PathLike[str] | None = None,
         *,
-        create: bool = True,
+        create: bool = False,
         upgrade: bool = False,
     ) -> None:
         loc = self._resolve(location)
@@ -397,10 +463,10 @@ class HeadStore:
             url = db.parse_url(loc)
             if blob_dir is None:
                 raise StoreError(
-                    f"store {url.render_as_string(hide_password=True)}: a database URL needs "
+                    f"store {db.display(url)}: a database URL needs "
                     "blob_dir, the directory (shared by every machine) holding the tensor files"
                 )
-            self.location = url.render_as_string(hide_password=True)
+            self.location = db.display(url)
             self.directory: Path | None = None
         else:
             self.directory = Path(loc)
@@ -422,19 +488,58 @@ class HeadStore:
         self.blobs = blobs.BlobDir(
             Path(blob_dir) if blob_dir is not None else self.directory / BLOB_DIR  # type: ignore[operator]
         )
-        self._engine = db.make_engine(url)
+        self._url = url
+        self._db_name = str(path) if self.directory is not None else self.location
         self._cores: dict[str, Any] = {}
         self._lock = threading.Lock()
+        self._read_write: Any = None
+        self._engine: Any = None
         try:
+            if create:
+                self._create_database_file()
+            self._engine = self._open_reader()
             #: None if the schema was current on open, else the schema version found (0: new)
             self.upgraded_from = self._ensure_schema(create=create, upgrade=upgrade)
         except BaseException:
-            self._engine.dispose()
+            self.close()
             raise
 
     @_guarded
+    def _open_reader(self) -> Any:
+        sqlite = self._url.get_backend_name() == "sqlite"
+        if not sqlite:
+            return self._writer()  # one engine; PostgreSQL permissions decide
+        try:
+            return db.make_engine(self._url, readonly=True)
+        except NotFoundError:
+            raise NotFoundError(
+                f"no store at {self.location} (no database there); save a core and heads into "
+                f"it first, or choose another location (--store or ${ENV_VAR})"
+            ) from None
+
+    @_guarded
+    def _create_database_file(self) -> None:
+        """SQLite creates a missing database file on the read-write connection (writers only)."""
+        if self._url.get_backend_name() != "sqlite" or db._is_memory(self._url):
+            return
+        if not Path(str(self._url.database)).exists():
+            with self._writer().connect():
+                pass
+
+    def _writer(self) -> Any:
+        """The read-write engine, opened on first use (reading stores never open one)."""
+        if self._read_write is None:
+            if self._url.get_backend_name() == "sqlite" and db._is_memory(self._url):
+                self._read_write = self._engine or db.make_engine(self._url)
+            else:
+                self._read_write = db.make_engine(self._url)
+        return self._read_write
+
+    @_guarded
     def _ensure_schema(self, *, create: bool, upgrade: bool) -> int | None:
-        return db.ensure_schema(self._engine, self.location, create=create, upgrade=upgrade)
+        return db.ensure_schema(
+            self._engine, self.location, create=create, upgrade=upgrade, writer=self._writer
+        )
 
     @staticmethod
     def _resolve(location: str | os.PathLike[str] | None) -> str:
@@ -467,14 +572,15 @@ class HeadStore:
         with cls._defaults_lock:
             store = cls._defaults.get(key)
             if store is None:
-                store = cls(loc, create=False)
+                store = cls(loc)
                 for old in [k for k in cls._defaults if k.split("\0")[0] == key.split("\0")[0]]:
                     cls._defaults.pop(old).close()  # the database file was replaced
                 cls._defaults[key] = store
             return store
 
     def close(self) -> None:
-        self._engine.dispose()
+        for engine in {id(e): e for e in (self._engine, self._read_write) if e}.values():
+            engine.dispose()
 
     def __enter__(self) -> HeadStore:
         return self
@@ -549,7 +655,7 @@ class HeadStore:
         sha, size = self.blobs.put(data)
         header, _, _ = blobs.parse_header(data)
         now = _now()
-        with db.write(self._engine) as conn:
+        with db.write(self._writer()) as conn:
             _insert_ignore(
                 conn,
                 cores,
@@ -563,17 +669,26 @@ class HeadStore:
                     "tags": "{}",
                 },
             )
-            row = conn.execute(
-                select(cores.c.tags).where(cores.c.id == core_id).with_for_update()
-            ).one()
-            merged = {**json.loads(row.tags), **(tags or {})}
-            conn.execute(
-                update(cores)
-                .where(cores.c.id == core_id)
-                .values(tags=_dumps(merged, "tags"), blob_sha256=sha, blob_size=size)
-            )
+            row = conn.execute(select(cores).where(cores.c.id == core_id).with_for_update()).one()
+            problems = _row_problems("cores", row)
+            if problems and row.row_digest is not None:
+                raise IntegrityError(
+                    f"save_core: core {core_id}: its row in {self._db_name} is damaged "
+                    f"({problems[0]}); run tem-continual verify"
+                )
+            merged = {**_json_or(row.tags, {}), **(tags or {})}
+            values = {
+                **row._mapping,
+                "tags": _dumps(merged, "tags"),
+                "blob_sha256": sha,
+                "blob_size": size,
+            }
+            values["row_digest"] = digests.digest("cores", values)
+            conn.execute(update(cores).where(cores.c.id == core_id).values(**values))
             if key is not None:
-                _insert_ignore(conn, core_keys, {"key": key, "core_id": core_id, "created_at": now})
+                kv = {"key": key, "core_id": core_id, "created_at": now}
+                kv["row_digest"] = digests.digest("core_keys", kv)
+                _insert_ignore(conn, core_keys, kv)
         return core_id
 
     @_guarded
@@ -601,7 +716,7 @@ class HeadStore:
             for row in conn.execute(q):
                 if want_arch is not None and row.architecture != want_arch:
                     continue
-                have = json.loads(row.tags)
+                have = _json_or(row.tags, {})
                 if tags and any(have.get(k, object()) != v for k, v in tags.items()):
                     continue
                 return row.id
@@ -614,6 +729,13 @@ class HeadStore:
             for k in conn.execute(select(core_keys).order_by(core_keys.c.created_at)):
                 keys.setdefault(k.core_id, []).append(k.key)
             rows = conn.execute(select(cores).order_by(cores.c.created_at)).all()
+        for r in rows:
+            problems = _row_problems("cores", r)
+            if problems:
+                raise IntegrityError(
+                    f"core {r.id}: table cores in {self._db_name}: {problems[0]}; "
+                    "run tem-continual verify"
+                )
         return [
             CoreInfo(
                 id=r.id,
@@ -648,20 +770,12 @@ class HeadStore:
                 + f"; cores: {_listing(known)}"
             )
         what = f"core {core_id}" + (f" (needed by {needed_by})" if needed_by else "")
-        data = self.blobs.read(row.blob_sha256, row.blob_size, what)
-        path = self.blobs.path(row.blob_sha256)
-        try:
-            header, _, _ = blobs.parse_header(data)
-            digest = blobs.tensor_digest(data, row.architecture)
-        except blobs.BadFile as exc:
-            raise IntegrityError(f"{what}: file {path}: not a safetensors file ({exc})") from None
-        if digest != core_id:
-            raise IntegrityError(
-                f"{what}: file {path}: its tensors hash to {digest}, not to the core's id"
-            )
-        problem = _fit(_expected("core", row.architecture), header)
-        if problem:
-            raise IntegrityError(f"{what}: file {path} does not match its architecture: {problem}")
+        problems = _row_problems("cores", row)
+        if problems:
+            raise IntegrityError(f"{what}: table cores in {self._db_name}: {problems[0]}")
+        data, finding = self._core_blob(row)
+        if finding is not None:
+            raise IntegrityError(f"{what}: file {self._file(row.blob_sha256)}: {finding.reason}")
         core = _build("core", row.architecture, blobs.decode(data))
         core.eval()
         core.requires_grad_(False)
@@ -730,61 +844,57 @@ class HeadStore:
                 "save the model's core with save_core, or pass its id"
             )
         tensors = head.state_dict()
-        data = blobs.encode(
-            tensors,
-            {
-                "format": "tem-continual/head",
-                "core_id": core_id,
-                "architecture": json.loads(arch_json),
-                "env": env,
-            },
-        )
         problem = _fit(_expected("head", arch_json), _header_of_tensors(tensors))
         if problem:
-            head_id = blobs.tensor_digest(data, arch_json)
+            head_id = blobs.tensor_digest(blobs.encode(tensors, {}), arch_json)
             raise CoreMismatchError(
                 f"save_head {env!r}: head {head_id} does not fit core {core_id}: {problem}"
             )
-        header, _, _ = blobs.parse_header(data)
-        sha, size = self.blobs.put(data)
-        with db.write(self._engine) as conn:
+        n_params = _n_params(_header_of_tensors(tensors))
+        with db.write(self._writer()) as conn:
             now = _now()
-            _insert_ignore(conn, environments, {"name": env, "next_version": 1, "created_at": now})
+            env_row = {"name": env, "next_version": 1, "created_at": now}
+            env_row["row_digest"] = digests.digest("environments", env_row)
+            _insert_ignore(conn, environments, env_row)
             if parent_key is not None:
                 self._head_row(conn, *parent_key, include_deleted=True, what="parent")
             counter = conn.execute(
-                select(environments.c.next_version)
-                .where(environments.c.name == env)
-                .with_for_update()
-            ).scalar_one()
+                select(environments).where(environments.c.name == env).with_for_update()
+            ).one()
             highest = conn.execute(
                 select(func.max(heads.c.version)).where(heads.c.env == env)
             ).scalar()
-            version = max(counter, (highest or 0) + 1)
+            version = max(counter.next_version, (highest or 0) + 1)
+            if version > MAX_VERSION:
+                raise StoreError(f"save_head {env!r}: no version numbers left ({MAX_VERSION})")
+            env_values = {**counter._mapping, "next_version": version + 1}
+            env_values["row_digest"] = digests.digest("environments", env_values)
             conn.execute(
-                update(environments)
-                .where(environments.c.name == env)
-                .values(next_version=version + 1)
+                update(environments).where(environments.c.name == env).values(**env_values)
             )
-            conn.execute(
-                insert(heads).values(
-                    env=env,
-                    version=version,
-                    core_id=core_id,
-                    architecture=arch_json,
-                    created_at=now,
-                    protocol_name=protocol_name,
-                    protocol=protocol_json,
-                    provenance=prov_json,
-                    parent_env=parent_key[0] if parent_key else None,
-                    parent_version=parent_key[1] if parent_key else None,
-                    metrics=metrics_json,
-                    deleted=False,
-                    blob_sha256=sha,
-                    blob_size=size,
-                    n_params=_n_params(header),
-                )
-            )
+            values: dict[str, Any] = {
+                "env": env,
+                "version": version,
+                "core_id": core_id,
+                "architecture": arch_json,
+                "created_at": now,
+                "protocol_name": protocol_name,
+                "protocol": protocol_json,
+                "provenance": prov_json,
+                "parent_env": parent_key[0] if parent_key else None,
+                "parent_version": parent_key[1] if parent_key else None,
+                "n_params": n_params,
+            }
+            values["row_digest"] = digests.digest("heads", values)
+            values.update(metrics=metrics_json, deleted=False, deleted_at=None)
+            values["state_digest"] = digests.state_digest(values)
+            # The file names its row (env, version, row digest), so it is written here, once
+            # the version is allocated, and before the row is committed: a crash in between
+            # leaves an orphan file that nothing refers to.
+            arch = json.loads(arch_json)
+            info = blobs.head_info(core_id, arch, env, version, values["row_digest"])
+            sha, size = self.blobs.put(blobs.encode(tensors, info))
+            conn.execute(insert(heads).values(**values, blob_sha256=sha, blob_size=size))
         return version
 
     @staticmethod
@@ -905,25 +1015,73 @@ class HeadStore:
             f"environments: {_listing(names)}"
         )
 
-    def _load_head(self, row: Any) -> Head:
-        who = f"environment {row.env!r} version {row.version}"
-        data = self.blobs.read(row.blob_sha256, row.blob_size, who)
-        path = self.blobs.path(row.blob_sha256)
+    # The checks (one copy each: loading raises what verify reports) -----------------
+
+    def _file(self, sha: Any) -> str:
+        return str(self.blobs.path(sha)) if blobs.is_sha256(sha) else "(no file: bad sha256)"
+
+    def _core_blob(self, row: Any) -> tuple[bytes, _Finding | None]:
+        """A core's file bytes, or what is wrong: present, intact, hashes to its id, fits."""
+        data, reason = self.blobs.fetch(row.blob_sha256, row.blob_size)
+        if reason:
+            return b"", _Finding(reason)
+        try:
+            header, _, _ = blobs.parse_header(data)
+            digest = blobs.tensor_digest(data, row.architecture)
+        except blobs.BadFile as exc:
+            return b"", _Finding(f"not a safetensors file ({exc})")
+        if digest != row.id:
+            return b"", _Finding(f"its tensors hash to {digest}, not to the core's id")
+        try:
+            problem = _fit(_expected("core", row.architecture), header)
+        except (TemContinualError, ValueError, TypeError) as exc:
+            return b"", _Finding(f"architecture unreadable ({_short(str(exc))})")
+        if problem:
+            return b"", _Finding(f"does not match the core's architecture: {problem}")
+        return data, None
+
+    def _head_blob(self, row: Any) -> tuple[bytes, _Finding | None]:
+        """A head's file bytes, or what is wrong: present, intact, names its row, fits its core."""
+        data, reason = self.blobs.fetch(row.blob_sha256, row.blob_size)
+        if reason:
+            return b"", _Finding(reason)
         try:
             header, meta, _ = blobs.parse_header(data)
         except blobs.BadFile as exc:
-            raise IntegrityError(f"{who}: file {path}: not a safetensors file ({exc})") from None
-        recorded = blobs.file_info(meta).get("core_id")
+            return b"", _Finding(f"not a safetensors file ({exc})")
+        info = blobs.file_info(meta)
+        recorded = info.get("core_id")
         if recorded != row.core_id:
-            raise CoreMismatchError(
-                f"{who}: file {path} records core {recorded}, but the version's core is "
-                f"{row.core_id}"
+            return b"", _Finding(
+                f"file records core {recorded}, but the version's core is {row.core_id}",
+                mismatch=True,
             )
-        problem = _fit(_expected("head", row.architecture), header)
+        try:
+            problem = _fit(_expected("head", row.architecture), header)
+        except (TemContinualError, ValueError, TypeError) as exc:
+            return b"", _Finding(f"architecture unreadable ({_short(str(exc))})")
         if problem:
-            raise CoreMismatchError(
-                f"{who}: head {row.blob_sha256} does not fit core {row.core_id}: {problem}"
+            return b"", _Finding(
+                f"head {row.blob_sha256} does not fit core {row.core_id}: {problem}",
+                mismatch=True,
             )
+        owner = blobs.owner_problem(info, row.env, row.version, row.row_digest)
+        if owner:
+            return b"", _Finding(owner)
+        return data, None
+
+    def _load_head(self, row: Any) -> Head:
+        who = f"environment {row.env!r} version {row.version}"
+        problems = _row_problems("heads", row)
+        if problems:
+            raise IntegrityError(
+                f"{who}: table heads in {self._db_name}: {problems[0]}; refusing to load it "
+                "(run tem-continual verify)"
+            )
+        data, finding = self._head_blob(row)
+        if finding is not None:
+            error = CoreMismatchError if finding.mismatch else IntegrityError
+            raise error(f"{who}: file {self._file(row.blob_sha256)}: {finding.reason}")
         return _build("head", row.architecture, blobs.decode(data))
 
     def _load(self, env: str, version: int | None = None, *, core_id: str | None = None) -> TEM:
@@ -931,7 +1089,8 @@ class HeadStore:
 
         ``version`` defaults to the latest live version. ``core_id``, when given, must be the
         head's core (refused with both ids otherwise). Unknown names or versions raise
-        NotFoundError listing what exists; damaged files raise IntegrityError.
+        NotFoundError listing what exists; damaged files or rows raise IntegrityError, and a
+        head file that does not name this environment and version is refused.
         """
         from tem_continual.models.tem import TEM
 
@@ -945,9 +1104,9 @@ class HeadStore:
                     f"environment {env!r} version {row.version} runs on core {row.core_id}, "
                     f"not on core {core_id}"
                 )
+            head = self._load_head(row)
             core = self._core(conn, row.core_id, needed_by=f"{env!r} version {row.version}")
         arch = _architecture(row.architecture)
-        head = self._load_head(row)
         model = TEM(arch, head=head, core=core)
         model.eval()
         return model
@@ -959,17 +1118,20 @@ class HeadStore:
         """The newest live version of ``env`` whose provenance has all the given values.
 
         ``store.find_head("target2", run_key=k, step=2)`` finds the head a run already stored
-        (None when there is none); ``core_id`` restricts to heads on that core.
+        (None when there is none); ``core_id`` restricts to heads on that core. A damaged row
+        matches nothing (``verify`` reports it).
         """
         check_name(env)
         with db.read(self._engine) as conn:
             q = (
-                select(heads.c.version, heads.c.core_id, heads.c.provenance)
+                select(heads)
                 .where(heads.c.env == env, heads.c.deleted == false())
                 .order_by(heads.c.version.desc())
             )
             for row in conn.execute(q):
                 if core_id is not None and row.core_id != core_id:
+                    continue
+                if _row_problems("heads", row):
                     continue
                 have = json.loads(row.provenance)
                 if all(k in have and have[k] == v for k, v in provenance.items()):
@@ -984,14 +1146,15 @@ class HeadStore:
         check_name(env)
         with db.read(self._engine) as conn:
             q = (
-                select(heads.c.core_id, heads.c.version)
+                select(heads)
                 .join(core_keys, core_keys.c.core_id == heads.c.core_id)
                 .where(core_keys.c.key == key, heads.c.env == env, heads.c.deleted == false())
                 .order_by(core_keys.c.created_at.desc(), heads.c.version.desc())
-                .limit(1)
             )
-            row = conn.execute(q).first()
-        return None if row is None else (row.core_id, row.version)
+            for row in conn.execute(q):
+                if not _row_problems("heads", row):
+                    return row.core_id, row.version
+        return None
 
     @_guarded
     def record_metrics(self, env: str, version: int, metrics: Mapping[str, Any]) -> dict[str, Any]:
@@ -999,48 +1162,75 @@ class HeadStore:
         check_name(env)
         _check_version(version)
         if not isinstance(metrics, Mapping):
-            raise StoreError(f"metrics: expected a mapping, got {metrics!r}")
+            raise StoreError(f"metrics: expected a mapping, got {_short(repr(metrics))}")
         _dumps(dict(metrics), "metrics")
-        with db.write(self._engine) as conn:
+        with db.write(self._writer()) as conn:
             row = self._head_row(conn, env, version)
+            self._refuse_damaged(row, "record_metrics")
             merged = {**json.loads(row.metrics), **metrics}
-            conn.execute(
-                update(heads)
-                .where(heads.c.env == env, heads.c.version == version)
-                .values(metrics=_dumps(merged, "metrics"))
-            )
+            self._update_state(conn, row, metrics=_dumps(merged, "metrics"))
         return merged
+
+    def _refuse_damaged(self, row: Any, what: str) -> None:
+        problems = _row_problems("heads", row)
+        if problems:
+            raise IntegrityError(
+                f"{what}: environment {row.env!r} version {row.version}: table heads in "
+                f"{self._db_name}: {problems[0]}; run tem-continual verify"
+            )
+
+    @staticmethod
+    def _update_state(conn: Connection, row: Any, **changes: Any) -> None:
+        """Change a head's metrics or deletion flag, keeping its state digest true."""
+        values = {**row._mapping, **changes}
+        conn.execute(
+            update(heads)
+            .where(heads.c.env == row.env, heads.c.version == row.version)
+            .values(**changes, state_digest=digests.state_digest(values))
+        )
 
     # Reading the catalogue ------------------------------------------------------------
 
     @_guarded
-    def show(self, env: str, version: int | None = None) -> HeadInfo:
-        """One version's record (the latest live one by default; a deleted one when named)."""
+    def show(self, env: str, version: int | None = None, *, strict: bool = True) -> HeadInfo:
+        """One version's record (the latest live one by default; a deleted one when named).
+
+        A damaged row raises IntegrityError naming it; with ``strict=False`` it is returned
+        with its readable fields and ``problems`` saying what is wrong (the CLI shows it so).
+        """
         check_name(env)
         if version is not None:
             _check_version(version)
         with db.read(self._engine) as conn:
             row = self._head_row(conn, env, version, include_deleted=True)
-        return self._info(row)
+        info = self._info(row)
+        if strict and info.problems:
+            raise IntegrityError(
+                f"environment {env!r} version {row.version}: table heads in {self._db_name}: "
+                f"{info.problems[0]}; run tem-continual verify"
+            )
+        return info
 
     def _info(self, row: Any) -> HeadInfo:
+        protocol = None if row.protocol is None else _json_or(row.protocol, None)
         return HeadInfo(
             env=row.env,
             version=row.version,
             core_id=row.core_id,
-            architecture=json.loads(row.architecture),
+            architecture=_json_or(row.architecture, {}),
             created_at=row.created_at,
             protocol_name=row.protocol_name,
-            protocol=_loads(row.protocol),
-            provenance=json.loads(row.provenance),
+            protocol=protocol,
+            provenance=_json_or(row.provenance, {}),
             parent=None if row.parent_env is None else (row.parent_env, row.parent_version),
-            metrics=json.loads(row.metrics),
+            metrics=_json_or(row.metrics, {}),
             deleted=bool(row.deleted),
             deleted_at=row.deleted_at,
             n_params=row.n_params,
             blob_sha256=row.blob_sha256,
             blob_size=row.blob_size,
-            file=str(self.blobs.path(row.blob_sha256)),
+            file=self._file(row.blob_sha256),
+            problems=tuple(_row_problems("heads", row)),
         )
 
     @_guarded
@@ -1054,22 +1244,16 @@ class HeadStore:
 
     @_guarded
     def list(self, *, include_deleted: bool = False) -> builtins.list[EnvironmentInfo]:
-        """Every environment with live versions (all, with ``include_deleted``), by name."""
-        cols = (
-            heads.c.env,
-            heads.c.version,
-            heads.c.core_id,
-            heads.c.blob_size,
-            heads.c.n_params,
-            heads.c.deleted,
-            heads.c.metrics,
-        )
+        """Every environment with live versions (all, with ``include_deleted``), by name.
+
+        A damaged row is named in its environment's ``problems`` and the listing goes on.
+        """
         with db.read(self._engine) as conn:
             created = {
                 r.name: r.created_at
                 for r in conn.execute(select(environments.c.name, environments.c.created_at))
             }
-            rows = conn.execute(select(*cols).order_by(heads.c.env, heads.c.version)).all()
+            rows = conn.execute(select(heads).order_by(heads.c.env, heads.c.version)).all()
         out: builtins.list[EnvironmentInfo] = []
         i = 0
         while i < len(rows):
@@ -1080,6 +1264,9 @@ class HeadStore:
             live = [r for r in group if not r.deleted]
             if live or include_deleted:
                 latest = live[-1] if live else None
+                problems = tuple(
+                    f"version {r.version}: {p}" for r in group for p in _row_problems("heads", r)
+                )
                 out.append(
                     EnvironmentInfo(
                         name=rows[i].env,
@@ -1089,131 +1276,265 @@ class HeadStore:
                         core_ids=sorted({r.core_id for r in live}),
                         head_bytes=latest.blob_size if latest else None,
                         head_params=latest.n_params if latest else None,
-                        latest_metrics=json.loads(latest.metrics) if latest else {},
+                        latest_metrics=_json_or(latest.metrics, {}) if latest else {},
                         created_at=created.get(rows[i].env, ""),
+                        problems=problems,
                     )
                 )
             i = j
         return out
 
+    @_guarded
+    def counts(self) -> dict[str, int]:
+        """How many cores, live head versions and deleted ones the catalogue holds."""
+        with db.read(self._engine) as conn:
+            n_cores = conn.execute(select(func.count()).select_from(cores)).scalar_one()
+            live = conn.execute(
+                select(func.count()).select_from(heads).where(heads.c.deleted == false())
+            ).scalar_one()
+            total = conn.execute(select(func.count()).select_from(heads)).scalar_one()
+        return {"cores": n_cores, "heads": live, "deleted_heads": total - live}
+
     # Integrity and deletion -----------------------------------------------------------
 
     @_guarded
     def verify(self) -> builtins.list[Problem]:
-        """Re-hash and re-check every core and every live head's file; list what is wrong.
+        """Check the catalogue, every file and the links between them; list every problem.
 
-        Checks: the file exists, has the recorded size and sha256, is well-formed safetensors;
-        a core's tensors hash to its id and fit its architecture; a head's tensors fit its
-        core and its file names that core. An empty list means the store is sound.
+        Rows: the database's own integrity check (SQLite), each row's digest, JSON columns.
+        Files (of every core and every head version, deleted ones included, as they can be
+        restored): present, recorded size and sha256, well-formed safetensors; a core's
+        tensors hash to its id and fit its architecture; a head's tensors fit its core and its
+        file names its core, environment, version and row. Links: a head's core, environment
+        and parent exist and it has its core's architecture; a core key's core exists; an
+        environment's counter is above its versions. Never stops at the first problem; an
+        empty list means the store is sound. Orphan and temporary files are not problems
+        (see :meth:`leftovers`).
         """
         problems: builtins.list[Problem] = []
+        where = self._db_name
         with db.read(self._engine) as conn:
-            core_rows = conn.execute(select(cores).order_by(cores.c.id)).all()
-            head_rows = conn.execute(
-                select(heads)
-                .where(heads.c.deleted == false())
-                .order_by(heads.c.env, heads.c.version)
-            ).all()
+            for line in self._database_check(conn):
+                problems.append(Problem(file=where, reason=line, table="database", key="check"))
+            tables: dict[str, builtins.list[Any]] = {}
+            for name, table in (
+                ("cores", cores),
+                ("core_keys", core_keys),
+                ("environments", environments),
+                ("heads", heads),
+            ):
+                try:
+                    tables[name] = conn.execute(select(table)).all()
+                except sa_exc.DatabaseError as exc:
+                    reason = f"cannot be read ({mask_secrets(str(getattr(exc, 'orig', exc)))})"
+                    problems.append(Problem(file=where, reason=reason, table=name))
+                    tables[name] = []
+        core_rows = sorted(tables["cores"], key=lambda r: str(r.id))
+        head_rows = sorted(tables["heads"], key=lambda r: (str(r.env), _sort_int(r.version)))
         core_arch = {r.id: r.architecture for r in core_rows}
+        env_rows = {r.name: r for r in tables["environments"]}
+        versions = {(r.env, r.version) for r in head_rows}
+
         for r in core_rows:
-            path = str(self.blobs.path(r.blob_sha256))
-            reason = self._check_core(r)
-            if reason:
-                problems.append(Problem(file=path, reason=reason, core_id=r.id))
-        checked: dict[tuple[str, str], str | None] = {}
-        for r in head_rows:
-            path = str(self.blobs.path(r.blob_sha256))
+            for p in _row_problems("cores", r):
+                problems.append(Problem(file=where, reason=p, core_id=r.id, table="cores"))
+            _, finding = self._core_blob(r)
+            if finding is not None:
+                problems.append(
+                    Problem(file=self._file(r.blob_sha256), reason=finding.reason, core_id=r.id)
+                )
+        for r in sorted(tables["core_keys"], key=lambda r: (str(r.key), str(r.core_id))):
+            reasons = _row_problems("core_keys", r)
             if r.core_id not in core_arch:
-                reason: str | None = f"its core {r.core_id} is not in the store"
-            else:
-                k = (r.blob_sha256, r.core_id)
-                if k not in checked:
-                    checked[k] = self._check_head(r)
-                reason = checked[k]
-            if reason:
-                problems.append(Problem(file=path, reason=reason, env=r.env, version=r.version))
+                reasons.append(f"its core {r.core_id} is not in the store")
+            for p in reasons:
+                problems.append(
+                    Problem(file=where, reason=p, core_id=r.core_id, table="core_keys", key=r.key)
+                )
+        highest: dict[str, int] = {}
+        for r in head_rows:
+            if isinstance(r.version, int):
+                highest[r.env] = max(highest.get(r.env, 0), r.version)
+        for r in sorted(env_rows.values(), key=lambda r: str(r.name)):
+            reasons = _row_problems("environments", r)
+            if isinstance(r.next_version, int) and r.next_version <= highest.get(r.name, 0):
+                reasons.append(
+                    f"next_version {r.next_version} is not above its highest version "
+                    f"{highest[r.name]}"
+                )
+            for p in reasons:
+                problems.append(Problem(file=where, reason=p, env=r.name, table="environments"))
+        checked: dict[tuple[Any, ...], _Finding | None] = {}
+        for r in head_rows:
+            reasons = _row_problems("heads", r)
+            if r.core_id not in core_arch:
+                reasons.append(f"its core {r.core_id} is not in the store")
+            elif core_arch[r.core_id] != r.architecture:
+                reasons.append(f"its architecture is not its core's ({r.core_id})")
+            if r.env not in env_rows:
+                reasons.append("its environment has no row in table environments")
+            if r.parent_env is not None and (r.parent_env, r.parent_version) not in versions:
+                reasons.append(
+                    f"its parent {r.parent_env!r} version {r.parent_version} is not in the store"
+                )
+            for p in reasons:
+                problems.append(
+                    Problem(file=where, reason=p, env=r.env, version=r.version, table="heads")
+                )
+            if r.core_id not in core_arch:
+                continue
+            k = (r.blob_sha256, r.blob_size, r.core_id, r.env, r.version, r.row_digest)
+            if k not in checked:
+                checked[k] = self._head_blob(r)[1]
+            finding = checked[k]
+            if finding is not None:
+                note = " (deleted version)" if r.deleted else ""
+                problems.append(
+                    Problem(
+                        file=self._file(r.blob_sha256),
+                        reason=finding.reason + note,
+                        env=r.env,
+                        version=r.version,
+                    )
+                )
         return problems
 
-    def _check_core(self, r: Any) -> str | None:
-        if not blobs.is_sha256(r.blob_sha256):
-            return f"recorded sha256 {r.blob_sha256!r} is malformed"
-        data, reason = self._read_for_check(r.blob_sha256, r.blob_size)
-        if reason:
-            return reason
+    def _database_check(self, conn: Connection) -> builtins.list[str]:
+        """The database's own structural check (SQLite ``PRAGMA quick_check``)."""
+        if conn.dialect.name != "sqlite":
+            return []
         try:
-            header, _, _ = blobs.parse_header(data)
-            digest = blobs.tensor_digest(data, r.architecture)
-        except blobs.BadFile as exc:
-            return f"not a safetensors file ({exc})"
-        if digest != r.id:
-            return f"its tensors hash to {digest}, not to the core's id"
-        try:
-            problem = _fit(_expected("core", r.architecture), header)
-        except TemContinualError as exc:
-            return f"architecture unreadable ({exc})"
-        return f"does not match the core's architecture: {problem}" if problem else None
+            lines = [str(r[0]) for r in conn.exec_driver_sql("PRAGMA quick_check(20)")]
+        except sa_exc.DatabaseError as exc:
+            return [f"integrity check failed ({getattr(exc, 'orig', exc)})"]
+        return [] if lines == ["ok"] else [f"integrity check: {_short(x)}" for x in lines]
 
-    def _check_head(self, r: Any) -> str | None:
-        if not blobs.is_sha256(r.blob_sha256):
-            return f"recorded sha256 {r.blob_sha256!r} is malformed"
-        data, reason = self._read_for_check(r.blob_sha256, r.blob_size)
-        if reason:
-            return reason
-        try:
-            header, meta, _ = blobs.parse_header(data)
-        except blobs.BadFile as exc:
-            return f"not a safetensors file ({exc})"
-        recorded = blobs.file_info(meta).get("core_id")
-        if recorded != r.core_id:
-            return f"file records core {recorded}, the version's core is {r.core_id}"
-        try:
-            problem = _fit(_expected("head", r.architecture), header)
-        except TemContinualError as exc:
-            return f"architecture unreadable ({exc})"
-        return f"head does not fit core {r.core_id}: {problem}" if problem else None
+    @_guarded
+    def leftovers(self) -> tuple[builtins.list[Path], builtins.list[Path]]:
+        """(orphan blob files no row refers to, temporary files of interrupted writes).
 
-    def _read_for_check(self, sha: str, size: int) -> tuple[bytes, str | None]:
-        path = self.blobs.path(sha)
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError:
-            return b"", "missing"
-        except OSError as exc:
-            return b"", f"cannot be read ({exc})"
-        return data, blobs.check_bytes(data, sha, size)
+        Both are harmless: a writer puts its file before committing the row, so a crash (or a
+        write in progress) leaves them. Deleted versions' files are not orphans (``restore``).
+        """
+        with db.read(self._engine) as conn:
+            named = {r[0] for r in conn.execute(select(cores.c.blob_sha256))}
+            named |= {r[0] for r in conn.execute(select(heads.c.blob_sha256))}
+        orphans = [p for p in self.blobs.files() if p.name[: -len(blobs.SUFFIX)] not in named]
+        return orphans, list(self.blobs.temporaries())
+
+    @_guarded
+    def clean(self, *, min_age_s: float = CLEAN_MIN_AGE_S) -> builtins.list[Path]:
+        """Remove orphan blobs and temporary files older than ``min_age_s``; return them.
+
+        Never touches a file a row refers to (live or deleted). The age guard keeps a file a
+        concurrent writer has just put, and is about to name in its row, out of reach.
+        """
+        import time
+
+        orphans, temporaries = self.leftovers()
+        now = time.time()
+        removed: builtins.list[Path] = []
+        for path in [*orphans, *temporaries]:
+            try:
+                if now - path.stat().st_mtime < min_age_s:
+                    continue
+                path.unlink()
+            except FileNotFoundError:
+                continue
+            removed.append(path)
+        return removed
 
     @_guarded
     def rm(self, env: str, version: int | None = None) -> builtins.list[int]:
         """Soft-delete one version, or every live version of ``env``; return those deleted.
 
-        The rows and files stay (``show`` still reports them, flagged deleted); their numbers
-        are never given out again.
+        The rows and files stay (``show`` still reports them, flagged deleted, and ``restore``
+        brings them back); their numbers are never given out again.
         """
+        return self._set_deleted(env, version, deleted=True)
+
+    @_guarded
+    def restore(self, env: str, version: int | None = None) -> builtins.list[int]:
+        """Undo ``rm``: make one deleted version (or every deleted one of ``env``) live again."""
+        return self._set_deleted(env, version, deleted=False)
+
+    def _set_deleted(self, env: str, version: int | None, *, deleted: bool) -> builtins.list[int]:
         check_name(env)
         if version is not None:
             _check_version(version)
-        with db.write(self._engine) as conn:
+        with db.write(self._writer()) as conn:
             if version is not None:
-                self._head_row(conn, env, version)
-                chosen = [version]
-            else:
-                chosen = [
-                    r.version
-                    for r in conn.execute(
-                        select(heads.c.version).where(
-                            heads.c.env == env, heads.c.deleted == false()
-                        )
+                row = self._head_row(conn, env, version, include_deleted=True)
+                if bool(row.deleted) == deleted:
+                    state = "was deleted already" if deleted else "is not deleted"
+                    raise NotFoundError(
+                        f"environment {env!r} version {version} {state} in store {self.location}"
                     )
-                ]
+                chosen = [row]
+            else:
+                chosen = conn.execute(
+                    select(heads).where(heads.c.env == env, heads.c.deleted == (not deleted))
+                ).all()
                 if not chosen:
-                    raise self._not_found(conn, env, None, "")
-            conn.execute(
-                update(heads)
-                .where(heads.c.env == env, heads.c.version.in_(chosen))
-                .values(deleted=True, deleted_at=_now())
-            )
-        return sorted(chosen)
+                    if deleted:
+                        raise self._not_found(conn, env, None, "")
+                    raise NotFoundError(
+                        f"environment {env!r} has no deleted version to restore in store "
+                        f"{self.location}"
+                    )
+            for row in chosen:
+                self._refuse_damaged(row, "rm" if deleted else "restore")
+            stamp = _now() if deleted else None
+            for row in chosen:
+                self._update_state(conn, row, deleted=deleted, deleted_at=stamp)
+        return sorted(r.version for r in chosen)
 
     def iter_files(self) -> Iterator[Path]:
         """Every finished blob file on disk (referenced or not)."""
         return self.blobs.files()
+
+
+@dataclass(frozen=True)
+class _Finding:
+    """What is wrong with a file; ``mismatch``: the head does not fit its core."""
+
+    reason: str
+    mismatch: bool = False
+
+
+_JSON_COLUMNS = {
+    "cores": (("architecture", False), ("tags", False)),
+    "heads": (("architecture", False), ("provenance", False), ("metrics", False)),
+}
+
+
+def _row_problems(table: str, row: Any) -> builtins.list[str]:
+    """What is wrong with one catalogue row as read (the one row check): digests, JSON."""
+    m = row._mapping
+    out: builtins.list[str] = []
+    for column, nullable in _JSON_COLUMNS.get(table, ()):
+        problem = _json_problem(m[column], column, nullable=nullable)
+        if problem:
+            out.append(problem)
+    if table == "heads" and m["protocol"] is not None:
+        problem = _json_problem(m["protocol"], "protocol")
+        if problem:
+            out.append(problem)
+    recorded = m["row_digest"]
+    if recorded is None:
+        out.append("the row has no row_digest")
+    elif digests.digest(table, m) != recorded:
+        out.append("the row does not match its row_digest (changed or damaged)")
+    if table == "heads":
+        state = m["state_digest"]
+        try:
+            ok = state is not None and digests.state_digest(m) == state
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            out.append("metrics or deletion do not match its state_digest (changed or damaged)")
+    return out
+
+
+def _sort_int(value: Any) -> int:
+    return value if isinstance(value, int) else -1

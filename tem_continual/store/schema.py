@@ -9,6 +9,10 @@ Tables, one row each per:
   ``heads``           head version: (env, version) is the key; core id, architecture JSON,
                       protocol, provenance, parent, metrics, soft-delete flag, blob.
 
+Every row of ``cores``, ``core_keys``, ``environments`` and ``heads`` carries ``row_digest``,
+the sha256 of its own content (``digests.py``); ``heads`` also ``state_digest`` over what
+changes after the save (metrics, deletion).
+
 JSON columns are TEXT holding strict JSON (sorted keys, no NaN), so the same bytes are stored
 under SQLite and PostgreSQL and read the same from the ``sqlite3`` shell. Times are ISO 8601 UTC
 strings. Changes to these tables go through a new migration in ``migrations/versions``; the
@@ -33,7 +37,7 @@ from sqlalchemy import (
 )
 
 #: The schema this code reads and writes; migration revision ids are this number, zero-padded.
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 metadata = MetaData(
     naming_convention={
@@ -66,6 +70,7 @@ cores = Table(
     Column("n_params", BigInteger, nullable=False),
     Column("created_at", TIME, nullable=False),
     Column("tags", Text, nullable=False, server_default="{}"),
+    Column("row_digest", SHA, nullable=True),
 )
 
 core_keys = Table(
@@ -74,6 +79,7 @@ core_keys = Table(
     Column("key", String(255), nullable=False),
     Column("core_id", SHA, ForeignKey("cores.id"), nullable=False),
     Column("created_at", TIME, nullable=False),
+    Column("row_digest", SHA, nullable=True),
     PrimaryKeyConstraint("key", "core_id"),
     Index(None, "core_id"),
 )
@@ -84,6 +90,7 @@ environments = Table(
     Column("name", NAME, primary_key=True),
     Column("next_version", Integer, nullable=False, server_default="1"),
     Column("created_at", TIME, nullable=False),
+    Column("row_digest", SHA, nullable=True),
 )
 
 heads = Table(
@@ -105,6 +112,8 @@ heads = Table(
     Column("blob_sha256", SHA, nullable=False),
     Column("blob_size", BigInteger, nullable=False),
     Column("n_params", BigInteger, nullable=False),
+    Column("row_digest", SHA, nullable=True),
+    Column("state_digest", SHA, nullable=True),
     PrimaryKeyConstraint("env", "version"),
     Index(None, "core_id"),
 )
