@@ -107,7 +107,7 @@ def test_verify_exits_1_listing_each_bad_file(filled: StoreLocation) -> None:
     assert len(lines) == 2
     assert "'target2' version 1" in lines[0] and bad[0] in lines[0] and "truncated" in lines[0]
     assert "'target2' version 3" in lines[1] and bad[1] in lines[1] and "missing" in lines[1]
-    assert "2 bad file(s)" in r.stderr
+    assert "2 problem(s)" in r.stderr
     j = run("verify", "--json", *filled.cli_args())
     assert j.exit_code == 1
     report = json.loads(j.stdout)
@@ -116,7 +116,7 @@ def test_verify_exits_1_listing_each_bad_file(filled: StoreLocation) -> None:
 
 def test_rm_soft_deletes_a_version(filled: StoreLocation) -> None:
     r = run("rm", "target2", "--version", "3", *filled.cli_args())
-    assert r.exit_code == 0 and r.stdout.strip() == "deleted target2 version 3"
+    assert r.exit_code == 0 and r.stdout.startswith("deleted target2 version 3 ")
     envs = {e["name"]: e for e in json.loads(run("ls", "--json", *filled.cli_args()).stdout)}
     assert envs["target2"]["versions"] == [1, 2]
     shown = json.loads(
@@ -129,7 +129,10 @@ def test_rm_soft_deletes_a_version(filled: StoreLocation) -> None:
 
 
 def test_rm_of_an_environment_deletes_every_version(filled: StoreLocation) -> None:
-    r = run("rm", "target2", *filled.cli_args())
+    refused = run("rm", "target2", *filled.cli_args())  # not a terminal: --yes is needed
+    assert refused.exit_code == 2 and "--yes" in refused.stderr
+    assert json.loads(run("ls", "--json", *filled.cli_args()).stdout)[1]["versions"] == [1, 2, 3]
+    r = run("rm", "target2", "--yes", *filled.cli_args())
     assert r.exit_code == 0 and "version 1-3" in r.stdout
     assert [e["name"] for e in json.loads(run("ls", "--json", *filled.cli_args()).stdout)] == [
         "source"
@@ -174,7 +177,7 @@ def test_the_default_store_comes_from_the_environment(tmp_path: Path, monkeypatc
 
 
 def test_every_command_has_help() -> None:
-    for cmd in (["ls"], ["show"], ["verify"], ["rm"], ["store"], ["store", "upgrade"]):
+    for cmd in (["ls"], ["show"], ["verify"], ["rm"], ["restore"], ["store"], ["store", "upgrade"]):
         r = run(*cmd, "--help")
         assert r.exit_code == 0 and "Usage:" in r.stdout
 
@@ -212,6 +215,7 @@ ARGS = st.lists(
     st.one_of(
         st.sampled_from(
             ["a", "b", "--version", "--json", "--all", "--store", "--blob-dir", "1", "0", "-1"]
+            + ["--yes", "--clean", str(2**63), str(2**70)]
         ),
         st.text(max_size=12),
         st.integers(-3, 10**12).map(str),
@@ -221,7 +225,7 @@ ARGS = st.lists(
 
 
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(command=st.sampled_from(["ls", "show", "verify", "rm"]), args=ARGS)
+@given(command=st.sampled_from(["ls", "show", "verify", "rm", "restore"]), args=ARGS)
 def test_any_options_either_work_or_fail_with_a_message(cli_store, command, args) -> None:
     """Whatever the arguments: exit 0, or 1 with 'error: ...', or 2 (usage); no traceback."""
     if "--store" not in args:
@@ -232,7 +236,7 @@ def test_any_options_either_work_or_fail_with_a_message(cli_store, command, args
         assert r.stderr.strip(), (args, r.output)
     if r.exit_code == 1:  # an error, or verify finding bad files (e.g. under another --blob-dir)
         assert r.stderr.startswith("error: ") or (
-            command == "verify" and "bad file(s)" in r.stderr
+            command == "verify" and "problem(s)" in r.stderr
         ), (args, r.stderr)
     assert r.exception is None or isinstance(r.exception, SystemExit), (args, r.exception)
     # the store outlives whatever was tried (rm only soft-deletes)

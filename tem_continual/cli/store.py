@@ -1,8 +1,10 @@
-"""Store commands: ``ls``, ``show``, ``verify``, ``rm`` and ``store upgrade``.
+"""Store commands: ``ls``, ``show``, ``verify``, ``rm``, ``restore`` and ``store upgrade``.
 
 sqlite-utils conventions: a human-readable table by default, ``--json`` for machines, errors on
 stderr with exit status 1. Every command takes ``--store`` (a directory or a database URL,
 default ``$TEM_CONTINUAL_STORE``, else ``./store``) and ``--blob-dir`` (needed with a URL).
+Read commands (ls, show, verify without --clean) open the store read-only and create nothing;
+a damaged catalogue row is named on stderr, the rest is printed, and the exit status is 1.
 """
 
 from __future__ import annotations
@@ -30,6 +32,18 @@ _blob_option = click.option(
 _json_option = click.option("--json", "as_json", is_flag=True, help="Print JSON, not a table.")
 
 
+def _version_option(help_text: str) -> Callable[..., Any]:
+    from tem_continual.store.head_store import MAX_VERSION
+
+    return click.option(
+        "--version",
+        "version",
+        type=click.IntRange(min=1, max=MAX_VERSION),
+        default=None,
+        help=help_text,
+    )
+
+
 def _options(func: Callable[..., Any]) -> Callable[..., Any]:
     return _store_option(_blob_option(func))
 
@@ -38,6 +52,19 @@ def _open(location: str | None, blob_dir: str | None, **kwargs: Any):
     from tem_continual.store import HeadStore
 
     return HeadStore(location, blob_dir, create=False, **kwargs)
+
+
+def _report_damage(lines: Sequence[str], where: str) -> None:
+    """Name every damaged row on stderr (after the output) and exit 1."""
+    if not lines:
+        return
+    for line in lines:
+        click.echo(f"damaged: {line}", err=True)
+    click.echo(
+        f"{len(lines)} damaged catalogue row(s) in store {where}; run: tem-continual verify",
+        err=True,
+    )
+    sys.exit(1)
 
 
 def _emit_json(value: Any) -> None:
@@ -89,8 +116,10 @@ def register(main: click.Group) -> None:
         """List stored environments: versions, core, head size, latest metrics."""
         with _open(location, blob_dir) as store:
             envs = store.list(include_deleted=include_deleted)
+        damage = [f"environment {e.name!r} {p}" for e in envs for p in e.problems]
         if as_json:
             _emit_json([e.to_dict() for e in envs])
+            _report_damage(damage, store.location)
             return
         if not envs:
             click.echo(f"no environments in store {store.location}")
@@ -109,16 +138,11 @@ def register(main: click.Group) -> None:
         ]
         headers = ["env", "versions", "latest", "core", "head_bytes", "metrics"]
         click.echo(table(headers + (["deleted"] if include_deleted else []), rows))
+        _report_damage(damage, store.location)
 
     @main.command("show")
     @click.argument("env")
-    @click.option(
-        "--version",
-        "version",
-        type=click.IntRange(min=1),
-        default=None,
-        help="Version to show (default: the latest live one; deleted ones can be named).",
-    )
+    @_version_option("Version to show (default: the latest live one; deleted ones can be named).")
     @_options
     @_json_option
     def show(
@@ -126,10 +150,12 @@ def register(main: click.Group) -> None:
     ) -> None:
         """Show one stored head version: core, provenance, protocol, metrics, file."""
         with _open(location, blob_dir) as store:
-            info = store.show(env, version)
+            info = store.show(env, version, strict=False)
             versions = store.versions(env)
+        damage = [f"environment {env!r} version {info.version}: {p}" for p in info.problems]
         if as_json:
             _emit_json(info.to_dict())
+            _report_damage(damage, store.location)
             return
         parent = f"{info.parent[0]} version {info.parent[1]}" if info.parent else "-"
         protocol = info.protocol_name or ("(unnamed)" if info.protocol else "-")
@@ -151,49 +177,102 @@ def register(main: click.Group) -> None:
         width = max(len(k) for k, _ in rows)
         for k, v in rows:
             click.echo(f"{k.ljust(width)}  {v}")
+        _report_damage(damage, store.location)
 
     @main.command("verify")
     @_options
     @_json_option
-    def verify(location: str | None, blob_dir: str | None, as_json: bool) -> None:
-        """Re-hash every stored file; exit 1 listing each bad one."""
+    @click.option(
+        "--clean",
+        is_flag=True,
+        help="Also delete orphan blob files and leftover temporary files older than 10 minutes "
+        "(never a file any row, live or deleted, refers to). Needs write access.",
+    )
+    def verify(location: str | None, blob_dir: str | None, as_json: bool, clean: bool) -> None:
+        """Check the catalogue rows, every stored file and the links between them.
+
+        Lists every problem found (environment, version, file, what is wrong) and exits 1 if
+        there is any; also lists orphan files and temporary leftovers, which are harmless.
+        """
         with _open(location, blob_dir) as store:
             problems = store.verify()
-            n_cores = len(store.list_cores())
-            n_heads = sum(len(e.versions) for e in store.list())
+            counts = store.counts()
+            orphans, temporaries = store.leftovers()
+            removed = [str(p) for p in store.clean()] if clean else []
         if as_json:
             _emit_json(
                 {
                     "ok": not problems,
-                    "cores": n_cores,
-                    "heads": n_heads,
+                    "store": store.location,
+                    "cores": counts["cores"],
+                    "heads": counts["heads"],
+                    "deleted_heads": counts["deleted_heads"],
                     "problems": [p.to_dict() for p in problems],
+                    "orphans": [str(p) for p in orphans],
+                    "temporaries": [str(p) for p in temporaries],
+                    "removed": removed,
                 }
             )
-        elif problems:
+        else:
             for p in problems:
                 click.echo(str(p))
-        else:
-            click.echo(f"ok: {n_cores} cores and {n_heads} head versions verified")
+            for path in orphans:
+                click.echo(f"orphan: {path} (no row refers to it; harmless)")
+            for path in temporaries:
+                click.echo(f"temporary: {path} (left by an interrupted write; harmless)")
+            for path in removed:
+                click.echo(f"removed: {path}")
+            if not problems:
+                deleted = counts["deleted_heads"]
+                click.echo(
+                    f"ok: {counts['cores']} cores and {counts['heads']} head versions verified"
+                    + (f" (and {deleted} deleted ones)" if deleted else "")
+                )
         if problems:
-            click.echo(f"verify: {len(problems)} bad file(s) in store {store.location}", err=True)
+            click.echo(f"verify: {len(problems)} problem(s) in store {store.location}", err=True)
             sys.exit(1)
 
     @main.command("rm")
     @click.argument("env")
-    @click.option(
-        "--version",
-        "version",
-        type=click.IntRange(min=1),
-        default=None,
-        help="Delete only this version (default: every live version of ENV).",
-    )
+    @_version_option("Delete only this version (default: every live version of ENV).")
+    @click.option("--yes", "-y", is_flag=True, help="Delete every version without asking.")
     @_options
-    def rm(env: str, version: int | None, location: str | None, blob_dir: str | None) -> None:
-        """Soft-delete a head version (or all of ENV's); numbers are never reused."""
+    def rm(
+        env: str, version: int | None, yes: bool, location: str | None, blob_dir: str | None
+    ) -> None:
+        """Soft-delete a head version (or all of ENV's); numbers are never reused.
+
+        Deleting every version asks first on a terminal, and needs --yes otherwise. Nothing is
+        removed from disk: ``tem-continual restore ENV`` brings the versions back.
+        """
         with _open(location, blob_dir) as store:
+            if version is None and not yes:
+                live = store.versions(env)
+                if not live:
+                    store.rm(env)  # raises NotFoundError saying what exists
+                question = f"delete every version of {env} ({_ranges(live)}) in {store.location}?"
+                if not sys.stdin.isatty():
+                    raise click.UsageError(
+                        f"rm {env} deletes every version ({_ranges(live)}); "
+                        "pass --yes, or --version N for one"
+                    )
+                if not click.confirm(question, default=False):
+                    click.echo("nothing deleted")
+                    sys.exit(1)
             gone = store.rm(env, version)
-        click.echo(f"deleted {env} version {_ranges(gone)}")
+        click.echo(
+            f"deleted {env} version {_ranges(gone)} (restore with: tem-continual restore {env})"
+        )
+
+    @main.command("restore")
+    @click.argument("env")
+    @_version_option("Restore only this version (default: every deleted version of ENV).")
+    @_options
+    def restore(env: str, version: int | None, location: str | None, blob_dir: str | None) -> None:
+        """Undo rm: make deleted head versions of ENV live again."""
+        with _open(location, blob_dir) as store:
+            back = store.restore(env, version)
+        click.echo(f"restored {env} version {_ranges(back)}")
 
     @main.group("store")
     def store_group() -> None:
