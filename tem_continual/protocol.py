@@ -1,15 +1,21 @@
 """The protocol YAML: one file declares a whole run (environments, data, models, adaptation).
 
 ``load_protocol(path)`` returns a frozen, validated :class:`Protocol`. Every error names the
-file, the key path and the bad value; unknown keys are errors. ``docs/protocols.md`` lists
-every key with its default; keep the two in step.
+file, the key path and (an excerpt of) the bad value; unknown keys are errors. The YAML reader
+refuses duplicate keys, nesting deeper than ``MAX_DEPTH`` and aliases that expand beyond
+``MAX_NODES`` values, so a small file cannot cost more than it says; sizes have sanity limits
+(``TEM_CONTINUAL_NO_LIMITS=1`` lifts them) and shapes are checked against the frame size, all
+before anything is created. ``docs/protocols.md`` lists every key with its default; keep the
+two in step.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import json
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -18,7 +24,16 @@ import yaml
 
 from tem_continual.errors import InvalidNameError, ProtocolError
 from tem_continual.names import check_name
-from tem_continual.typed import field, from_mapping, to_mapping
+from tem_continual.typed import NO_LIMITS_VAR, excerpt, field, from_mapping, to_mapping
+
+#: A protocol file larger than this is refused unread (real ones are a few kilobytes).
+MAX_FILE_BYTES = 1_000_000
+#: Deepest nesting of YAML collections accepted (real protocols nest 4 levels).
+MAX_DEPTH = 32
+#: Values (scalars and collections) the document may expand to, aliases counted each time.
+MAX_NODES = 100_000
+#: Estimated parameters of TEM or the baseline above which a protocol is refused (sanity limit).
+MAX_PARAMETERS = 1_000_000_000
 
 
 @dataclass(frozen=True)
@@ -51,16 +66,20 @@ class ExploreConfig:
 
     persistence: int = field(4, min=1, max=100, help="mean number of steps an action is repeated")
     forward_bias: float = field(0.5, min=0.0, max=1.0, help="probability a new action is forward")
-    episode_steps: int = field(200, min=1, help="steps before a fresh spawn")
+    episode_steps: int = field(200, min=1, limit=100_000, help="steps before a fresh spawn")
 
 
 @dataclass(frozen=True)
 class DataConfig:
-    transitions: int = field(5000, min=1, help="|D_T| per environment")
-    observations: int | None = field(None, min=1, help="|D_O|; default: every o_t of D_T")
-    test_trajectories: int = field(10, min=1, help="N_t test trajectories per environment")
-    horizon: int = field(50, min=1, help="K on the source")
-    target_horizon: int = field(30, min=1, help="K on the targets")
+    transitions: int = field(5000, min=1, limit=10_000_000, help="|D_T| per environment")
+    observations: int | None = field(
+        None, min=1, limit=10_000_000, help="|D_O|; default: every o_t of D_T"
+    )
+    test_trajectories: int = field(
+        10, min=1, limit=10_000, help="N_t test trajectories per environment"
+    )
+    horizon: int = field(50, min=1, limit=1000, help="K on the source")
+    target_horizon: int = field(30, min=1, limit=1000, help="K on the targets")
     frame_size: int = field(64, min=16, max=256, help="observations are S x S x 3 uint8")
     frame_skip: int = field(6, min=1, max=64, help="tics a move key is held per step")
     turn_degrees: float = field(30.0, min=1.0, max=180.0, help="one turn action, exact")
@@ -74,21 +93,26 @@ Schedule = Literal["onecycle", "constant"]
 class ModelConfig:
     """TEM's sizes: the head (individual encoder/decoder) and the core (shared parts, predictor)."""
 
-    latent_dim: int = field(64, min=1, help="d, the size of z")
-    head_channels: int = field(32, min=1, help="width of f_X and g_X")
+    latent_dim: int = field(64, min=1, limit=4096, help="d, the size of z")
+    head_channels: int = field(32, min=1, limit=1024, help="width of f_X and g_X")
     core_channels: list[int] = field(
-        [64, 128, 256], min_items=1, help="widths of f_S's stride-2 convs (g_S mirrors them)"
+        [64, 128, 256],
+        min_items=1,
+        max_items=7,
+        item_min=1,
+        item_limit=4096,
+        help="widths of f_S's stride-2 convs (g_S mirrors them)",
     )
-    predictor_hidden: int = field(512, min=1, help="width of the predictor's MLP")
-    predictor_factors: int = field(512, min=1, help="factors of (W_z z) * (W_a a)")
+    predictor_hidden: int = field(512, min=1, limit=65_536, help="width of the predictor's MLP")
+    predictor_factors: int = field(512, min=1, limit=65_536, help="factors of (W_z z) * (W_a a)")
 
 
 @dataclass(frozen=True)
 class Phase1Config:
     """Phase I (eq. 4): the abstractor alone on D_O."""
 
-    epochs: int = field(20, min=1)
-    batch_size: int = field(64, min=1)
+    epochs: int = field(20, min=1, limit=10_000)
+    batch_size: int = field(64, min=1, limit=65_536)
     lr: float = field(1e-3, min=0.0, help="peak learning rate (Adam)")
     schedule: Schedule = field("onecycle")
     kl_weight: float = field(0.1, min=0.0, help="weight of the KL term of eq. 4")
@@ -99,12 +123,12 @@ class Phase1Config:
 class Phase2Config:
     """Phase II (eq. 5-7): the predictor on D_T, the abstractor frozen."""
 
-    epochs: int = field(20, min=1)
-    batch_size: int = field(64, min=1)
+    epochs: int = field(20, min=1, limit=10_000)
+    batch_size: int = field(64, min=1, limit=65_536)
     lr: float = field(1e-3, min=0.0, help="peak learning rate (Adam)")
     schedule: Schedule = field("onecycle")
     beta: float = field(0.1, min=0.0, help="weight of L_raw in eq. 7")
-    unroll: int = field(1, min=1, help="steps unrolled in latent space per sample")
+    unroll: int = field(1, min=1, limit=1000, help="steps unrolled in latent space per sample")
 
 
 @dataclass(frozen=True)
@@ -117,10 +141,10 @@ class TrainingConfig:
 class CurriculumStage:
     """One stage of the Oh et al. curriculum: a k-step objective, own predictions fed back."""
 
-    steps: int = field(min=1)
-    epochs: int = field(min=0)
+    steps: int = field(min=1, limit=1000)
+    epochs: int = field(min=0, limit=10_000)
     lr: float = field(min=0.0)
-    batch_size: int = field(min=1)
+    batch_size: int = field(min=1, limit=65_536)
     schedule: Schedule = field("constant")
 
 
@@ -136,10 +160,21 @@ def _oh_curriculum() -> list[CurriculumStage]:
 class BaselineConfig:
     """Oh et al. 2015 feed-forward model; the defaults are the paper-scale widths."""
 
-    channels: list[int] = field([64, 128, 128, 128], min_items=1, help="encoder conv widths")
-    kernels: list[int] = field([8, 6, 6, 4], min_items=1, help="even kernel sizes, stride 2")
-    hidden: int = field(2048, min=1, help="width of the fully connected layers")
-    factors: int = field(2048, min=1, help="factors of the multiplicative action transform")
+    channels: list[int] = field(
+        [64, 128, 128, 128],
+        min_items=1,
+        max_items=7,
+        item_min=1,
+        item_limit=4096,
+        help="encoder conv widths",
+    )
+    kernels: list[int] = field(
+        [8, 6, 6, 4], min_items=1, item_limit=64, help="even kernel sizes, stride 2"
+    )
+    hidden: int = field(2048, min=1, limit=65_536, help="width of the fully connected layers")
+    factors: int = field(
+        2048, min=1, limit=65_536, help="factors of the multiplicative action transform"
+    )
     curriculum: list[CurriculumStage] = dataclasses.field(
         default_factory=_oh_curriculum, metadata={"min_items": 1}
     )
@@ -182,11 +217,18 @@ class AdaptConfig:
     )
     init: Literal["clone", "random"] = field("clone", help="Θ_Y starts as a copy of Θ_X or random")
     target_observations: int = field(
-        1, min=1, help="target observations used (the paper: one, o_0); never transitions"
+        1,
+        min=1,
+        limit=10_000_000,
+        help="target observations used (the paper: one, o_0); never transitions",
     )
-    transitions: int = field(0, min=0, help="target transitions used (the paper: none)")
-    epochs: int = field(5, min=1, help="passes over the source's D_O (Algorithm 1's outer loop)")
-    batch_size: int = field(32, min=1, help="source observations per step")
+    transitions: int = field(
+        0, min=0, limit=10_000_000, help="target transitions used (the paper: none)"
+    )
+    epochs: int = field(
+        5, min=1, limit=10_000, help="passes over the source's D_O (Algorithm 1's outer loop)"
+    )
+    batch_size: int = field(32, min=1, limit=65_536, help="source observations per step")
     lr: float = field(1e-3, min=0.0, help="peak learning rate (Adam, one-cycle)")
     lambda_x: float = field(1.0, min=0.0, help="weight of L^Y_recons in eq. 11")
     lambda_y: float = field(1.0, min=0.0, help="weight of L^X_recons in eq. 11")
@@ -224,8 +266,10 @@ class EvaluationConfig:
     unroll: Literal["pixel", "latent"] = field(
         "pixel", help="TEM's unroll in reports: through pixels (the paper's) or in latent space"
     )
-    strips: int = field(3, min=0, help="test trajectories shown in the strip PNG")
-    strip_steps: int = field(10, min=1, help="steps shown per trajectory in the strip PNG")
+    strips: int = field(3, min=0, limit=100, help="test trajectories shown in the strip PNG")
+    strip_steps: int = field(
+        10, min=1, limit=1000, help="steps shown per trajectory in the strip PNG"
+    )
 
 
 @dataclass(frozen=True)
@@ -331,6 +375,7 @@ class Protocol:
 def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
     """Validate a parsed YAML mapping into a :class:`Protocol`."""
     raw = from_mapping(ProtocolFile, data, source=source)
+    _check_shapes(raw, source)
     names = [e.name for e in raw.sequence]
     for i, n in enumerate(names):
         if names.index(n) != i:
@@ -361,21 +406,170 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
     )
 
 
+def _check_shapes(raw: ProtocolFile, source: str) -> None:
+    """Sizes that must agree with each other: the frame is halved exactly by every conv."""
+    where = f"{source}: " if source else ""
+    size = raw.data.frame_size
+    n = len(raw.model.core_channels) + 1  # the head's stride-2 conv, then each shared one
+    if size % 2**n:
+        raise ProtocolError(
+            f"{where}model.core_channels: {n - 1} shared convs need data.frame_size divisible "
+            f"by {2**n}, got frame_size {size}"
+        )
+    m = len(raw.baseline.channels)
+    if size % 2**m:
+        raise ProtocolError(
+            f"{where}baseline.channels: {m} stride-2 convs need data.frame_size divisible by "
+            f"{2**m}, got frame_size {size}"
+        )
+    if os.environ.get(NO_LIMITS_VAR) == "1":
+        return
+    for key, count in (
+        ("model", _tem_parameters(raw.model, size)),
+        ("baseline", _oh_parameters(raw.baseline, size)),
+    ):
+        if count > MAX_PARAMETERS:
+            raise ProtocolError(
+                f"{where}{key}: about {count:.3g} parameters, above the sanity limit "
+                f"{MAX_PARAMETERS:.0e} (set {NO_LIMITS_VAR}=1 to lift it if you mean it)"
+            )
+
+
+def _tem_parameters(m: ModelConfig, size: int) -> int:
+    """TEM's weights, roughly (convs, the latent projections, the predictor)."""
+    chans = [m.head_channels, *m.core_channels]
+    convs = 3 * m.head_channels * 16 + sum(a * b * 16 for a, b in itertools.pairwise(chans))
+    side = size // 2 ** len(chans)
+    fc = chans[-1] * side * side * 3 * m.latent_dim
+    predictor = m.predictor_factors * (2 * m.latent_dim + 16) + m.predictor_hidden * (
+        2 * m.latent_dim
+    )
+    return 2 * convs + fc + predictor
+
+
+def _oh_parameters(b: BaselineConfig, size: int) -> int:
+    chans = [3, *b.channels]
+    convs = sum(a * c * k * k for a, c, k in zip(chans[:-1], chans[1:], b.kernels, strict=True))
+    side = size // 2 ** len(b.channels)
+    return 2 * convs + 2 * chans[-1] * side * side * b.hidden + 3 * b.hidden * b.factors
+
+
+class _ProtocolLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing duplicate keys and nesting deeper than MAX_DEPTH."""
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        if self.check_event(yaml.AliasEvent):
+            return super().compose_node(parent, index)
+        self._depth += 1
+        try:
+            if self._depth > MAX_DEPTH:
+                mark = self.peek_event().start_mark
+                raise _Refused(f"line {mark.line + 1}: nested deeper than {MAX_DEPTH} levels")
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_mapping(self, node: Any, deep: bool = False) -> Any:
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[Any, int] = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                line = key_node.start_mark.line + 1
+                try:
+                    first = seen.get(key)
+                except TypeError:
+                    continue  # an unhashable key; the constructor reports it
+                if first is not None:
+                    raise _Refused(
+                        f"line {line}: duplicate key {excerpt(key, 40)} (first at line {first})"
+                    )
+                seen[key] = line
+        return super().construct_mapping(node, deep=deep)
+
+
+class _Refused(Exception):
+    """A YAML document the protocol reader refuses (a message without the file name)."""
+
+
+def _expanded_size(node: Any) -> int:
+    """How many values ``node`` stands for, each alias counted as the whole of its target.
+
+    Counting stops at MAX_NODES (a few aliases nested in each other stand for billions).
+    """
+    sizes: dict[int, int] = {}
+    active: set[int] = set()
+
+    def size(n: Any) -> int:
+        key = id(n)
+        if key in sizes:
+            return sizes[key]
+        if key in active:
+            raise _Refused(f"line {n.start_mark.line + 1}: an alias refers to itself")
+        active.add(key)
+        total = 1
+        if isinstance(n, yaml.SequenceNode):
+            children = n.value
+        elif isinstance(n, yaml.MappingNode):
+            children = [c for pair in n.value for c in pair]
+        else:
+            children = []
+        for child in children:
+            total += size(child)
+            if total > MAX_NODES:
+                break
+        active.discard(key)
+        sizes[key] = min(total, MAX_NODES + 1)
+        return sizes[key]
+
+    return size(node)
+
+
+def parse_yaml(text: str, source: str) -> Any:
+    """The YAML document in ``text``, or ProtocolError naming ``source`` and the line."""
+    if len(text) > MAX_FILE_BYTES:
+        raise ProtocolError(
+            f"{source}: {len(text)} characters, more than a protocol needs ({MAX_FILE_BYTES})"
+        )
+    loader = None
+    try:
+        loader = _ProtocolLoader(text)
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        if _expanded_size(node) > MAX_NODES:
+            raise _Refused(f"aliases expand to more than {MAX_NODES} values")
+        return loader.construct_document(node)
+    except _Refused as exc:
+        raise ProtocolError(f"{source}: not accepted as a protocol: {exc}") from None
+    except yaml.YAMLError as exc:
+        raise ProtocolError(f"{source}: not valid YAML ({excerpt(str(exc), 300)})") from None
+    except (ValueError, RecursionError) as exc:  # e.g. an integer of 5000 digits
+        raise ProtocolError(f"{source}: not valid YAML ({excerpt(str(exc), 200)})") from None
+    finally:
+        if loader is not None:
+            loader.dispose()
+
+
 def load_protocol(path: str | Path) -> Protocol:
     """Read, parse and validate a protocol YAML file."""
     path = Path(path)
     try:
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise ProtocolError(f"{path}: larger than a protocol needs ({MAX_FILE_BYTES} bytes)")
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ProtocolError(f"{path}: no such protocol file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ProtocolError(f"{path}: cannot read protocol file ({exc})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ProtocolError(f"{path}: not valid YAML ({exc})") from None
+    data = parse_yaml(text, str(path))
     if not isinstance(data, dict):
-        raise ProtocolError(f"{path}: <top level>: expected a mapping, got {data!r}")
+        raise ProtocolError(f"{path}: <top level>: expected a mapping, got {excerpt(data)}")
     return protocol_from_mapping(data, source=str(path))
 
 

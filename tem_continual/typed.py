@@ -4,13 +4,19 @@ One mechanism serves the protocol file, the model configuration stored with each
 every config section, so every path reports errors the same way: the source (file), the key
 path (``training.phase1.epochs``) and the bad value. Unknown keys are errors, never ignored.
 
-Constraints live in field metadata: ``min``, ``max`` (inclusive) and ``choices``.
+Constraints live in field metadata: ``min``, ``max`` (inclusive) and ``choices``; ``limit``, a
+sanity upper bound that ``TEM_CONTINUAL_NO_LIMITS=1`` lifts (a size a user may really want, but
+that is far more likely a typo than a plan); for lists ``min_items``, ``max_items`` and, for
+each item, ``item_min`` and ``item_limit``. Errors quote at most a short excerpt of a bad value,
+however large it is.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import reprlib
 import types
 import typing
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
@@ -20,6 +26,26 @@ from tem_continual.errors import ProtocolError
 T = TypeVar("T")
 
 _MISSING = object()
+
+#: Set to 1 to lift the sanity limits (``limit`` metadata); hard bounds (``max``) stay.
+NO_LIMITS_VAR = "TEM_CONTINUAL_NO_LIMITS"
+_EXCERPT_CHARS = 80
+_repr = reprlib.Repr()
+_repr.maxlevel = 3
+_repr.maxstring = 40
+_repr.maxother = 40
+_repr.maxlist = _repr.maxtuple = _repr.maxdict = _repr.maxset = 5
+
+
+def excerpt(value: Any, limit: int = _EXCERPT_CHARS) -> str:
+    """A short repr of ``value`` for an error message: never the whole of a huge value."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**30:
+        return f"an integer of {value.bit_length()} bits"
+    try:
+        text = _repr.repr(value)
+    except (RecursionError, ValueError):
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _fail(source: str, path: str, message: str) -> ProtocolError:
@@ -61,56 +87,60 @@ def _convert(value: Any, tp: Any, source: str, path: str, meta: dict[str, Any]) 
                 return _convert(value, arg, source, path, meta)
             except ProtocolError:
                 continue
-        raise _fail(source, path, f"expected {_type_name(tp)}, got {value!r}")
+        raise _fail(source, path, f"expected {_type_name(tp)}, got {excerpt(value)}")
     if origin is Literal:
         choices = get_args(tp)
         if value not in choices or isinstance(value, bool) != any(
             isinstance(c, bool) for c in choices if c == value
         ):
-            raise _fail(source, path, f"expected one of {list(choices)}, got {value!r}")
+            raise _fail(source, path, f"expected one of {list(choices)}, got {excerpt(value)}")
         return value
     if dataclasses.is_dataclass(tp):
         return from_mapping(tp, value, source=source, path=path)
     if origin in (list, tuple):
         if not isinstance(value, (list, tuple)):
-            raise _fail(source, path, f"expected a list, got {value!r}")
+            raise _fail(source, path, f"expected a list, got {excerpt(value)}")
         args = get_args(tp)
         item_tp = args[0] if args else Any
-        items = [_convert(v, item_tp, source, f"{path}[{i}]", {}) for i, v in enumerate(value)]
-        _check_bounds(len(items), source, path, {"min": meta.get("min_items")}, what="length")
+        bounds = {"min": meta.get("min_items"), "max": meta.get("max_items")}
+        _check_bounds(len(value), source, path, bounds, what="length")
+        item_meta = {"min": meta.get("item_min"), "limit": meta.get("item_limit")}
+        items = [
+            _convert(v, item_tp, source, f"{path}[{i}]", item_meta) for i, v in enumerate(value)
+        ]
         return tuple(items) if origin is tuple else items
     if origin is dict:
         if not isinstance(value, dict):
-            raise _fail(source, path, f"expected a mapping, got {value!r}")
+            raise _fail(source, path, f"expected a mapping, got {excerpt(value)}")
         key_tp, val_tp = get_args(tp) or (Any, Any)
         out = {}
         for k, v in value.items():
-            kk = _convert(k, key_tp, source, f"{path}.<key {k!r}>", {})
-            out[kk] = _convert(v, val_tp, source, f"{path}.{k}", {})
+            kk = _convert(k, key_tp, source, f"{path}.<key {excerpt(k)}>", {})
+            out[kk] = _convert(v, val_tp, source, f"{path}.{excerpt(k, 40)}", {})
         return out
     if tp is bool:
         if not isinstance(value, bool):
-            raise _fail(source, path, f"expected true or false, got {value!r}")
+            raise _fail(source, path, f"expected true or false, got {excerpt(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise _fail(source, path, f"expected an integer, got {value!r}")
+            raise _fail(source, path, f"expected an integer, got {excerpt(value)}")
         _check_bounds(value, source, path, meta)
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise _fail(source, path, f"expected a number, got {value!r}")
+            raise _fail(source, path, f"expected a number, got {excerpt(value)}")
         value = float(value)
         if not math.isfinite(value):
-            raise _fail(source, path, f"expected a finite number, got {value!r}")
+            raise _fail(source, path, f"expected a finite number, got {excerpt(value)}")
         _check_bounds(value, source, path, meta)
         return value
     if tp is str:
         if not isinstance(value, str):
-            raise _fail(source, path, f"expected a string, got {value!r}")
+            raise _fail(source, path, f"expected a string, got {excerpt(value)}")
         choices = meta.get("choices")
         if choices is not None and value not in choices:
-            raise _fail(source, path, f"expected one of {list(choices)}, got {value!r}")
+            raise _fail(source, path, f"expected one of {list(choices)}, got {excerpt(value)}")
         return value
     raise TypeError(f"typed: unsupported field type {tp!r} at {path}")
 
@@ -118,12 +148,19 @@ def _convert(value: Any, tp: Any, source: str, path: str, meta: dict[str, Any]) 
 def _check_bounds(
     value: float, source: str, path: str, meta: dict[str, Any], what: str = ""
 ) -> None:
-    lo, hi = meta.get("min"), meta.get("max")
+    lo, hi, limit = meta.get("min"), meta.get("max"), meta.get("limit")
     label = f"{what} " if what else ""
     if lo is not None and value < lo:
-        raise _fail(source, path, f"{label}must be at least {lo}, got {value!r}")
+        raise _fail(source, path, f"{label}must be at least {lo}, got {excerpt(value)}")
     if hi is not None and value > hi:
-        raise _fail(source, path, f"{label}must be at most {hi}, got {value!r}")
+        raise _fail(source, path, f"{label}must be at most {hi}, got {excerpt(value)}")
+    if limit is not None and value > limit and os.environ.get(NO_LIMITS_VAR) != "1":
+        raise _fail(
+            source,
+            path,
+            f"{label}{excerpt(value)} is above the sanity limit {limit} "
+            f"(set {NO_LIMITS_VAR}=1 to lift it if you mean it)",
+        )
 
 
 def from_mapping(cls: type[T], data: Any, source: str = "", path: str = "") -> T:
@@ -131,12 +168,13 @@ def from_mapping(cls: type[T], data: Any, source: str = "", path: str = "") -> T
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise _fail(source, path, f"expected a mapping, got {data!r}")
+        raise _fail(source, path, f"expected a mapping, got {excerpt(data)}")
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = [k for k in data if k not in fields]
     if unknown:
-        bad = unknown[0]
+        bad = unknown[0] if isinstance(unknown[0], str) else excerpt(unknown[0], 40)
+        bad = bad if len(bad) <= 60 else bad[:57] + "..."
         prefix = f"{path}." if path else ""
         raise _fail(
             source,
