@@ -107,7 +107,7 @@ def main() -> None:
     out = Path(args.out or f"runs/adaptation-{p.name}")
     (out / "rows").mkdir(parents=True, exist_ok=True)
     (out / "oh").mkdir(parents=True, exist_ok=True)
-    store = HeadStore(args.store or out / "store")
+    store = HeadStore(args.store or out / "store", create=True)
     progress = not args.quiet
     family = EnvironmentFamily(p, progress=progress)
     tem_trainer, oh_trainer = TEMTrainer(p, progress), OhTrainer(p, progress)

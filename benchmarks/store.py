@@ -85,10 +85,10 @@ def head_and_model_bytes(protocol: Path, heads: int, tmp: Path) -> dict[str, int
     torch.manual_seed(0)
     model = TEM.build(p.model, n_actions=3, frame_size=p.data.frame_size)
     where = tmp / "sizes"
-    with HeadStore(where) as store:
+    with HeadStore(where, create=True) as store:
         core_id = store.save_core(model)
     before = disk_bytes(where)
-    with HeadStore(where) as store:
+    with HeadStore(where, create=True) as store:
         for _ in range(heads):
             store.save_head("target", model.new_head(), core_id, provenance={"method": "paper"})
         head_file = store.show("target").blob_size
@@ -124,7 +124,7 @@ def main() -> None:
     cold: dict[str, float] = {}
     with tempfile.TemporaryDirectory(prefix="tem-store-bench-") as tmp_name:
         tmp = Path(tmp_name)
-        store = HeadStore(tmp / "latency")
+        store = HeadStore(tmp / "latency", create=True)
         core_id = store.save_core(TEM(TINY))
         have = 0
         for n in counts:

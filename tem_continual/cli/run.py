@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import click
+
+from tem_continual.errors import TemContinualError
 
 
 def _summary(report: dict) -> list[str]:
@@ -33,6 +37,46 @@ def _summary(report: dict) -> list[str]:
     total = sum(report["seconds"].values())
     lines.append(f"time: {total:.0f} s in all")
     return lines
+
+
+def _checked_protocol(path: Path):
+    """The protocol, every environment's scenario and appearance checked before anything is
+    created (the store, the output folder): an error names the file and sequence[i]."""
+    from tem_continual.envs import check_appearance
+    from tem_continual.protocol import load_protocol
+
+    proto = load_protocol(path)
+    for i, spec in enumerate(proto.sequence):
+        try:
+            check_appearance(spec.scenario, spec.appearance)
+        except TemContinualError as exc:
+            raise type(exc)(f"{path}: sequence[{i}] ({spec.name!r}): {exc}") from None
+    return proto
+
+
+def _png_out(out: Path) -> Path:
+    """The PNG ``predict`` will write, checked (and its folder made) before the rollout."""
+    if out.suffix == "":
+        out = out.with_name(out.name + ".png")
+    if out.suffix.lower() != ".png":
+        raise click.BadParameter(f"{out}: expected a .png file name", param_hint="--out")
+    if out.is_dir():
+        raise click.BadParameter(f"{out} is a folder; give a file name", param_hint="--out")
+    for parent in out.parents:
+        if parent.exists() and not parent.is_dir():
+            raise click.BadParameter(f"{parent} is a file, not a folder", param_hint="--out")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out.parent, prefix=".tem-check-"):
+            pass
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+        raise click.BadParameter(
+            f"cannot write into {out.parent} ({reason})", param_hint="--out"
+        ) from None
+    if out.exists() and not os.access(out, os.W_OK):
+        raise click.BadParameter(f"{out} exists and is not writable", param_hint="--out")
+    return out
 
 
 def register(main: click.Group) -> None:
@@ -75,14 +119,13 @@ def register(main: click.Group) -> None:
         interruption resumes where it stopped.
         """
         from tem_continual.family import EnvironmentFamily
-        from tem_continual.protocol import load_protocol
         from tem_continual.runner import ContinualRunner
         from tem_continual.store import HeadStore
         from tem_continual.trainers import OhTrainer, TEMTrainer
 
-        p = load_protocol(protocol)
+        p = _checked_protocol(protocol)  # fully validated before the store is created
         out = out or Path("runs") / p.name
-        store = HeadStore(store_location, blob_dir=blob_dir)
+        store = HeadStore(store_location, blob_dir=blob_dir, create=True)
         progress = not quiet
 
         def on_step(i: int, env: str, record: dict) -> None:
@@ -112,7 +155,7 @@ def register(main: click.Group) -> None:
     @click.argument("env")
     @click.option(
         "--version",
-        type=click.IntRange(min=1),
+        type=click.IntRange(min=1, max=2**31 - 1),
         default=None,
         help="Head version (default: latest).",
     )
@@ -145,21 +188,27 @@ def register(main: click.Group) -> None:
         from tem_continual.protocol import EnvSpec, ExploreConfig
         from tem_continual.store import HeadStore
 
+        out = _png_out(out)  # before the rollout: a bad --out fails in a second, not after it
         store = HeadStore(store_location, blob_dir=blob_dir)
         info = store.show(env, version)
         spec = EnvSpec.from_dict(info["provenance"]["env_spec"], source=f"{env} v{info['version']}")
         model = store.load(env, info["version"])
         traj = collect_trajectories(spec, 1, steps, seed, ExploreConfig(), progress=False)
         pred = unroll_predictions(model, traj.frames, traj.actions)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        trajectory_strip_png(
-            traj.frames.numpy(),
-            {f"{env} v{info['version']}": pred},
-            out,
-            steps=steps,
-            trajectories=1,
-        )
+        try:
+            written = trajectory_strip_png(
+                traj.frames.numpy(),
+                {f"{env} v{info['version']}": pred},
+                out,
+                steps=steps,
+                trajectories=1,
+            )
+        except OSError as exc:
+            raise click.ClickException(
+                f"--out: cannot write {out} ({exc.strerror or exc})"
+            ) from None
         err = k_step_errors(model, traj.frames, traj.actions)
         click.echo(
-            f"{env} v{info['version']}: {steps}-step mean MSE {err['mean_mse']:.5f}; wrote {out}"
+            f"{env} v{info['version']}: {steps}-step mean MSE {err['mean_mse']:.5f}; "
+            f"wrote {written}"
         )

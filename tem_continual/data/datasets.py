@@ -624,6 +624,13 @@ def _expect(meta: dict, expected: dict[str, str], path: Path) -> None:
             raise DatasetError(f"{path}: metadata {k}={meta.get(k)!r}, expected {v!r}")
 
 
+def _check_writable(folder: Path) -> None:
+    """Raise OSError unless ``folder`` exists (made here if need be) and takes new files."""
+    folder.mkdir(parents=True, exist_ok=True)
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise PermissionError(13, "Permission denied", str(folder))
+
+
 def _cached(
     path: Path,
     load: Callable[[Path], Any],
@@ -631,7 +638,16 @@ def _cached(
     collect: Callable[[], Any],
     save: Callable[[Any, Path], Any],
 ) -> Any:
-    if path.exists():
+    try:
+        present = path.exists()
+        if not present:
+            _check_writable(path.parent)  # before collecting, not after
+    except OSError as exc:
+        raise DatasetError(
+            f"cannot use the dataset cache folder {path.parent} ({exc.strerror or exc}); "
+            "set TEM_CONTINUAL_CACHE to a folder you can write"
+        ) from None
+    if present:
         try:
             data = load(path)
             _expect(data.meta, expected, path)

@@ -406,12 +406,15 @@ def appearance_wad(scenario: str, appearance: Appearance, cache: Path | None = N
     folder = (cache or cache_root()) / "wads"
     path = folder / f"{scenario}-{appearance_key(scenario, appearance)[:20]}.wad"
     data = build_wad(scenario, appearance)
-    if path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data:
-        return path
     try:
+        if path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data:
+            return path
         write_atomic(path, data)
     except OSError as exc:
-        raise EnvironmentSpecError(f"cannot write the generated WAD {path}: {exc}") from exc
+        raise EnvironmentSpecError(
+            f"cannot write the generated WAD {path} ({exc.strerror or exc}); "
+            "set TEM_CONTINUAL_CACHE to a folder you can write"
+        ) from None
     return path
 
 
