@@ -54,6 +54,11 @@ def _open(location: str | None, blob_dir: str | None, **kwargs: Any):
     return HeadStore(location, blob_dir, create=False, **kwargs)
 
 
+def _interactive() -> bool:
+    """Whether a person can answer a question (stdin is a terminal)."""
+    return sys.stdin.isatty()
+
+
 def _report_damage(lines: Sequence[str], where: str) -> None:
     """Name every damaged row on stderr (after the output) and exit 1."""
     if not lines:
@@ -251,7 +256,7 @@ def register(main: click.Group) -> None:
                 if not live:
                     store.rm(env)  # raises NotFoundError saying what exists
                 question = f"delete every version of {env} ({_ranges(live)}) in {store.location}?"
-                if not sys.stdin.isatty():
+                if not _interactive():
                     raise click.UsageError(
                         f"rm {env} deletes every version ({_ranges(live)}); "
                         "pass --yes, or --version N for one"

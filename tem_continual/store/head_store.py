@@ -18,6 +18,7 @@ import functools
 import json
 import math
 import os
+import sqlite3
 import threading
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass
@@ -289,6 +290,9 @@ def _guarded(method: F) -> F:
             raise StoreError(f"store {self.location}: database error: {detail}") from exc
         except OSError as exc:
             raise StoreError(f"store {self.location}: {mask_secrets(str(exc))}") from exc
+        except (UnicodeError, sqlite3.Error) as exc:  # damaged text or pages met below SQLAlchemy
+            detail = _short(mask_secrets(str(exc)))
+            raise StoreError(f"store {self.location}: database error: {detail}") from exc
 
     return wrapper  # type: ignore[return-value]
 
