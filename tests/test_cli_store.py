@@ -214,8 +214,10 @@ def cli_store(tmp_path_factory) -> Path:
 ARGS = st.lists(
     st.one_of(
         st.sampled_from(
-            ["a", "b", "--version", "--json", "--all", "--store", "--blob-dir", "1", "0", "-1"]
-            + ["--yes", "--clean", str(2**63), str(2**70)]  # noqa: RUF005 (two groups of options)
+            [
+                *("a", "b", "--version", "--json", "--all", "--store", "--blob-dir"),
+                *("1", "0", "-1", "--yes", "--clean", str(2**63), str(2**70)),
+            ]
         ),
         st.text(max_size=12),
         st.integers(-3, 10**12).map(str),
