@@ -37,7 +37,7 @@ from sqlalchemy.pool import StaticPool
 
 from tem_continual.errors import NotFoundError, SchemaVersionError, StoreError
 from tem_continual.store.schema import SCHEMA_VERSION
-from tem_continual.store.urls import mask_secrets
+from tem_continual.store.urls import mask_secrets, secrets_in
 
 BUSY_TIMEOUT_S = 60.0
 MIGRATIONS = Path(__file__).with_name("migrations")
@@ -66,8 +66,10 @@ def parse_url(url: str) -> URL:
     try:
         parsed = make_url(url)
     except Exception as exc:  # sqlalchemy raises ArgumentError, or ValueError for bad ports
+        hidden = secrets_in(url)
         raise StoreError(
-            f"{mask_secrets(url)!r} is not a database URL ({mask_secrets(str(exc))})"
+            f"{mask_secrets(url, hidden)!r} is not a database URL "
+            f"({mask_secrets(str(exc), hidden)})"
         ) from None
     if parsed.drivername == "postgresql":
         parsed = parsed.set(drivername=_postgres_driver(parsed))
@@ -105,7 +107,10 @@ def make_engine(url: URL, *, readonly: bool = False) -> Engine:
     except sqlite3.DatabaseError as exc:  # the read-only probe: not a database, damaged
         raise StoreError(f"store {display(url)}: database error: {exc}") from None
     except Exception as exc:  # unknown dialect, missing driver
-        raise StoreError(f"cannot use database {display(url)} ({mask_secrets(str(exc))})") from None
+        hidden = secrets_in(url.render_as_string(hide_password=False))
+        raise StoreError(
+            f"cannot use database {display(url)} ({mask_secrets(str(exc), hidden)})"
+        ) from None
     _engines.add(engine)
     return engine
 

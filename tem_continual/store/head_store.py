@@ -39,7 +39,7 @@ from tem_continual.errors import (
 from tem_continual.names import check_name
 from tem_continual.store import blobs, db, digests
 from tem_continual.store.schema import SCHEMA_VERSION, core_keys, cores, environments, heads
-from tem_continual.store.urls import mask_secrets
+from tem_continual.store.urls import mask_secrets, secrets_in
 from tem_continual.typed import field, from_mapping
 
 if TYPE_CHECKING:
@@ -284,14 +284,16 @@ def _guarded(method: F) -> F:
         except TemContinualError:
             raise
         except sa_exc.SQLAlchemyError as exc:
-            detail = mask_secrets(str(getattr(exc, "orig", None) or exc))
+            detail = mask_secrets(str(getattr(exc, "orig", None) or exc), self._secrets)
             if "readonly database" in detail or "read-only" in detail:
                 detail += " (the store is read-only for this user; reading works, writing not)"
             raise StoreError(f"store {self.location}: database error: {detail}") from exc
         except OSError as exc:
-            raise StoreError(f"store {self.location}: {mask_secrets(str(exc))}") from exc
+            raise StoreError(
+                f"store {self.location}: {mask_secrets(str(exc), self._secrets)}"
+            ) from exc
         except (UnicodeError, sqlite3.Error) as exc:  # damaged text or pages met below SQLAlchemy
-            detail = _short(mask_secrets(str(exc)))
+            detail = _short(mask_secrets(str(exc), self._secrets))
             raise StoreError(f"store {self.location}: database error: {detail}") from exc
 
     return wrapper  # type: ignore[return-value]
@@ -452,6 +454,7 @@ class HeadStore:
     """
 
     _defaults: dict[str, HeadStore] = {}  # noqa: RUF012
+    _secrets: builtins.list[str] = []  # noqa: RUF012 (set per store before anything can fail)
     _defaults_lock = threading.Lock()
 
     def __init__(
@@ -463,6 +466,7 @@ class HeadStore:
         upgrade: bool = False,
     ) -> None:
         loc = self._resolve(location)
+        self._secrets = secrets_in(loc)
         if "://" in loc:
             url = db.parse_url(loc)
             if blob_dir is None:
