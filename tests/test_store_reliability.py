@@ -62,9 +62,14 @@ def _kill_writers(loc: StoreLocation, env: str, kills: int, rng: random.Random) 
         proc = ctx.Process(target=writer, args=(loc.location, loc.blob_dir, env, seeds, tx, None))
         proc.start()
         tx.close()
+        early: list[bytes] = []
         if k % 2 and rx.poll(10):
             # half the kills land while heads are being saved (after "ready") ...
             rx.recv_bytes()
+            if k % 4 == 3 and rx.poll(10):
+                # ... a quarter after the first save returned, so that however slow the
+                # machine, some saves are seen to finish before their writer dies ...
+                early.append(rx.recv_bytes())
             time.sleep(rng.uniform(0.0, 0.03))
         else:
             # ... half anywhere from process start: opening, saving the core, saving heads
@@ -72,7 +77,7 @@ def _kill_writers(loc: StoreLocation, env: str, kills: int, rng: random.Random) 
         proc.kill()
         proc.join(10)
         assert proc.exitcode is not None
-        for msg in drain(rx):
+        for msg in early + drain(rx):
             if msg != b"ready":
                 version, seed = map(int, msg.split())
                 assert version not in reported
