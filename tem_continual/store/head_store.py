@@ -664,22 +664,20 @@ class HeadStore:
         header, _, _ = blobs.parse_header(data)
         now = _now()
         with db.write(self._writer()) as conn:
-            _insert_ignore(
-                conn,
-                cores,
-                {
-                    "id": core_id,
-                    "architecture": arch_json,
-                    "blob_sha256": sha,
-                    "blob_size": size,
-                    "n_params": _n_params(header),
-                    "created_at": now,
-                    "tags": "{}",
-                },
-            )
+            new_row = {
+                "id": core_id,
+                "architecture": arch_json,
+                "blob_sha256": sha,
+                "blob_size": size,
+                "n_params": _n_params(header),
+                "created_at": now,
+                "tags": "{}",
+            }
+            new_row["row_digest"] = digests.digest("cores", new_row)
+            _insert_ignore(conn, cores, new_row)
             row = conn.execute(select(cores).where(cores.c.id == core_id).with_for_update()).one()
             problems = _row_problems("cores", row)
-            if problems and row.row_digest is not None:
+            if problems:
                 raise IntegrityError(
                     f"save_core: core {core_id}: its row in {self._db_name} is damaged "
                     f"({problems[0]}); run tem-continual verify"
