@@ -61,7 +61,7 @@ def main() -> None:
     run_dir = Path(args.run) if args.run else out / "run"
     runner = ContinualRunner(
         p,
-        HeadStore(args.store or out / "store"),
+        HeadStore(args.store or out / "store", create=True),
         EnvironmentFamily(p, progress=progress),
         TEMTrainer(p, progress),
         OhTrainer(p, progress),

@@ -86,7 +86,7 @@ def test_a_checkpoint_through_the_store_blob_layer_is_bit_identical(tmp_path, ma
 
 def test_tem_through_the_store_and_through_a_checkpoint_is_the_same_model(tmp_path) -> None:
     model = tiny_model(2)
-    with HeadStore(tmp_path / "store") as store:
+    with HeadStore(tmp_path / "store", create=True) as store:
         store.save_core(model)
         from_store = store.load("target", store.save_head("target", model))
     checkpoint.save(from_store, tmp_path / "m.safetensors")
