@@ -249,7 +249,7 @@ def test_predict_prints_the_path_it_really_wrote(stored_env: Path, tmp_path: Pat
 
 def test_an_unusable_cache_folder_is_a_one_line_error(tmp_path: Path) -> None:
     from tem_continual.data.datasets import load_or_collect_trajectories
-    from tem_continual.envs.wad import appearance_wad
+    from tem_continual.envs.textmap import appearance_wad
     from tem_continual.protocol import Appearance, EnvSpec, ExploreConfig
 
     blocker = tmp_path / "a-file"
