@@ -24,7 +24,7 @@ import yaml
 
 from tem_continual.errors import InvalidNameError, ProtocolError
 from tem_continual.names import check_name
-from tem_continual.typed import NO_LIMITS_VAR, excerpt, field, from_mapping, to_mapping
+from tem_continual.typed import NO_LIMITS_VAR, JsonObject, excerpt, field, from_mapping, to_mapping
 
 #: A protocol file larger than this is refused unread (real ones are a few kilobytes).
 MAX_FILE_BYTES = 1_000_000
@@ -289,7 +289,7 @@ class EnvSpec:
         except InvalidNameError as exc:
             raise ProtocolError(f"name: {exc}") from None
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return to_mapping(self)
 
     @classmethod
@@ -357,7 +357,7 @@ class Protocol:
     def horizon(self, name: str) -> int:
         return self.data.horizon if name == self.source.name else self.data.target_horizon
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         d = to_mapping(self)
         d.pop("source_file")
         return d

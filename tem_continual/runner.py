@@ -51,6 +51,7 @@ from tem_continual.protocol import Protocol
 from tem_continual.seeds import seed_for
 from tem_continual.trainers import OhTrainer, TEMTrainer
 from tem_continual.training.adapt import resolve
+from tem_continual.typed import JsonObject
 
 RUN_SECTIONS = (
     "scenario",
@@ -374,7 +375,7 @@ class ContinualRunner:
         transitions: int,
         step: int = 0,
         cloned_from: str | None = None,
-    ) -> dict[str, Any]:
+    ) -> JsonObject:
         spec = self.family.spec(env)
         return {
             "env_spec": spec.to_dict(),

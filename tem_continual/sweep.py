@@ -43,6 +43,7 @@ from tem_continual.models import OhModel, checkpoint
 from tem_continual.runner import ContinualRunner
 from tem_continual.seeds import seed_for
 from tem_continual.trainers import TEMTrainer
+from tem_continual.typed import JsonObject
 
 ZERO = ("paper", "colour", "adversarial")
 Phase = Literal["all", "tem", "oh", "assemble"]
@@ -205,9 +206,9 @@ def describe(row: SweepRow) -> str:
     return text
 
 
-def best_per_budget(rows: list[SweepRow]) -> dict[str, dict[str, dict[str, Any]]]:
+def best_per_budget(rows: list[SweepRow]) -> dict[str, dict[str, JsonObject]]:
     """Per budget and target: the method with the lowest mean K-step error, with its ratios."""
-    best: dict[str, dict[str, dict[str, Any]]] = {}
+    best: dict[str, dict[str, JsonObject]] = {}
     for r in rows:
         here = best.setdefault(str(r.budget), {})
         if r.target not in here or r.tem.mean_kstep < here[r.target]["mean_kstep"]:
@@ -223,7 +224,7 @@ def best_per_budget(rows: list[SweepRow]) -> dict[str, dict[str, dict[str, Any]]
     return best
 
 
-def auto_table(rows: list[SweepRow], protocol: str, commit: str, command: str) -> dict[str, Any]:
+def auto_table(rows: list[SweepRow], protocol: str, commit: str, command: str) -> JsonObject:
     """What ``adapt.method: auto`` reads (training/auto_methods.json): per row the target, the
     method, the budget and TEM's mean K-step error over oh_full's, with where they came from."""
     kept = [r for r in rows if r.oh_full is not None]

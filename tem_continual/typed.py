@@ -19,11 +19,17 @@ import os
 import reprlib
 import types
 import typing
+from collections.abc import Mapping
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
 from tem_continual.errors import ProtocolError
 
 T = TypeVar("T")
+
+#: A JSON object as parsed or about to be dumped, free-form by design (stored provenance and
+#: metrics, architectures, a protocol's plain form). Structured results are dataclasses
+#: (evaluation/records.py); this names the documents whose keys belong to their writer.
+JsonObject = dict[str, Any]
 
 _MISSING = object()
 
@@ -71,7 +77,7 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _convert(value: Any, tp: Any, source: str, path: str, meta: dict[str, Any]) -> Any:
+def _convert(value: Any, tp: Any, source: str, path: str, meta: Mapping[str, Any]) -> Any:
     origin = get_origin(tp)
     if tp is Any:
         return value
@@ -146,7 +152,7 @@ def _convert(value: Any, tp: Any, source: str, path: str, meta: dict[str, Any]) 
 
 
 def _check_bounds(
-    value: float, source: str, path: str, meta: dict[str, Any], what: str = ""
+    value: float, source: str, path: str, meta: Mapping[str, Any], what: str = ""
 ) -> None:
     lo, hi, limit = meta.get("min"), meta.get("max"), meta.get("limit")
     label = f"{what} " if what else ""

@@ -12,9 +12,12 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
+
+if TYPE_CHECKING:
+    from tem_continual.typed import JsonObject
 
 _store_option = click.option(
     "--store",
@@ -98,7 +101,7 @@ def _ranges(versions: Sequence[int]) -> str:
     return ",".join(out) or "-"
 
 
-def _metrics_text(metrics: dict[str, Any], limit: int = 60) -> str:
+def _metrics_text(metrics: JsonObject, limit: int = 60) -> str:
     parts = []
     for k, v in sorted(metrics.items()):
         if isinstance(v, float):

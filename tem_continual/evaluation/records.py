@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from tem_continual.errors import ProtocolError, TemContinualError
-from tem_continual.typed import field, from_mapping, to_mapping
+from tem_continual.typed import JsonObject, field, from_mapping, to_mapping
 
 T = TypeVar("T")
 
@@ -92,7 +92,7 @@ class StepRecord:
         return self.scores
 
 
-def to_json(record: Any) -> dict[str, Any]:
+def to_json(record: Any) -> JsonObject:
     """The plain JSON form of a record; keys whose value is None are left out."""
     return _drop_none(to_mapping(record))
 

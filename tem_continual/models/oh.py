@@ -14,7 +14,6 @@ the original), so the baseline sees exactly what TEM sees through the same ``pre
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import nn
@@ -23,7 +22,7 @@ from torch.nn import functional as F
 from tem_continual.errors import ProtocolError
 from tem_continual.models.base import EnvironmentModel, quantize
 from tem_continual.protocol import BaselineConfig
-from tem_continual.typed import from_mapping, to_mapping
+from tem_continual.typed import JsonObject, from_mapping, to_mapping
 
 
 @dataclass(frozen=True)
@@ -34,11 +33,11 @@ class OhArchitecture:
     n_actions: int
     frame_size: int
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return {"kind": "oh", **to_mapping(self)}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], source: str = "architecture") -> OhArchitecture:
+    def from_dict(cls, data: JsonObject, source: str = "architecture") -> OhArchitecture:
         data = dict(data)
         kind = data.pop("kind", "oh")
         if kind != "oh":

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal
 
 import torch
 from torch import nn
@@ -25,7 +25,7 @@ from tem_continual.models.abstractor import (
 from tem_continual.models.base import EnvironmentModel, quantize
 from tem_continual.models.predictor import Predictor
 from tem_continual.protocol import ModelConfig
-from tem_continual.typed import from_mapping, to_mapping
+from tem_continual.typed import JsonObject, from_mapping, to_mapping
 
 Unroll = Literal["pixel", "latent"]
 
@@ -38,11 +38,11 @@ class TEMArchitecture:
     n_actions: int
     frame_size: int
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return {"kind": "tem", **to_mapping(self)}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], source: str = "architecture") -> TEMArchitecture:
+    def from_dict(cls, data: JsonObject, source: str = "architecture") -> TEMArchitecture:
         data = dict(data)
         kind = data.pop("kind", "tem")
         if kind != "tem":

@@ -19,7 +19,12 @@ import secrets
 import struct
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from tem_continual.typed import JsonObject
+
+if TYPE_CHECKING:
+    import torch
 
 from tem_continual.errors import IntegrityError
 
@@ -60,7 +65,7 @@ def is_sha256(text: object) -> bool:
     return isinstance(text, str) and len(text) == 64 and set(text) <= _SHA_CHARS
 
 
-def parse_header(data: bytes) -> tuple[dict[str, dict[str, Any]], dict[str, str], int]:
+def parse_header(data: bytes) -> tuple[dict[str, JsonObject], dict[str, str], int]:
     """Check a safetensors file's framing; return (tensor entries, metadata, data start).
 
     Every entry is checked: a known dtype, a shape of non-negative integers, offsets inside the
@@ -144,7 +149,7 @@ META_KEY = "tem-continual"
 
 def head_info(
     core_id: str, architecture: Any, env: str, version: int, row_digest: str
-) -> dict[str, Any]:
+) -> JsonObject:
     """The metadata of a head's file: the format and the row (env, version, digest) it is for."""
     return {
         "format": "tem-continual/head",
@@ -178,7 +183,7 @@ def encode(tensors: Mapping[str, Any], info: Mapping[str, Any]) -> bytes:
     return encode_tensors(tensors, info)
 
 
-def file_info(meta: Mapping[str, str]) -> dict[str, Any]:
+def file_info(meta: Mapping[str, str]) -> JsonObject:
     """The store's JSON object in a file's metadata ({} when absent or malformed)."""
     try:
         info = json.loads(meta.get(META_KEY, "{}"))
@@ -187,7 +192,7 @@ def file_info(meta: Mapping[str, str]) -> dict[str, Any]:
     return info if isinstance(info, dict) else {}
 
 
-def decode(data: bytes) -> dict[str, Any]:
+def decode(data: bytes) -> dict[str, torch.Tensor]:
     """safetensors bytes (already checked with :func:`parse_header`) -> torch tensors."""
     from tem_continual.models.checkpoint import decode_tensors
 

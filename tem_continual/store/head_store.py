@@ -40,7 +40,7 @@ from tem_continual.names import check_name
 from tem_continual.store import blobs, db, digests
 from tem_continual.store.schema import SCHEMA_VERSION, core_keys, cores, environments, heads
 from tem_continual.store.urls import mask_secrets, secrets_in
-from tem_continual.typed import field, from_mapping
+from tem_continual.typed import JsonObject, field, from_mapping
 
 if TYPE_CHECKING:
     from tem_continual.models.tem import TEM, Core, Head, TEMArchitecture
@@ -77,14 +77,14 @@ class Provenance:
     key is stored as given (a run key, a step number) and can be searched with ``find_head``.
     """
 
-    env_spec: dict[str, Any] | None = None
+    env_spec: JsonObject | None = None
     dataset_hash: str | None = None
     target_observations: int | None = field(None, min=0)
     target_transitions: int | None = field(None, min=0)
     method: str | None = None
-    extra: dict[str, Any] = field({})
+    extra: JsonObject = field({})
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         d = asdict(self)
         extra = d.pop("extra")
         return {**extra, **d}
@@ -102,16 +102,16 @@ _PROVENANCE_KEYS = (
 @dataclass(frozen=True)
 class CoreInfo:
     id: str
-    architecture: dict[str, Any]
+    architecture: JsonObject
     n_params: int
     blob_sha256: str
     blob_size: int
     file: str
     created_at: str
-    tags: dict[str, Any]
+    tags: JsonObject
     keys: list[str]
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return asdict(self)
 
 
@@ -122,13 +122,13 @@ class HeadInfo:
     env: str
     version: int
     core_id: str
-    architecture: dict[str, Any]
+    architecture: JsonObject
     created_at: str
     protocol_name: str | None
-    protocol: dict[str, Any] | None
-    provenance: dict[str, Any]
+    protocol: JsonObject | None
+    provenance: JsonObject
     parent: tuple[str, int] | None
-    metrics: dict[str, Any]
+    metrics: JsonObject
     deleted: bool
     deleted_at: str | None
     n_params: int
@@ -139,7 +139,7 @@ class HeadInfo:
     #: strict=False) reports a damaged row so instead of raising.
     problems: tuple[str, ...] = ()
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         d = asdict(self)
         d["problems"] = list(self.problems)
         d["parent"] = (
@@ -165,12 +165,12 @@ class EnvironmentInfo:
     core_ids: list[str]
     head_bytes: int | None
     head_params: int | None
-    latest_metrics: dict[str, Any]
+    latest_metrics: JsonObject
     created_at: str
     #: Damaged rows of this environment, one line each (the rest of the listing is still true).
     problems: tuple[str, ...] = ()
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         d = asdict(self)
         d["problems"] = list(self.problems)
         return d
@@ -206,7 +206,7 @@ class Problem:
         where = f"table {self.table} in {self.file}" if self.table else f"file {self.file}"
         return f"{who}: {where}: {self.reason}"
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return {**asdict(self), "message": str(self)}
 
 
@@ -361,7 +361,7 @@ def _fit(expected: Mapping[str, tuple[str, tuple[int, ...]]], header: Mapping[st
     return ""
 
 
-def _header_of_tensors(tensors: Mapping[str, Any]) -> dict[str, Any]:
+def _header_of_tensors(tensors: Mapping[str, Any]) -> dict[str, JsonObject]:
     return {k: {"dtype": _safetensors_dtype(v), "shape": list(v.shape)} for k, v in tensors.items()}
 
 
@@ -393,7 +393,7 @@ def _n_params(header: Mapping[str, Any]) -> int:
     return sum(math.prod(e["shape"]) for e in header.values())
 
 
-def _insert_ignore(conn: Connection, table: Any, values: dict[str, Any]) -> None:
+def _insert_ignore(conn: Connection, table: Any, values: Mapping[str, object]) -> None:
     """INSERT a row unless its primary key exists (race-free: ON CONFLICT DO NOTHING)."""
     dialect = conn.dialect.name
     if dialect in ("sqlite", "postgresql"):
@@ -498,7 +498,7 @@ class HeadStore:
         )
         self._url = url
         self._db_name = str(path) if self.directory is not None else self.location
-        self._cores: dict[str, Any] = {}
+        self._cores: dict[str, Core] = {}
         self._lock = threading.Lock()
         self._read_write: Any = None
         self._engine: Any = None
@@ -878,7 +878,7 @@ class HeadStore:
             conn.execute(
                 update(environments).where(environments.c.name == env).values(**env_values)
             )
-            values: dict[str, Any] = {
+            values: dict[str, object] = {
                 "env": env,
                 "version": version,
                 "core_id": core_id,
@@ -919,7 +919,7 @@ class HeadStore:
         raise StoreError(f"protocol: expected a Protocol or a mapping, got {protocol!r}")
 
     @staticmethod
-    def _provenance(provenance: Any) -> dict[str, Any]:
+    def _provenance(provenance: Any) -> JsonObject:
         """Provenance as stored: known keys checked (an env spec must re-create), others kept."""
         from tem_continual.protocol import EnvSpec
 
@@ -1163,7 +1163,7 @@ class HeadStore:
         return None
 
     @_guarded
-    def record_metrics(self, env: str, version: int, metrics: Mapping[str, Any]) -> dict[str, Any]:
+    def record_metrics(self, env: str, version: int, metrics: Mapping[str, Any]) -> JsonObject:
         """Merge ``metrics`` into a live version's metrics (new keys win); return the result."""
         check_name(env)
         _check_version(version)

@@ -15,7 +15,6 @@ import math
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import torch
 from torch import nn
@@ -24,6 +23,7 @@ from tqdm import tqdm
 from tem_continual.errors import TemContinualError
 from tem_continual.seeds import generator as seeded_generator
 from tem_continual.seeds import seed_torch
+from tem_continual.typed import JsonObject
 
 LossFn = Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, float]]]
 """Maps a minibatch of sample indices (B,) to (scalar loss, named terms as floats for logging)."""
@@ -43,7 +43,7 @@ class History:
     def samples_per_second(self) -> float:
         return self.samples / self.seconds if self.seconds > 0 else 0.0
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return {
             "desc": self.desc,
             "epochs": self.epochs,
