@@ -17,5 +17,5 @@ fi
 "$VPY" -m pip install --quiet --upgrade pip
 "$VPY" -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('2.13.0') else 1)" 2>/dev/null \
     || "$VPY" -m pip install --quiet torch==2.13.0
-"$VPY" -m pip install --quiet -e ".[test,postgres]"
+"$VPY" -m pip install --quiet -e ".[test,postgres,ray]"
 echo "$want" > "$stamp"

@@ -1,0 +1,324 @@
+"""Executors: run independent pieces of work (one head per target, one re-test, one sweep row)
+here in sequence, or as Ray Core tasks on a local or remote Ray cluster.
+
+``executor.map(fn, items, num_cpus=1)`` returns ``[fn(item) for item in items]`` in input
+order whichever executor runs it, so a caller fans out without knowing where the work goes.
+Serial is the default and imports no Ray. With Ray each item is one task with ``num_cpus`` /
+``num_gpus`` reserved, its torch thread count pinned to ``num_cpus``, and re-run (up to
+``max_retries``) when its worker process or node dies; an exception raised by ``fn`` itself is
+not retried. Because a task may run twice, a piece that writes to the store must find what a
+killed attempt already committed before it writes again (``HeadStore.find_head`` by a run key).
+
+``fn`` and the items travel to the workers through Ray's own transport (cloudpickle), so they
+must be plain data and module-level functions importable on every node; results should be
+small JSON-able values, and tensors go to the store (safetensors) or the run's folder, never
+back through Ray.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any, Protocol, TypeVar, runtime_checkable
+
+from tem_continual.errors import TemContinualError
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+EXECUTORS = ("serial", "ray")
+INSTALL_HINT = "pip install 'tem-continual[ray]' (or: pip install 'ray>=2.40,<3')"
+#: Environment variables that size a worker's native thread pools (OpenMP, MKL, OpenBLAS).
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+DEFAULT_MAX_RETRIES = 3
+
+
+@runtime_checkable
+class Executor(Protocol):
+    """Maps a function over independent items; results come back in input order."""
+
+    name: str
+
+    def map(
+        self,
+        fn: Callable[[T], R],
+        items: Iterable[T],
+        *,
+        num_cpus: float = 1,
+        num_gpus: float = 0,
+        name: str | None = None,
+    ) -> list[R]: ...
+
+    def close(self) -> None: ...
+
+
+def _threads(num_cpus: float) -> int:
+    return max(1, math.ceil(num_cpus))
+
+
+def _check_resources(num_cpus: float, num_gpus: float, name: str) -> None:
+    if not (isinstance(num_cpus, int | float) and num_cpus > 0):
+        raise TemContinualError(f"{name}: num_cpus must be a positive number, got {num_cpus!r}")
+    if not (isinstance(num_gpus, int | float) and num_gpus >= 0):
+        raise TemContinualError(f"{name}: num_gpus must be >= 0, got {num_gpus!r}")
+
+
+def _progress(total: int, name: str, enabled: bool) -> Any:
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=name, unit="task", disable=not enabled, leave=False)
+
+
+class _Closing:
+    def close(self) -> None:
+        """Release what the executor holds (nothing for serial)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class SerialExecutor(_Closing):
+    """Runs every item in this process, one after another (the default; no Ray needed).
+
+    The process keeps its own torch thread count unless ``pin_threads`` is set: then each call
+    runs with ``torch.set_num_threads(num_cpus)``, as a Ray task would, and the count is put
+    back afterwards. Torch's kernels can sum in another order with another thread count, so
+    pinning is what makes serial results bit-identical to Ray's.
+    """
+
+    name = "serial"
+
+    def __init__(self, *, pin_threads: bool = False, progress: bool = True) -> None:
+        self.pin_threads = pin_threads
+        self.progress = progress
+
+    def map(
+        self,
+        fn: Callable[[T], R],
+        items: Iterable[T],
+        *,
+        num_cpus: float = 1,
+        num_gpus: float = 0,
+        name: str | None = None,
+    ) -> list[R]:
+        what = name or getattr(fn, "__name__", "task")
+        _check_resources(num_cpus, num_gpus, what)
+        todo = list(items)
+        out: list[R] = []
+        with _progress(len(todo), what, self.progress) as bar:
+            for item in todo:
+                out.append(_pinned(fn, item, num_cpus) if self.pin_threads else fn(item))
+                bar.update(1)
+        return out
+
+    def __repr__(self) -> str:
+        return f"SerialExecutor(pin_threads={self.pin_threads})"
+
+
+def _pinned(fn: Callable[[T], R], item: T, num_cpus: float) -> R:
+    """``fn(item)`` with torch and the native thread pools sized to ``num_cpus``."""
+    import torch
+
+    threads = _threads(num_cpus)
+    old = torch.get_num_threads()
+    old_env = {v: os.environ.get(v) for v in THREAD_VARS}
+    os.environ.update({v: str(threads) for v in THREAD_VARS})
+    torch.set_num_threads(threads)
+    try:
+        return fn(item)
+    finally:
+        torch.set_num_threads(old)
+        for var, value in old_env.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+
+
+def _task(fn: Callable[[T], R], item: T, num_cpus: float) -> R:
+    """What one Ray task runs: the piece, with its own thread count (a worker is reused by
+    later tasks, so the count is set on every call)."""
+    import torch
+
+    threads = _threads(num_cpus)
+    os.environ.update({v: str(threads) for v in THREAD_VARS})
+    torch.set_num_threads(threads)
+    return fn(item)
+
+
+def import_ray() -> Any:
+    """The ``ray`` module, or a TemContinualError that says how to install it."""
+    try:
+        import ray
+    except ImportError as exc:
+        raise TemContinualError(
+            f"the ray executor needs Ray, which is not installed ({exc}); {INSTALL_HINT}"
+        ) from None
+    return ray
+
+
+class RayExecutor(_Closing):
+    """Runs every item as a Ray Core task.
+
+    ``address``: a running cluster to join (``"HOST:6379"``, ``"ray://HOST:10001"`` or
+    ``"auto"``); None starts a private local cluster with ``workers`` CPUs (default: all of
+    this machine's), which ``close`` shuts down again. Joining an existing cluster leaves it
+    running on close. If this process already has Ray initialised, that connection is used
+    and left open. Ray is started on the first ``map``, not on construction.
+    """
+
+    name = "ray"
+
+    def __init__(
+        self,
+        address: str | None = None,
+        workers: int | None = None,
+        *,
+        max_retries: int = DEFAULT_MAX_RETRIES,
+        progress: bool = True,
+    ) -> None:
+        if workers is not None and (not isinstance(workers, int) or workers < 1):
+            raise TemContinualError(f"ray executor: workers must be >= 1, got {workers!r}")
+        if address is not None and workers is not None:
+            raise TemContinualError(
+                f"ray executor: workers={workers} sizes a local cluster; the cluster at "
+                f"{address} brings its own CPUs"
+            )
+        if not isinstance(max_retries, int) or max_retries < 0:
+            raise TemContinualError(f"ray executor: max_retries must be >= 0, got {max_retries!r}")
+        self.ray = import_ray()
+        self.address = address
+        self.workers = workers
+        self.max_retries = max_retries
+        self.progress = progress
+        self._owns = False  # whether close() must shut Ray down
+        self._started = False
+        self._remote: Any = None
+
+    def _start(self) -> None:
+        ray = self.ray
+        if self._started:
+            return
+        if not ray.is_initialized():
+            try:
+                if self.address is None:
+                    # "local" always starts a new cluster, never a `ray start` one found here.
+                    ray.init(
+                        address="local",
+                        num_cpus=self.workers,
+                        include_dashboard=False,
+                        log_to_driver=False,
+                    )
+                else:
+                    ray.init(address=self.address, log_to_driver=False)
+            except (ConnectionError, ValueError, RuntimeError) as exc:
+                where = self.address or "a local cluster"
+                raise TemContinualError(f"ray executor: cannot start {where} ({exc})") from None
+            self._owns = True
+        self._remote = ray.remote(_task)
+        self._started = True
+
+    def cpus(self) -> float:
+        """CPUs of the cluster this executor runs on (starts Ray if needed)."""
+        self._start()
+        return float(self.ray.cluster_resources().get("CPU", 0))
+
+    def map(
+        self,
+        fn: Callable[[T], R],
+        items: Iterable[T],
+        *,
+        num_cpus: float = 1,
+        num_gpus: float = 0,
+        name: str | None = None,
+    ) -> list[R]:
+        what = name or getattr(fn, "__name__", "task")
+        _check_resources(num_cpus, num_gpus, what)
+        todo = list(items)
+        if not todo:
+            return []
+        self._start()
+        ray = self.ray
+        have = ray.cluster_resources()
+        for resource, need in (("CPU", num_cpus), ("GPU", num_gpus)):
+            if need and have.get(resource, 0) < need:
+                raise TemContinualError(
+                    f"{what}: each task needs {need} {resource}, the Ray cluster has "
+                    f"{have.get(resource, 0):g}"
+                )
+        remote = self._remote.options(
+            num_cpus=num_cpus,
+            num_gpus=num_gpus,
+            max_retries=self.max_retries,
+            retry_exceptions=False,
+            name=what,
+        )
+        refs = [remote.remote(fn, item, num_cpus) for item in todo]
+        index = {ref: i for i, ref in enumerate(refs)}
+        pending = list(refs)
+        try:
+            with _progress(len(refs), what, self.progress) as bar:
+                while pending:
+                    done, pending = ray.wait(pending, num_returns=1)
+                    for ref in done:
+                        self._get(ref, what, index[ref], todo)
+                    bar.update(len(done))
+            return [self._get(ref, what, i, todo) for i, ref in enumerate(refs)]
+        except BaseException:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+
+    def _get(self, ref: Any, what: str, i: int, todo: Sequence[Any]) -> Any:
+        ray = self.ray
+        try:
+            return ray.get(ref)
+        except ray.exceptions.RayTaskError as exc:
+            cause = getattr(exc, "cause", None)
+            if isinstance(cause, TemContinualError):
+                raise cause from None  # one line for the CLI, as serial would give
+            raise
+        except ray.exceptions.RayError as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise TemContinualError(
+                f"{what}: task {i} of {len(todo)} failed after {self.max_retries} retries "
+                f"({type(exc).__name__}: {first})"
+            ) from None
+
+    def close(self) -> None:
+        """Shut down the local cluster this executor started (or leave the one it joined)."""
+        if self._owns and self.ray.is_initialized():
+            self.ray.shutdown()
+        self._owns = False
+        self._started = False
+        self._remote = None
+
+    def __repr__(self) -> str:
+        return f"RayExecutor(address={self.address!r}, workers={self.workers!r})"
+
+
+def make_executor(
+    name: str = "serial",
+    address: str | None = None,
+    *,
+    workers: int | None = None,
+    progress: bool = True,
+) -> Executor:
+    """The executor a command line names: ``serial`` (default) or ``ray``.
+
+    ``address`` (a Ray cluster to join) only goes with ``ray``; ``ray`` without Ray installed
+    raises a TemContinualError that says how to install it.
+    """
+    if name == "serial":
+        if address is not None:
+            raise TemContinualError(
+                f"--ray-address {address}: only used with --executor ray (got --executor serial)"
+            )
+        return SerialExecutor(progress=progress)
+    if name == "ray":
+        return RayExecutor(address, workers, progress=progress)
+    raise TemContinualError(f"executor {name!r}: unknown (known: {', '.join(EXECUTORS)})")
