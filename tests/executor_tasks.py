@@ -48,7 +48,7 @@ def save_piece(job: dict[str, Any]) -> dict[str, Any]:
     """Save the head of one piece of a run into a shared store, exactly once.
 
     Each attempt leaves ``<markers>/<piece>.<pid>``. The first attempt of ``job["slow"]``
-    waits 3 s before saving (so a test can kill its worker mid-task); the first attempt of
+    waits (up to 30 s) before saving, so the test kills its worker mid-task; the first attempt of
     ``job["crash"]`` kills its own worker right after the commit. A retry finds a version a
     killed attempt committed (by run key and piece) instead of saving a second one.
     """
@@ -61,7 +61,7 @@ def save_piece(job: dict[str, Any]) -> dict[str, Any]:
         version = store.find_head(job["env"], run_key=job["run"], piece=piece)
         if version is None:
             if first and piece == job["slow"]:
-                time.sleep(3.0)
+                time.sleep(30.0)  # until the test kills this worker
             version = store.save_head(
                 job["env"],
                 tiny_head(piece),
