@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
 from tem_continual.errors import TemContinualError
@@ -169,6 +169,10 @@ class RayExecutor(_Closing):
     this machine's), which ``close`` shuts down again. Joining an existing cluster leaves it
     running on close. If this process already has Ray initialised, that connection is used
     and left open. Ray is started on the first ``map``, not on construction.
+
+    ``env_vars`` are set in every task's worker (Ray starts workers with them): what a node
+    started elsewhere does not have, e.g. ``TEM_CONTINUAL_CACHE`` pointing at a shared dataset
+    cache. A local cluster's workers inherit this process's environment anyway.
     """
 
     name = "ray"
@@ -179,8 +183,13 @@ class RayExecutor(_Closing):
         workers: int | None = None,
         *,
         max_retries: int = DEFAULT_MAX_RETRIES,
+        env_vars: Mapping[str, str] | None = None,
         progress: bool = True,
     ) -> None:
+        if env_vars is not None and not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in env_vars.items()
+        ):
+            raise TemContinualError(f"ray executor: env_vars must map str to str, got {env_vars!r}")
         if workers is not None and (not isinstance(workers, int) or workers < 1):
             raise TemContinualError(f"ray executor: workers must be >= 1, got {workers!r}")
         if address is not None and workers is not None:
@@ -194,6 +203,7 @@ class RayExecutor(_Closing):
         self.address = address
         self.workers = workers
         self.max_retries = max_retries
+        self.env_vars = dict(env_vars or {})
         self.progress = progress
         self._owns = False  # whether close() must shut Ray down
         self._started = False
@@ -256,6 +266,7 @@ class RayExecutor(_Closing):
             max_retries=self.max_retries,
             retry_exceptions=False,
             name=what,
+            **({"runtime_env": {"env_vars": self.env_vars}} if self.env_vars else {}),
         )
         refs = [remote.remote(fn, item, num_cpus) for item in todo]
         index = {ref: i for i, ref in enumerate(refs)}

@@ -38,6 +38,10 @@ def threads(_: Any) -> dict[str, Any]:
     return {"torch": torch.get_num_threads(), "omp": os.environ.get("OMP_NUM_THREADS")}
 
 
+def env(name: str) -> str | None:
+    return os.environ.get(name)
+
+
 def refuse(item: int) -> int:
     if item == 2:
         raise StoreError(f"piece {item}: refused on purpose")

@@ -10,7 +10,7 @@ from pathlib import Path
 import click
 import pytest
 from click.testing import CliRunner
-from executor_tasks import refuse, threads, train_tiny
+from executor_tasks import env, refuse, threads, train_tiny
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -171,3 +171,15 @@ def test_ray_passes_the_pieces_own_error_through(ray_executor: RayExecutor) -> N
     with pytest.raises(TemContinualError, match="each task needs 3 CPU, the Ray cluster has 2"):
         ray_executor.map(_square, [1], num_cpus=3)
     assert ray_executor.map(refuse, [1, 3]) == [1, 3]
+
+
+@pytest.mark.slow
+def test_ray_tasks_see_the_env_vars_they_are_given(ray_executor: RayExecutor) -> None:
+    ex = RayExecutor(env_vars={"TEM_CONTINUAL_X": "shared"}, progress=False)
+    try:
+        assert ex.map(env, ["TEM_CONTINUAL_X"]) == ["shared"]  # joins this process's cluster
+    finally:
+        ex.close()
+    assert ray_executor.map(env, ["TEM_CONTINUAL_X"]) == [None]
+    with pytest.raises(TemContinualError, match="env_vars must map str to str"):
+        RayExecutor(env_vars={"A": 1})  # type: ignore[dict-item]
