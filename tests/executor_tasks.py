@@ -42,6 +42,11 @@ def env(name: str) -> str | None:
     return os.environ.get(name)
 
 
+def die(_: Any) -> None:
+    """Kill this worker process, as the OOM killer or a lost node would."""
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
 def refuse(item: int) -> int:
     if item == 2:
         raise StoreError(f"piece {item}: refused on purpose")

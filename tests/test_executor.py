@@ -10,7 +10,7 @@ from pathlib import Path
 import click
 import pytest
 from click.testing import CliRunner
-from executor_tasks import env, refuse, threads, train_tiny
+from executor_tasks import die, env, refuse, threads, train_tiny
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -183,3 +183,13 @@ def test_ray_tasks_see_the_env_vars_they_are_given(ray_executor: RayExecutor) ->
     assert ray_executor.map(env, ["TEM_CONTINUAL_X"]) == [None]
     with pytest.raises(TemContinualError, match="env_vars must map str to str"):
         RayExecutor(env_vars={"A": 1})  # type: ignore[dict-item]
+
+
+@pytest.mark.slow
+def test_a_worker_dying_past_its_retries_is_one_line_error(ray_executor: RayExecutor) -> None:
+    ex = RayExecutor(max_retries=0, progress=False)
+    try:
+        with pytest.raises(TemContinualError, match=r"^die: task 0 of 1 failed after 0 retries"):
+            ex.map(die, [0])
+    finally:
+        ex.close()
