@@ -17,8 +17,10 @@ back through Ray.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import socket
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
@@ -150,6 +152,24 @@ def _task(fn: Callable[[T], R], item: T, num_cpus: float) -> R:
     return fn(item)
 
 
+def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
+    """Refuse a HOST:PORT nobody listens on at once (Ray itself retries for minutes)."""
+    if "://" in address or address == "auto":
+        return
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise TemContinualError(
+            f"--ray-address {address!r}: expected HOST:PORT, ray://HOST:PORT or auto"
+        )
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except (OSError, ValueError) as exc:
+        raise TemContinualError(
+            f"--ray-address {address}: no Ray cluster answers there ({exc}); start one with "
+            f"`ray start --head --port={port}` or check the address"
+        ) from None
+
+
 def import_ray() -> Any:
     """The ``ray`` module, or a TemContinualError that says how to install it."""
     try:
@@ -224,6 +244,7 @@ class RayExecutor(_Closing):
                         log_to_driver=False,
                     )
                 else:
+                    _check_reachable(self.address)
                     ray.init(address=self.address, log_to_driver=False)
             except (ConnectionError, ValueError, RuntimeError) as exc:
                 where = self.address or "a local cluster"
@@ -281,7 +302,8 @@ class RayExecutor(_Closing):
             return [self._get(ref, what, i, todo) for i, ref in enumerate(refs)]
         except BaseException:
             for ref in pending:
-                ray.cancel(ref, force=True)
+                with contextlib.suppress(Exception):  # keep the error that stopped the map
+                    ray.cancel(ref, force=True)
             raise
 
     def _get(self, ref: Any, what: str, i: int, todo: Sequence[Any]) -> Any:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import builtins
 import os
+import socket
 import sys
 from pathlib import Path
 
@@ -121,6 +122,17 @@ def test_executor_options_refuse_an_address_without_ray() -> None:
 def test_executor_options_without_ray_say_how_to_install_it(no_ray: None) -> None:
     err = _invoke("work", "--executor", "ray")
     assert isinstance(err, TemContinualError) and "pip install" in str(err)
+
+
+def test_ray_executor_refuses_an_address_nobody_answers_on() -> None:
+    pytest.importorskip("ray")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again: nothing listens there
+    with pytest.raises(TemContinualError, match=f"127.0.0.1:{port}: no Ray cluster answers"):
+        RayExecutor(f"127.0.0.1:{port}", progress=False).map(_square, [1])
+    with pytest.raises(TemContinualError, match="expected HOST:PORT"):
+        RayExecutor("nowhere", progress=False).map(_square, [1])
 
 
 # A local Ray cluster with 2 CPUs -------------------------------------------------------
