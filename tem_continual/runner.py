@@ -19,9 +19,11 @@ adapted again, so an interrupted run ends with the same report as an uninterrupt
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -101,8 +103,49 @@ class RunState:
         _write_json(self.step_path(record.step), to_json(record))
 
 
+@dataclass(frozen=True)
+class RunContext:
+    """How another process rebuilds this run's runner: plain data a Ray task carries.
+
+    ``store`` is the location as the user gave it (a folder or a database URL, secrets
+    included: it travels to the workers, never into a message), made absolute for folders.
+    """
+
+    protocol: Protocol
+    store: str
+    blob_dir: str | None
+    out: str
+
+    def runner(self) -> ContinualRunner:
+        from tem_continual.store import HeadStore
+
+        p = self.protocol
+        return ContinualRunner(
+            p,
+            HeadStore(self.store, blob_dir=self.blob_dir, create=True),
+            EnvironmentFamily(p, progress=False),
+            TEMTrainer(p, progress=False),
+            OhTrainer(p, progress=False),
+            Path(self.out),
+        )
+
+
+def run_piece(context: RunContext, piece: str, args: tuple[Any, ...], item: int) -> Any:
+    """One independent piece of a run (``adapt_target``, ``retest_step``) in this process."""
+    runner = context.runner()
+    try:
+        return getattr(runner, piece)(item, *args)
+    finally:
+        runner.store.close()
+
+
 class ContinualRunner:
-    """Algorithm 2 over ``protocol.sequence``, with its collaborators handed in."""
+    """Algorithm 2 over ``protocol.sequence``, with its collaborators handed in.
+
+    ``executor`` (executor.py) runs the independent pieces: the targets' heads (with their
+    oh_full references) and the re-tests. Serial executors call this runner's own methods; any
+    other rebuilds a runner from ``context`` in each task, so it needs one.
+    """
 
     def __init__(
         self,
@@ -114,6 +157,8 @@ class ContinualRunner:
         out: Path,
         *,
         on_step: Callable[[int, str, StepRecord], None] | None = None,
+        executor: Any = None,
+        context: RunContext | None = None,
     ) -> None:
         self.protocol = protocol
         self.store = store
@@ -125,6 +170,13 @@ class ContinualRunner:
         self.state = RunState(self.out, self.run_key, protocol.name)
         self.baselines = BaselineChain(self.out, protocol, oh_trainer)
         self.on_step = on_step
+        self.executor = executor
+        self.context = context
+        if executor is not None and not self._local and context is None:
+            raise TemContinualError(
+                f"the {executor.name} executor runs pieces in other processes: "
+                "ContinualRunner needs a RunContext (context=) to rebuild itself there"
+            )
 
     # Algorithm 2 ---------------------------------------------------------------------
     def run(self) -> list[StepRecord]:
@@ -140,8 +192,11 @@ class ContinualRunner:
                 steps[i] = record
             for i in targets:
                 steps[i] = steps[i].with_seconds(**self.train_baselines(i))
-            for i in todo:
-                record = self.retest_step(i, steps)
+            if self._local:  # each step's record is kept as soon as it is re-tested
+                retested = (self.retest_step(i, steps) for i in todo)
+            else:
+                retested = iter(self._each(self.retest_step, todo, steps))
+            for i, record in zip(todo, retested, strict=True):
                 self.record_in_store(record)
                 self.state.save(record)
                 done[i] = record
@@ -151,9 +206,21 @@ class ContinualRunner:
                 self.on_step(i, record.env, record)
         return records
 
+    @property
+    def _local(self) -> bool:
+        return self.executor is None or self.executor.name == "serial"
+
     def _each(self, piece: Callable[..., Any], items: list[int], *args: Any) -> list[Any]:
         """Independent pieces of the run, one per item, results in order."""
-        return [piece(i, *args) for i in items]
+        if not items:
+            return []
+        if self.executor is None:
+            return [piece(i, *args) for i in items]
+        if self._local:
+            return self.executor.map(lambda i: piece(i, *args), items, name=piece.__name__)
+        assert self.context is not None  # checked in __init__
+        fn = functools.partial(run_piece, self.context, piece.__name__, args)
+        return self.executor.map(fn, items, num_cpus=1, name=piece.__name__)
 
     def write_report(self, steps: list[StepRecord]) -> Report:
         """Draw the predicted trajectories (Fig. 10) and write report.json and report.md."""

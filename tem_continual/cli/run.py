@@ -9,10 +9,12 @@ from typing import TYPE_CHECKING
 
 import click
 
+from tem_continual.cli.options import executor_options
 from tem_continual.errors import TemContinualError
 
 if TYPE_CHECKING:
     from tem_continual.evaluation.records import Report, StepRecord
+    from tem_continual.executor import Executor
 
 
 def _summary(report: Report) -> list[str]:
@@ -107,12 +109,14 @@ def register(main: click.Group) -> None:
         help="Output folder for report.json, report.md and figures (default: runs/<name>).",
     )
     @click.option("--quiet", is_flag=True, help="No progress bars.")
+    @executor_options
     def run_cmd(
         protocol: Path,
         store_location: str | None,
         blob_dir: str | None,
         out: Path | None,
         quiet: bool,
+        executor: Executor,
     ) -> None:
         """Run continual prediction (Algorithm 2) over PROTOCOL's sequence, resumably.
 
@@ -120,10 +124,11 @@ def register(main: click.Group) -> None:
         (by default from one observation, or from adapt.transitions), stores every head,
         re-tests every stored environment after each step against the fine-tuned Oh baseline,
         and writes report.json and report.md. Rerunning the same command after an
-        interruption resumes where it stopped.
+        interruption resumes where it stopped, with either executor. With --executor ray the
+        targets' heads, their oh_full references and the re-tests run as Ray tasks.
         """
         from tem_continual.family import EnvironmentFamily
-        from tem_continual.runner import ContinualRunner
+        from tem_continual.runner import ContinualRunner, RunContext
         from tem_continual.store import HeadStore
         from tem_continual.trainers import OhTrainer, TEMTrainer
 
@@ -140,6 +145,10 @@ def register(main: click.Group) -> None:
                 err=True,
             )
 
+        where = str(store.directory.resolve()) if store.directory else str(store_location)
+        context = RunContext(
+            p, where, blob_dir and str(Path(blob_dir).resolve()), str(out.resolve())
+        )
         runner = ContinualRunner(
             p,
             store,
@@ -148,6 +157,8 @@ def register(main: click.Group) -> None:
             OhTrainer(p, progress),
             out,
             on_step=on_step,
+            executor=executor,
+            context=context,
         )
         steps = runner.run()
         report = runner.write_report(steps)

@@ -1,0 +1,74 @@
+"""Algorithm 2 through Ray: the independent pieces as Ray tasks give the serial report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tem_continual import load_protocol
+from tem_continual.executor import RayExecutor, SerialExecutor
+from tem_continual.family import EnvironmentFamily
+from tem_continual.runner import ContinualRunner, RunContext
+from tem_continual.store import HeadStore
+from tem_continual.trainers import OhTrainer, TEMTrainer
+
+pytestmark = pytest.mark.slow
+TINY = Path(__file__).parent / "protocols" / "tiny_run.yaml"
+
+
+def _run(root: Path, executor) -> tuple[dict, HeadStore]:
+    p = load_protocol(TINY)
+    store = HeadStore(root / "store", create=True)
+    context = RunContext(p, str((root / "store").resolve()), None, str(root / "out"))
+    runner = ContinualRunner(
+        p,
+        store,
+        EnvironmentFamily(p, progress=False),
+        TEMTrainer(p, progress=False),
+        OhTrainer(p, progress=False),
+        root / "out",
+        executor=executor,
+        context=context,
+    )
+    runner.write_report(runner.run())
+    report = json.loads((root / "out" / "report.json").read_text())
+    report.pop("seconds")
+    return report, store
+
+
+def test_a_ray_run_writes_the_report_of_a_serial_run(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    # Serial pieces pinned to one thread, as each Ray task is: kernels may sum in another
+    # order with another thread count, and the claim here is bit-identity.
+    serial, serial_store = _run(tmp_path / "serial", SerialExecutor(pin_threads=True))
+    with RayExecutor(workers=2, progress=False) as ray_executor:
+        through_ray, ray_store = _run(tmp_path / "ray", ray_executor)
+    assert through_ray == serial
+    for env in ("source", "target1"):
+        a = serial_store.load(env).head.state_dict()
+        b = ray_store.load(env).head.state_dict()
+        assert all(a[k].equal(b[k]) for k in a), env
+    assert ray_store.verify() == []
+    assert ray_store.versions("target1") == [1]
+
+
+def test_a_serial_run_needs_no_context_but_another_executor_does(tmp_path: Path) -> None:
+    p = load_protocol(TINY)
+
+    class Elsewhere:
+        name = "ray"
+
+    from tem_continual.errors import TemContinualError
+
+    with pytest.raises(TemContinualError, match="RunContext"):
+        ContinualRunner(
+            p,
+            HeadStore(tmp_path / "s", create=True),
+            EnvironmentFamily(p, progress=False),
+            TEMTrainer(p, progress=False),
+            OhTrainer(p, progress=False),
+            tmp_path / "out",
+            executor=Elsewhere(),
+        )
