@@ -290,7 +290,9 @@ def _adapt_row(p, source, source_obs, d_t, test, paired, env, method, budget, pr
         "target": env,
         "method": method,
         "budget": budget,
-        "tem": _short(score(model, test.frames, test.actions, p.evaluation.unroll)),
+        "tem": _short(
+            score(model, test.frames, test.actions, p.evaluation.unroll, p.evaluation.context)
+        ),
         "alignment": alignment(source, model, paired.frames, test.frames, seed=p.seed),
         "seconds": round(seconds, 2),
     }

@@ -67,12 +67,13 @@ class EnvironmentFamily:
         return observations(self.transitions(name), self.protocol.data.observations)
 
     def test(self, name: str) -> Trajectories:
-        """Test trajectories of ``name`` with its horizon (K = horizon or target_horizon)."""
+        """Test trajectories of ``name``: its horizon (K = horizon or target_horizon) after
+        ``evaluation.context`` observed frames, so horizon + context - 1 steps."""
         if name not in self._tests:
             self._tests[name] = load_or_collect_trajectories(
                 self.spec(name),
                 self.protocol.data.test_trajectories,
-                self.protocol.horizon(name),
+                self.protocol.test_steps(name),
                 self.protocol.seed,
                 self.protocol.data.explore,
                 cache_dir=self.cache_dir,

@@ -68,6 +68,7 @@ class DataConfig:
 
 
 Schedule = Literal["onecycle", "constant"]
+Device = Literal["auto", "cpu", "cuda"]
 
 
 @dataclass(frozen=True)
@@ -81,6 +82,12 @@ class ModelConfig:
     )
     predictor_hidden: int = field(512, min=1, help="width of the predictor's MLP")
     predictor_factors: int = field(512, min=1, help="factors of (W_z z) * (W_a a)")
+    dynamics: Literal["markov", "recurrent"] = field(
+        "markov",
+        help="the core's predictor: markov (the paper's p_ω, one latent in) or recurrent "
+        "(a GRU state h_t updated from z_t and a_t; part of the core)",
+    )
+    state_dim: int = field(256, min=1, help="recurrent: size of the GRU state h_t")
 
 
 @dataclass(frozen=True)
@@ -105,6 +112,34 @@ class Phase2Config:
     schedule: Schedule = field("onecycle")
     beta: float = field(0.1, min=0.0, help="weight of L_raw in eq. 7")
     unroll: int = field(1, min=1, help="steps unrolled in latent space per sample")
+    unroll_max: int | None = field(
+        None,
+        min=1,
+        help="grow the unroll linearly from `unroll` to this over the first half of the "
+        "updates, then hold it (a short-to-long schedule); null: always `unroll`",
+    )
+    feed: Literal["own", "teacher"] = field(
+        "own",
+        help="what the predictor is fed along a window: its own predictions (open loop) or "
+        "the true latents (teacher forcing; every step's loss is then a one-step loss)",
+    )
+    context: int | None = field(
+        None,
+        min=1,
+        help="latents the state is warmed on before the unroll; null: evaluation.context",
+    )
+    noise: float = field(
+        0.0, min=0.0, help="std of Gaussian noise on the context latents (GameNGen-style)"
+    )
+    pixel_feedback: bool = field(
+        False,
+        help="own feed through pixels: decode, quantise (straight-through), encode each "
+        "prediction before it is fed back, as the pixel unroll does at test time",
+    )
+
+    @property
+    def longest_unroll(self) -> int:
+        return max(self.unroll, self.unroll_max or self.unroll)
 
 
 @dataclass(frozen=True)
@@ -145,6 +180,12 @@ class BaselineConfig:
     )
     finetune: list[CurriculumStage] | None = field(
         None, help="stages used to fine-tune on a new environment; default: the curriculum"
+    )
+    history: int = field(
+        1,
+        min=1,
+        max=16,
+        help="frames stacked as the model's input (Oh et al. published 4; 1 sees what TEM sees)",
     )
     oh_full: Literal["scratch", "finetuned"] = field(
         "scratch",
@@ -224,6 +265,12 @@ class EvaluationConfig:
     unroll: Literal["pixel", "latent"] = field(
         "pixel", help="TEM's unroll in reports: through pixels (the paper's) or in latent space"
     )
+    context: int = field(
+        1,
+        min=1,
+        help="observed frames (with their actions) a model sees before it predicts K steps; "
+        "1 is the paper's protocol",
+    )
     strips: int = field(3, min=0, help="test trajectories shown in the strip PNG")
     strip_steps: int = field(10, min=1, help="steps shown per trajectory in the strip PNG")
 
@@ -275,6 +322,9 @@ class ProtocolFile:
     baseline: BaselineConfig = field(BaselineConfig(), help="the Oh et al. 2015 baseline")
     adapt: AdaptConfig = field(AdaptConfig(), help="adaptation to each target (Algorithm 1)")
     evaluation: EvaluationConfig = field(EvaluationConfig(), help="how models are scored")
+    device: Device = field(
+        "auto", help="where models train and predict: auto (cuda when there is one), cpu, cuda"
+    )
 
 
 @dataclass(frozen=True)
@@ -292,6 +342,7 @@ class Protocol:
     adapt: AdaptConfig
     evaluation: EvaluationConfig
     source_file: str = ""
+    device: Device = "auto"
 
     @property
     def source(self) -> EnvSpec:
@@ -312,6 +363,16 @@ class Protocol:
 
     def horizon(self, name: str) -> int:
         return self.data.horizon if name == self.source.name else self.data.target_horizon
+
+    def test_steps(self, name: str) -> int:
+        """Steps of ``name``'s test trajectories: the horizon after ``evaluation.context``
+        observed frames (context - 1 steps among them)."""
+        return self.horizon(name) + self.evaluation.context - 1
+
+    @property
+    def phase2_context(self) -> int:
+        """The context phase II warms the state on (``phase2.context`` or the evaluation's)."""
+        return self.training.phase2.context or self.evaluation.context
 
     def to_dict(self) -> dict[str, Any]:
         d = to_mapping(self)
@@ -358,6 +419,7 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
         adapt=raw.adapt,
         evaluation=raw.evaluation,
         source_file=source,
+        device=raw.device,
     )
 
 

@@ -28,7 +28,7 @@ from tem_continual.atomic import write_atomic
 from tem_continual.errors import TemContinualError
 from tem_continual.evaluation.alignment import alignment, translation_strip
 from tem_continual.evaluation.continual import score, score_copy_last
-from tem_continual.evaluation.metrics import unroll_as, unroll_predictions
+from tem_continual.evaluation.metrics import unroll_predictions
 from tem_continual.evaluation.plots import trajectory_strip_png
 from tem_continual.evaluation.report import build_report, save_png, write_report
 from tem_continual.family import EnvironmentFamily
@@ -157,14 +157,17 @@ class ContinualRunner:
             if n == 0:
                 continue
             frames, actions = test.frames[:n], test.actions[:n]
-            with unroll_as(model, ev.unroll):
-                tem_pred = unroll_predictions(model, frames, actions)
+            tem_pred = unroll_predictions(
+                model, frames, actions, unroll=ev.unroll, context=ev.context
+            )
             preds = {
                 "TEM": tem_pred,
-                "Oh fine-tuned (end)": unroll_predictions(finetuned, frames, actions),
+                "Oh fine-tuned (end)": unroll_predictions(
+                    finetuned, frames, actions, context=ev.context
+                ),
             }
             trajectory_strip_png(
-                np.asarray(frames),
+                np.asarray(frames)[:, ev.context - 1 :],
                 preds,
                 self.out / "figures" / f"trajectories-{env}.png",
                 steps=ev.strip_steps,
@@ -289,24 +292,30 @@ class ContinualRunner:
     def retest(self, i: int, steps: list[dict[str, Any]], record: dict[str, Any]) -> dict[str, Any]:
         """Every environment so far: TEM loaded back from the store, the fine-tuned baseline."""
         unroll = self.protocol.evaluation.unroll
+        context = self.protocol.evaluation.context
         done = [*steps, record]
         finetuned = load_oh(self.state.baseline_path("finetuned", str(i)))
         tem_scores, oh_scores = {}, {}
         for past in done:
             test = self.family.test(past["env"])
             model = self.store.load(past["env"], past["tem_version"])
-            tem_scores[past["env"]] = score(model, test.frames, test.actions, unroll)
-            oh_scores[past["env"]] = score(finetuned, test.frames, test.actions)
+            tem_scores[past["env"]] = score(model, test.frames, test.actions, unroll, context)
+            oh_scores[past["env"]] = score(finetuned, test.frames, test.actions, context=context)
         env = record["env"]
         test = self.family.test(env)
-        refs = {"copy_last": score_copy_last(test.frames, test.actions)}
+        refs = {"copy_last": score_copy_last(test.frames, test.actions, context)}
         if i == 0:
             refs["oh_full"] = oh_scores[env]
             refs["oh_unadapted"] = oh_scores[env]
         else:
-            refs["oh_full"] = score(load_oh(self.oh_full_path(i, env)), test.frames, test.actions)
+            refs["oh_full"] = score(
+                load_oh(self.oh_full_path(i, env)), test.frames, test.actions, context=context
+            )
             refs["oh_unadapted"] = score(
-                load_oh(self.state.baseline_path("finetuned", "0")), test.frames, test.actions
+                load_oh(self.state.baseline_path("finetuned", "0")),
+                test.frames,
+                test.actions,
+                context=context,
             )
             record["alignment"] = self.align(env, record, steps[0])
         return {"tem": tem_scores, "finetuned": oh_scores, "references": refs}

@@ -20,7 +20,13 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from tem_continual.evaluation.metrics import evaluate, unroll_as, unroll_predictions
+from tem_continual.device import resolve_device
+from tem_continual.evaluation.metrics import (
+    evaluate,
+    kstep_markdown,
+    kstep_table,
+    unroll_predictions,
+)
 from tem_continual.evaluation.plots import error_curves_png, trajectory_strip_png
 from tem_continual.models import TEM, OhArchitecture, OhModel, TEMArchitecture
 from tem_continual.protocol import EnvSpec, Protocol
@@ -64,6 +70,8 @@ def train_and_evaluate(
     """Train the chosen models on D_T / D_O of ``spec``, score them on ``trajectories``
     (``frames`` (N, K+1, S, S, 3), ``actions`` (N, K)) and write the outputs into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(protocol.device)
+    context = protocol.evaluation.context
     size = spec.frame_size
     seed = protocol.seed
     timings: dict[str, float] = {}
@@ -77,7 +85,7 @@ def train_and_evaluate(
             _carry_over(previous, "tem", timings, histories)
         else:
             torch.manual_seed(seed)
-            tem = TEM.build(protocol.model, N_ACTIONS, size)
+            tem = TEM.build(protocol.model, N_ACTIONS, size).to(device)
             split = tem.parameter_split()
             log(
                 f"TEM: {split['total']:,} parameters, head {split['head']:,} "
@@ -90,11 +98,11 @@ def train_and_evaluate(
             log(f"phase I: {timings['tem_phase1_s']:.0f} s, last epoch {_fmt(h1.epochs[-1])}")
             start = time.perf_counter()
             h2 = train_phase2(tem, transitions, protocol.training.phase2, seed=seed,
-                              progress=progress)  # fmt: skip
+                              progress=progress, context=protocol.phase2_context)  # fmt: skip
             timings["tem_phase2_s"] = time.perf_counter() - start
             log(f"phase II: {timings['tem_phase2_s']:.0f} s, last epoch {_fmt(h2.epochs[-1])}")
             histories["tem"] = [h1.to_dict(), h2.to_dict()]
-            save_model(tem, out, "tem")
+            save_model(tem.cpu(), out, "tem")
             trained["tem"] = tem.eval()
     if "oh" in models:
         if reuse and (out / "oh.safetensors").exists():
@@ -103,7 +111,7 @@ def train_and_evaluate(
             _carry_over(previous, "oh", timings, histories)
         else:
             torch.manual_seed(seed)
-            oh = OhModel.build(protocol.baseline, N_ACTIONS, size)
+            oh = OhModel.build(protocol.baseline, N_ACTIONS, size).to(device)
             log(f"Oh et al. baseline: {oh.parameter_count():,} parameters")
             start = time.perf_counter()
             hs = train_oh(oh, transitions, protocol.baseline, seed=seed, progress=progress)
@@ -112,19 +120,21 @@ def train_and_evaluate(
                 if h.epochs:
                     log(f"{h.desc}: {h.seconds:.0f} s, last epoch {_fmt(h.epochs[-1])}")
             histories["oh"] = [h.to_dict() for h in hs]
-            save_model(oh, out, "oh")
+            save_model(oh.cpu(), out, "oh")
             trained["oh"] = oh.eval()
 
     frames = np.asarray(trajectories.frames)
     actions = np.asarray(trajectories.actions)
-    scored: dict[str, tuple[Any, str | None]] = {}
+    scored: dict[str, tuple[Any, str]] = {}
+    for model in trained.values():
+        model.to(device)
     if "tem" in trained:
         scored["tem"] = (trained["tem"], "pixel")
         scored["tem_latent"] = (trained["tem"], "latent")
     if "oh" in trained:
-        scored["oh"] = (trained["oh"], None)
+        scored["oh"] = (trained["oh"], "pixel")
     start = time.perf_counter()
-    metrics = evaluate(scored, frames, actions, observations)
+    metrics = evaluate(scored, frames, actions, observations, context=context)
     timings["evaluation_s"] = time.perf_counter() - start
     report = protocol.evaluation.unroll
     metrics["environment"] = spec.name
@@ -139,6 +149,8 @@ def train_and_evaluate(
         metrics["parameter_split"] = trained["tem"].parameter_split()  # type: ignore[union-attr]
     if "oh" in trained:
         metrics["oh_parameters"] = trained["oh"].parameter_count()  # type: ignore[union-attr]
+    metrics["kstep_table"] = kstep_table(metrics["models"])
+    metrics["device"] = str(device)
     metrics["wall_seconds"] = {k: round(v, 1) for k, v in timings.items()}
     metrics["histories"] = histories
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
@@ -149,11 +161,13 @@ def train_and_evaluate(
     for name, (model, unroll) in scored.items():
         if name == "tem_latent" and report == "pixel":
             continue
-        with unroll_as(model, unroll):
-            preds[name] = unroll_predictions(model, frames[:n], actions[:n])
+        preds[name] = unroll_predictions(
+            model, frames[:n], actions[:n], unroll=unroll, context=context
+        )
     if n:
         trajectory_strip_png(
-            frames[:n], preds, out / "strip.png", steps=protocol.evaluation.strip_steps,
+            frames[:n, context - 1 :], preds, out / "strip.png",
+            steps=protocol.evaluation.strip_steps,
             trajectories=n,
         )  # fmt: skip
     return metrics
@@ -189,6 +203,9 @@ def summary(metrics: dict[str, Any]) -> str:
             f"{name:<16} {res['one_step']['mse']:>11.5f} {res['k_step']['mean_mse']:>12.5f} "
             f"{(k[-1] if k else 0.0):>12.5f}"
         )
+    if metrics.get("kstep_table"):
+        lines.append("per step k (ratios: MSE over copy-last's and the mean image's):")
+        lines.append(kstep_markdown(metrics["kstep_table"]))
     if "c1_tem_over_oh" in metrics:
         lines.append(f"C1 ratio TEM/Oh (mean K-step MSE): {metrics['c1_tem_over_oh']:.3f}")
     for name, r in metrics["ratios"].items():

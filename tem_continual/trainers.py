@@ -16,6 +16,7 @@ from safetensors.torch import load_file, save
 
 from tem_continual.atomic import write_atomic
 from tem_continual.data import Transitions, observations
+from tem_continual.device import resolve_device
 from tem_continual.envs import ACTIONS
 from tem_continual.errors import TemContinualError
 from tem_continual.models.oh import OhArchitecture, OhModel
@@ -36,12 +37,17 @@ class TEMTrainer:
     def train_source(self, observations: torch.Tensor, transitions: object) -> TEM:
         p = self.protocol
         torch.manual_seed(p.seed)
-        model = TEM.build(p.model, len(ACTIONS), p.data.frame_size)
-        model.unroll = p.evaluation.unroll
+        model = TEM.build(p.model, len(ACTIONS), p.data.frame_size).to(resolve_device(p.device))
         train_phase1(model, observations, p.training.phase1, seed=p.seed, progress=self.progress)
-        train_phase2(model, transitions, p.training.phase2, seed=p.seed + 1, progress=self.progress)
-        model.eval()
-        return model
+        train_phase2(
+            model,
+            transitions,
+            p.training.phase2,
+            seed=p.seed + 1,
+            progress=self.progress,
+            context=p.phase2_context,
+        )
+        return model.cpu().eval()
 
     def adapt(
         self,
@@ -79,16 +85,16 @@ class OhTrainer:
 
     def train(self, transitions: object, seed: int) -> OhModel:
         """An Oh model trained from scratch with the curriculum on one environment's D_T."""
-        model = self.new(seed)
+        model = self.new(seed).to(resolve_device(self.protocol.device))
         train_oh(model, transitions, self.protocol.baseline, seed=seed, progress=self.progress)
-        model.eval()
-        return model
+        return model.cpu().eval()
 
     def finetune(
         self, model: OhModel, transitions: object, seed: int, samples_per_epoch: int = 0
     ) -> OhModel:
         """Fine-tune ``model`` in place on a new environment's D_T (section IV-F);
         ``samples_per_epoch`` gives a small data budget as many updates as a full one."""
+        model.to(resolve_device(self.protocol.device))
         finetune(
             model,
             transitions,
@@ -97,8 +103,7 @@ class OhTrainer:
             progress=self.progress,
             samples_per_epoch=samples_per_epoch,
         )
-        model.eval()
-        return model
+        return model.cpu().eval()
 
 
 def save_oh(model: OhModel, path: Path) -> None:

@@ -120,3 +120,37 @@ def test_train_with_an_unknown_environment_is_a_one_line_error(tmp_path, fake_da
     result = CliRunner().invoke(main, ["train", str(_protocol(tmp_path)), "--env", "nope"])
     assert result.exit_code == 1
     assert "no environment 'nope'" in result.output
+
+
+def test_train_with_context_and_a_recurrent_core_collects_longer_tests_and_prints_the_table(
+    tmp_path: Path, fake_data
+) -> None:
+    import copy
+
+    cfg = copy.deepcopy(TINY)
+    cfg["model"].update(dynamics="recurrent", state_dim=16)
+    cfg["evaluation"]["context"] = 3
+    cfg["baseline"]["history"] = 2
+    cfg["device"] = "cpu"
+    f = tmp_path / "ctx.yaml"
+    f.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "ctx"
+    result = CliRunner().invoke(main, ["train", str(f), "--out", str(out), "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert fake_data[1][0] == "trajectories" and fake_data[1][3] == 4 + 3 - 1
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["horizon"] == 4 and metrics["context"] == 3 and metrics["device"] == "cpu"
+    assert {r["k"] for r in metrics["kstep_table"]} == {1}
+    assert "per step k" in result.output and "/copy" in result.output
+    assert load_model(out, "tem").arch.model.dynamics == "recurrent"
+
+
+def test_train_on_cuda_where_there_is_none_is_a_one_line_error(tmp_path, fake_data) -> None:
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    result = CliRunner().invoke(main, ["train", str(_protocol(tmp_path)), "--device", "cuda"])
+    assert result.exit_code == 1
+    assert "error: device: 'cuda' was asked for" in result.output
+    assert "Traceback" not in result.output

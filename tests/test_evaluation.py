@@ -11,11 +11,12 @@ import torch
 from tem_continual.errors import TemContinualError
 from tem_continual.evaluation import CopyLastFrame, MeanImage, evaluate, k_step_errors
 from tem_continual.evaluation.metrics import (
+    kstep_markdown,
+    kstep_table,
     mse_per_frame,
     one_step_errors,
     psnr_per_frame,
     ssim_per_frame,
-    unroll_as,
 )
 from tem_continual.evaluation.plots import error_curves_png, trajectory_strip_png
 from tem_continual.models import TEM
@@ -31,7 +32,8 @@ class Brighten(EnvironmentModel):
     n_actions = 3
     frame_size = S
 
-    def rollout(self, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def rollout(self, x, actions, unroll="pixel", past=None) -> torch.Tensor:
+        x = x[:, -1] if x.dim() == 5 else x
         frames = []
         for _ in range(actions.shape[1]):
             x = x + 10 / 255
@@ -108,14 +110,52 @@ def test_one_step_error_scores_each_transition() -> None:
     assert scores["mse"] == pytest.approx(1 / 3)
 
 
-def test_unroll_as_switches_tem_between_pixel_and_latent_and_restores_it() -> None:
+def test_the_unroll_is_an_argument_and_the_model_keeps_no_mode() -> None:
     torch.manual_seed(0)
     model = TEM.build(ModelConfig(latent_dim=4, head_channels=4, core_channels=[8]), 3, S)
-    with unroll_as(model, "latent"):
-        assert model.unroll == "latent"
-    assert model.unroll == "pixel"
-    with unroll_as(Brighten(), "latent"):  # no-op for models without the choice
-        pass
+    assert not hasattr(model, "unroll")
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (2, 5, S, S, 3), dtype=np.uint8)
+    actions = rng.integers(0, 3, (2, 4))
+    pixel = k_step_errors(model, frames, actions, "pixel")
+    latent = k_step_errors(model, frames, actions, "latent")
+    assert pixel["mse"][0] == latent["mse"][0]  # same first step, then the unrolls differ
+    assert pixel["mse"][1:] != latent["mse"][1:]
+    with pytest.raises(TemContinualError, match="unroll"):
+        model.predict(frames[0, 0], [0], unroll="sideways")
+
+
+def test_copy_last_uses_the_last_context_frame() -> None:
+    frames = np.stack([flat(10 * t, 1)[0] for t in range(6)])[None]  # o_t is all 10 t
+    actions = np.zeros((1, 5), np.int64)
+    got = k_step_errors(CopyLastFrame(), frames, actions, context=3)
+    assert len(got["mse"]) == 3  # 5 steps, 3 context frames: 3 predictions
+    # the prediction is o_2 (20), the truths are 30, 40, 50
+    assert got["mse"] == pytest.approx([(10 / 255) ** 2, (20 / 255) ** 2, (30 / 255) ** 2])
+
+
+def test_trajectories_too_short_for_the_context_are_refused_with_a_message() -> None:
+    frames = np.zeros((1, 4, S, S, 3), np.uint8)
+    with pytest.raises(TemContinualError, match="too short for evaluation.context 4"):
+        k_step_errors(CopyLastFrame(), frames, np.zeros((1, 3), np.int64), context=4)
+
+
+def test_kstep_table_gives_mse_psnr_ssim_and_both_ratios_at_the_chosen_steps() -> None:
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (2, 13, S, S, 3), dtype=np.uint8)
+    actions = rng.integers(0, 3, (2, 12))
+    result = evaluate({"brighten": (Brighten(), "pixel")}, frames, actions, frames[:, 0])
+    rows = kstep_table(result["models"], ks=(1, 10, 30))
+    mine = [r for r in rows if r["model"] == "brighten"]
+    assert [r["k"] for r in mine] == [1, 10]  # k = 30 is past the horizon
+    m = result["models"]["brighten"]["k_step"]
+    c = result["models"]["copy_last_frame"]["k_step"]
+    assert mine[1]["mse"] == m["mse"][9] and mine[1]["psnr"] == m["psnr"][9]
+    assert mine[1]["to_copy_last"] == pytest.approx(m["mse"][9] / c["mse"][9])
+    assert result["ratios"]["brighten"]["mse_to_copy_last"][9] == pytest.approx(
+        mine[1]["to_copy_last"]
+    )
+    assert "brighten" in kstep_markdown(rows)
 
 
 def test_evaluate_scores_models_and_both_trivial_predictors_as_plain_json() -> None:
@@ -125,7 +165,7 @@ def test_evaluate_scores_models_and_both_trivial_predictors_as_plain_json() -> N
     frames = rng.integers(0, 256, (3, 5, S, S, 3), dtype=np.uint8)
     actions = rng.integers(0, 3, (3, 4))
     result = evaluate(
-        {"tem": (model, "pixel"), "tem_latent": (model, "latent"), "brighten": (Brighten(), None)},
+        {"tem": (model, "pixel"), "tem_latent": (model, "latent"), "brighten": (Brighten(), "pixel")},
         frames, actions, frames[:, 0],
     )  # fmt: skip
     assert set(result["models"]) == {"tem", "tem_latent", "brighten", "copy_last_frame",
@@ -140,7 +180,7 @@ def test_plots_write_png_files(tmp_path) -> None:
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (2, 5, S, S, 3), dtype=np.uint8)
     actions = rng.integers(0, 3, (2, 4))
-    scores = evaluate({"brighten": (Brighten(), None)}, frames, actions, frames[:, 0])
+    scores = evaluate({"brighten": (Brighten(), "pixel")}, frames, actions, frames[:, 0])
     curves = error_curves_png(scores, tmp_path / "curves.png")
     preds = {"brighten": Brighten().predict(frames[:, 0], actions)}
     strip = trajectory_strip_png(frames, preds, tmp_path / "strip.png", steps=3)

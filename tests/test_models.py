@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -126,3 +127,77 @@ def test_tem_pixel_and_latent_unrolls_share_their_first_step() -> None:
         pixel = model.rollout(x, a, unroll="pixel")
         latent = model.rollout(x, a, unroll="latent")
     torch.testing.assert_close(pixel[:, 0], latent[:, 0])
+
+
+def recurrent_tem(size: int = 32) -> TEM:
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(TINY_TEM, dynamics="recurrent", state_dim=16)
+    return TEM.build(cfg, 3, size)
+
+
+def test_a_recurrent_core_carries_a_gru_state_and_belongs_to_the_core() -> None:
+    model = recurrent_tem()
+    names = set(model.core.state_dict())
+    assert any(n.startswith("predictor.cell.") for n in names)
+    assert not any("cell" in n for n in model.head.state_dict())
+    for p in model.core.predictor.parameters():  # make its output depend on the state
+        torch.nn.init.normal_(p, std=0.3)
+    z = torch.randn(2, 3, 8)
+    past_a, past_b = torch.tensor([[0, 1], [0, 1]]), torch.tensor([[2, 2], [2, 2]])
+    with torch.no_grad():
+        za, ha = model.warm(z, past_a)
+        zb, hb = model.warm(z, past_b)
+        assert torch.equal(za, z[:, -1]) and not torch.equal(ha, hb)
+        step_a = model.step(za, torch.tensor([0, 0]), ha)[0]
+        step_b = model.step(zb, torch.tensor([0, 0]), hb)[0]
+    assert not torch.equal(step_a, step_b)  # the history changes the prediction
+
+
+def test_a_recurrent_architecture_round_trips_through_json_and_predicts_the_same() -> None:
+    model = recurrent_tem()
+    arch = TEMArchitecture.from_dict(json.loads(json.dumps(model.arch.to_dict())))
+    assert arch.model.dynamics == "recurrent" and arch.model.state_dim == 16
+    rebuilt = TEM(arch)
+    rebuilt.load_state_dict(model.state_dict())
+    obs = np.random.default_rng(0).integers(0, 256, (4, 32, 32, 3), dtype=np.uint8)
+    kw = {"context_actions": [0, 1, 2]}
+    np.testing.assert_array_equal(
+        rebuilt.predict(obs, [0, 1], **kw), model.predict(obs, [0, 1], **kw)
+    )
+
+
+@pytest.mark.parametrize("make", [tiny_tem, recurrent_tem, tiny_oh])
+def test_the_one_frame_form_equals_the_context_form_with_one_frame(make) -> None:
+    model = make()
+    obs = np.random.default_rng(1).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)
+    one = model.predict(obs, [[0, 1, 2], [2, 1, 0]])
+    ctx = model.predict(obs[:, None], [[0, 1, 2], [2, 1, 0]], context_actions=np.zeros((2, 0)))
+    np.testing.assert_array_equal(one, ctx)
+
+
+def test_a_markov_core_predicts_from_the_last_context_frame_only() -> None:
+    model = tiny_tem()
+    obs = np.random.default_rng(2).integers(0, 256, (3, 32, 32, 3), dtype=np.uint8)
+    ctx = model.predict(obs, [0, 1], context_actions=[2, 2])
+    np.testing.assert_array_equal(ctx, model.predict(obs[-1], [0, 1]))
+
+
+def test_context_actions_of_the_wrong_length_are_refused() -> None:
+    obs = np.zeros((3, 32, 32, 3), np.uint8)
+    with pytest.raises(TemContinualError, match="context_actions"):
+        recurrent_tem().predict(obs, [0], context_actions=[1])
+
+
+def test_the_oh_baseline_stacks_its_history_of_frames() -> None:
+    torch.manual_seed(0)
+    oh = OhModel.build(dataclasses.replace(TINY_OH, history=4), 3, 32)
+    assert oh.encoder[0].in_channels == 12
+    obs = np.random.default_rng(3).integers(0, 256, (4, 32, 32, 3), dtype=np.uint8)
+    four = oh.predict(obs, [0, 1], context_actions=[0, 0, 0])
+    other = obs.copy()
+    other[0] = 0
+    assert not np.array_equal(four, oh.predict(other, [0, 1], context_actions=[0, 0, 0]))
+    # one frame seen: it is repeated to fill the history
+    one = oh.predict(obs[-1], [0, 1])
+    same = oh.predict(np.repeat(obs[-1:], 4, axis=0), [0, 1], context_actions=[0, 0, 0])
+    np.testing.assert_array_equal(one, same)

@@ -356,3 +356,106 @@ def test_shipped_protocols_build_both_models() -> None:
     assert (paper.channels, paper.kernels, paper.factors) == ([64, 128, 128, 128], [8, 6, 6, 4],
                                                                2048)  # fmt: skip
     assert [s.steps for s in paper.curriculum] == [1, 3, 5]
+
+
+# -- phase II for long rollouts ------------------------------------------------------------
+
+
+def _paper_phase2_loss(model: TEM, windows, latents, beta: float, idx: torch.Tensor):
+    """Phase II's loss as the paper's recipe writes it (eq. 5-7, k latent steps)."""
+    w, a = windows.index[idx], windows.actions[idx]
+    k = windows.steps
+    z = latents[w[:, 0]]
+    latent, raw = 0.0, 0.0
+    for j in range(1, k + 1):
+        z = model.step_latent(z, a[:, j - 1])
+        latent = latent + (z - latents[w[:, j]]).pow(2).sum(dim=1).mean()
+        if j in {1, k}:
+            o = windows.frames(idx, j)
+            raw = raw + (model.decode(z) - o).pow(2).flatten(1).sum(dim=1).mean()
+    return latent / k + beta * raw / len({1, k})
+
+
+def test_phase2_defaults_compute_the_papers_loss_exactly() -> None:
+    from tem_continual.training.phases import encode_frames, phase2_loss_fn
+
+    model = tiny_tem()
+    windows = windows_from_transitions(episodes(), 3)
+    latents = encode_frames(model, windows.pool)
+    cfg = Phase2Config(unroll=3, beta=0.1)
+    idx = torch.arange(0, 40, 3)
+    with torch.no_grad():
+        got, _ = phase2_loss_fn(model, windows, latents, cfg)(idx)
+        want = _paper_phase2_loss(model, windows, latents, 0.1, idx)
+    assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"feed": "teacher", "unroll": 4},
+        {"noise": 0.1, "unroll": 2},
+        {"pixel_feedback": True, "unroll": 3},
+        {"unroll": 1, "unroll_max": 4},
+    ],
+)
+def test_a_recurrent_core_trains_on_long_unrolls_with_the_abstractor_frozen(changes) -> None:
+    torch.manual_seed(0)
+    model = TEM.build(
+        ModelConfig(**{**TINY_TEM.__dict__, "dynamics": "recurrent", "state_dim": 16}), 3, SIZE
+    )
+    data = episodes()
+    train_phase1(model, data.obs, Phase1Config(epochs=1, batch_size=16), progress=False)
+    frozen = [model.head, model.core.encoder, model.core.decoder]
+    before = [state(m) for m in frozen]
+    pred0 = state(model.core.predictor)
+    cfg = Phase2Config(epochs=2, batch_size=16, lr=3e-3, **changes)
+    train_phase2(model, data, cfg, progress=False, context=3)
+    for m, b in zip(frozen, before, strict=True):
+        assert all(torch.equal(b[k], v) for k, v in state(m).items())
+    assert not all(torch.equal(v, state(model.core.predictor)[k]) for k, v in pred0.items())
+
+
+def test_the_unroll_schedule_grows_from_short_to_long_then_holds() -> None:
+    from tem_continual.training.phases import unroll_schedule
+
+    length = unroll_schedule(Phase2Config(unroll=2, unroll_max=10), total_updates=100)
+    got = [length(u) for u in range(100)]
+    assert got[0] == 2 and got[25] == 6 and got[50:] == [10] * 50
+    assert got == sorted(got)
+    assert {unroll_schedule(Phase2Config(unroll=3), 100)(u) for u in range(100)} == {3}
+
+
+def test_teacher_and_own_feeds_differ_and_agree_on_one_step() -> None:
+    from tem_continual.training.phases import encode_frames, phase2_loss_fn
+
+    model = tiny_tem()
+    for p in model.core.predictor.parameters():
+        torch.nn.init.normal_(p, std=0.2)
+    idx = torch.arange(16)
+    losses = {}
+    for k in (1, 3):
+        windows = windows_from_transitions(episodes(), k)
+        latents = encode_frames(model, windows.pool)
+        for feed in ("own", "teacher"):
+            fn = phase2_loss_fn(model, windows, latents, Phase2Config(unroll=k, feed=feed))
+            with torch.no_grad():
+                losses[(k, feed)] = float(fn(idx)[0])
+    assert losses[(1, "own")] == losses[(1, "teacher")]
+    assert losses[(3, "own")] != losses[(3, "teacher")]
+
+
+def test_cached_latents_of_the_wrong_length_are_refused() -> None:
+    model = tiny_tem()
+    with pytest.raises(DatasetError, match="cached latents"):
+        train_phase2(
+            model, episodes(), Phase2Config(epochs=1), progress=False, latents=torch.zeros(3, 8)
+        )
+
+
+def test_the_oh_baseline_trains_with_a_history_of_four_frames() -> None:
+    torch.manual_seed(0)
+    cfg = BaselineConfig(**{**TINY_OH.__dict__, "history": 4})
+    model = OhModel.build(cfg, 3, SIZE)
+    hs = train_oh(model, episodes(), cfg, progress=False)
+    assert hs[0].epochs[-1]["loss"] < hs[0].epochs[0]["loss"]

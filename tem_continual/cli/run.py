@@ -58,12 +58,19 @@ def register(main: click.Group) -> None:
         type=click.Path(file_okay=False, path_type=Path),
         help="Output folder for report.json, report.md and figures (default: runs/<name>).",
     )
+    @click.option(
+        "--device",
+        type=click.Choice(["auto", "cpu", "cuda"]),
+        default=None,
+        help="Where models train and predict (default: the protocol's device:, auto).",
+    )
     @click.option("--quiet", is_flag=True, help="No progress bars.")
     def run_cmd(
         protocol: Path,
         store_location: str | None,
         blob_dir: str | None,
         out: Path | None,
+        device: str | None,
         quiet: bool,
     ) -> None:
         """Run continual prediction (Algorithm 2) over PROTOCOL's sequence, resumably.
@@ -74,6 +81,7 @@ def register(main: click.Group) -> None:
         and writes report.json and report.md. Rerunning the same command after an
         interruption resumes where it stopped.
         """
+        from tem_continual.device import resolve_device
         from tem_continual.family import EnvironmentFamily
         from tem_continual.protocol import load_protocol
         from tem_continual.runner import ContinualRunner
@@ -81,6 +89,9 @@ def register(main: click.Group) -> None:
         from tem_continual.trainers import OhTrainer, TEMTrainer
 
         p = load_protocol(protocol)
+        if device is not None:
+            p = p.with_changes(device=device)
+        resolve_device(p.device)
         out = out or Path("runs") / p.name
         store = HeadStore(store_location, blob_dir=blob_dir)
         progress = not quiet
@@ -128,6 +139,13 @@ def register(main: click.Group) -> None:
         type=click.Path(dir_okay=False, path_type=Path),
         help="PNG to write: ground truth over the stored model's prediction.",
     )
+    @click.option(
+        "--device",
+        type=click.Choice(["auto", "cpu", "cuda"]),
+        default="auto",
+        show_default=True,
+        help="Where the stored model predicts.",
+    )
     def predict_cmd(
         env: str,
         version: int | None,
@@ -136,10 +154,12 @@ def register(main: click.Group) -> None:
         store_location: str | None,
         blob_dir: str | None,
         out: Path,
+        device: str,
     ) -> None:
         """Re-create stored environment ENV from its recorded spec, roll out a fresh trajectory
         and draw ground truth over the stored model's prediction."""
         from tem_continual.data import collect_trajectories
+        from tem_continual.device import resolve_device
         from tem_continual.evaluation.metrics import k_step_errors, unroll_predictions
         from tem_continual.evaluation.plots import trajectory_strip_png
         from tem_continual.protocol import EnvSpec, ExploreConfig
@@ -148,7 +168,7 @@ def register(main: click.Group) -> None:
         store = HeadStore(store_location, blob_dir=blob_dir)
         info = store.show(env, version)
         spec = EnvSpec.from_dict(info["provenance"]["env_spec"], source=f"{env} v{info['version']}")
-        model = store.load(env, info["version"])
+        model = store.load(env, info["version"]).to(resolve_device(device))
         traj = collect_trajectories(spec, 1, steps, seed, ExploreConfig(), progress=False)
         pred = unroll_predictions(model, traj.frames, traj.actions)
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,12 @@ def register(main: click.Group) -> None:
     )
     @click.option("--cache", "cache_dir", default=None, help="dataset cache folder")
     @click.option("--reuse", is_flag=True, help="load models already in --out, do not retrain")
+    @click.option(
+        "--device",
+        type=click.Choice(["auto", "cpu", "cuda"]),
+        default=None,
+        help="where models train and predict (default: the protocol's device:, auto)",
+    )
     @click.option("--quiet", is_flag=True, help="no progress bars")
     def train_command(
         protocol_file: str,
@@ -32,15 +38,20 @@ def register(main: click.Group) -> None:
         models: str,
         cache_dir: str | None,
         reuse: bool,
+        device: str | None,
         quiet: bool,
     ) -> None:
         """Train TEM (phase I + II) and the Oh et al. baseline on one environment of a protocol,
         then write K-step error curves, a trajectory strip and metrics.json into --out."""
+        from tem_continual.device import resolve_device
         from tem_continual.family import EnvironmentFamily
         from tem_continual.protocol import load_protocol
         from tem_continual.single_env import summary, train_and_evaluate
 
         protocol = load_protocol(protocol_file)
+        if device is not None:
+            protocol = protocol.with_changes(device=device)
+        resolve_device(protocol.device)
         spec = protocol.env(env_name) if env_name else protocol.source
         folder = Path(out) if out else Path("runs") / f"train-{protocol.name}-{spec.name}"
         progress = not quiet

@@ -5,6 +5,7 @@ from tem_continual.evaluation.metrics import (
     MeanImage,
     evaluate,
     k_step_errors,
+    kstep_table,
     one_step_errors,
     unroll_predictions,
 )
@@ -14,6 +15,7 @@ __all__ = [
     "MeanImage",
     "evaluate",
     "k_step_errors",
+    "kstep_table",
     "one_step_errors",
     "unroll_predictions",
 ]

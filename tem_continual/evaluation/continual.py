@@ -17,25 +17,25 @@ import numpy as np
 
 from tem_continual.evaluation.metrics import (
     CopyLastFrame,
+    context_one_step_errors,
     frame_scores,
-    one_step_errors,
-    trajectory_transitions,
-    unroll_as,
+    split_context,
     unroll_predictions,
 )
 
 
-def score(model: Any, frames: Any, actions: Any, unroll: str | None = None) -> dict[str, Any]:
-    """Score ``model`` on test trajectories: K-step curves, one-step error, prediction hash."""
+def score(
+    model: Any, frames: Any, actions: Any, unroll: str = "pixel", context: int = 1
+) -> dict[str, Any]:
+    """Score ``model`` on test trajectories after ``context`` observed frames: K-step curves,
+    one-step error, prediction hash."""
     f = np.asarray(frames)
     a = np.asarray(actions)
-    with unroll_as(model, unroll):
-        pred = unroll_predictions(model, f, a)
+    pred = unroll_predictions(model, f, a, unroll=unroll, context=context)
     n, k = pred.shape[:2]
-    scores = frame_scores(pred, f[:, 1:])
+    scores = frame_scores(pred, split_context(f, a, context)[3])
     curves = {name: [float(v) for v in s.view(n, k).mean(dim=0)] for name, s in scores.items()}
-    obs, acts, nxt = trajectory_transitions(f, a)
-    one = one_step_errors(model, obs, acts, nxt, unroll)
+    one = context_one_step_errors(model, f, a, unroll, context)
     return {
         "kstep": curves["mse"],
         "kstep_psnr": curves["psnr"],
@@ -48,8 +48,8 @@ def score(model: Any, frames: Any, actions: Any, unroll: str | None = None) -> d
     }
 
 
-def score_copy_last(frames: Any, actions: Any) -> dict[str, Any]:
-    return score(CopyLastFrame(), frames, actions)
+def score_copy_last(frames: Any, actions: Any, context: int = 1) -> dict[str, Any]:
+    return score(CopyLastFrame(), frames, actions, context=context)
 
 
 def one_step_matrix(steps: list[dict[str, Any]], envs: list[str], model: str) -> list[list[Any]]:

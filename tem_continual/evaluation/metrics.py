@@ -11,12 +11,15 @@ averaged the same way. Everything returned is plain floats and lists, ready for 
 
 Two trivial predictors are scored beside the models: :class:`CopyLastFrame` (predicts o_0 at
 every step, the last frame it was given) and :class:`MeanImage` (the mean training image).
+
+Context (``evaluation.context: C``): a model first sees C observed frames with the C - 1
+actions between them (o_{-C+1} .. o_0), then predicts K steps; a trajectory of T steps gives
+K = T - C + 1. C = 1 is the paper's protocol. TEM's unroll (``pixel`` or ``latent``) is an
+argument of every function here, handed to ``predict``.
 """
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from typing import Any, Protocol
 
 import numpy as np
@@ -27,14 +30,20 @@ from tem_continual.errors import TemContinualError
 
 
 class Predicts(Protocol):
-    def predict(self, obs: Any, actions: Any) -> np.ndarray: ...
+    def predict(
+        self, obs: Any, actions: Any, *, unroll: str = "pixel", context_actions: Any = None
+    ) -> np.ndarray: ...
 
 
 class CopyLastFrame:
-    """Predicts the last frame it was given, o_0, at every step."""
+    """Predicts the last frame it was given, o_0 (the last context frame), at every step."""
 
-    def predict(self, obs: Any, actions: Any) -> np.ndarray:
+    def predict(
+        self, obs: Any, actions: Any, *, unroll: str = "pixel", context_actions: Any = None
+    ) -> np.ndarray:
         o = np.asarray(obs)
+        if context_actions is not None:
+            o = o[..., -1, :, :, :]
         a = np.asarray(actions)
         k = a.shape[-1]
         return np.repeat(o[..., None, :, :, :], k, axis=-4)
@@ -47,25 +56,15 @@ class MeanImage:
         frames = torch.as_tensor(np.asarray(observations))
         self.image = frames.to(torch.float64).mean(dim=0).round().to(torch.uint8).numpy()
 
-    def predict(self, obs: Any, actions: Any) -> np.ndarray:
+    def predict(
+        self, obs: Any, actions: Any, *, unroll: str = "pixel", context_actions: Any = None
+    ) -> np.ndarray:
         o = np.asarray(obs)
+        if context_actions is not None:
+            o = o[..., -1, :, :, :]
         k = np.asarray(actions).shape[-1]
         shape = (*o.shape[:-3], k, *self.image.shape)
         return np.broadcast_to(self.image, shape).copy()
-
-
-@contextlib.contextmanager
-def unroll_as(model: Any, mode: str | None) -> Iterator[None]:
-    """For TEM, score with the ``pixel`` (the paper's) or ``latent`` unroll; no-op otherwise."""
-    if mode is None or not isinstance(getattr(model, "unroll", None), str):
-        yield
-        return
-    old = model.unroll
-    model.unroll = mode
-    try:
-        yield
-    finally:
-        model.unroll = old
 
 
 def _float(frames: Any) -> torch.Tensor:
@@ -125,11 +124,10 @@ def frame_scores(pred: Any, truth: Any) -> dict[str, torch.Tensor]:
     }
 
 
-def unroll_predictions(
-    model: Predicts, frames: Any, actions: Any, batch_size: int = 16
-) -> np.ndarray:
-    """The model's K-step unroll from each o_0: frames (N, K+1, S, S, 3) uint8, actions (N, K)
-    -> predictions (N, K, S, S, 3) uint8. Only o_0 is given; each prediction is fed back."""
+def split_context(frames: Any, actions: Any, context: int = 1) -> tuple[np.ndarray, ...]:
+    """Trajectories frames (N, T+1, S, S, 3), actions (N, T) -> (context frames (N, C, ...),
+    context actions (N, C - 1), actions to predict along (N, K), true frames (N, K, ...)) with
+    K = T - C + 1. Raises when the trajectories are too short for the context."""
     f = np.asarray(frames)
     a = np.asarray(actions)
     if f.ndim != 5 or a.ndim != 2 or f.shape[0] != a.shape[0] or f.shape[1] != a.shape[1] + 1:
@@ -137,26 +135,53 @@ def unroll_predictions(
             f"trajectories: expected frames (N, K+1, S, S, 3) and actions (N, K), got "
             f"{f.shape} and {a.shape}"
         )
-    out = [
-        np.asarray(model.predict(f[i : i + batch_size, 0], a[i : i + batch_size]))
-        for i in range(0, len(f), batch_size)
-    ]
+    if context < 1 or a.shape[1] - context + 1 < 1:
+        raise TemContinualError(
+            f"trajectories of {a.shape[1]} steps are too short for evaluation.context "
+            f"{context}: they need at least context + 1 frames (horizon + context - 1 steps); "
+            "collect longer test trajectories"
+        )
+    c = context
+    return f[:, :c], a[:, : c - 1], a[:, c - 1 :], f[:, c:]
+
+
+def unroll_predictions(
+    model: Predicts,
+    frames: Any,
+    actions: Any,
+    batch_size: int = 16,
+    *,
+    unroll: str = "pixel",
+    context: int = 1,
+) -> np.ndarray:
+    """The model's K-step unroll after each trajectory's C context frames: frames (N, T+1, S, S,
+    3) uint8, actions (N, T) -> predictions (N, K, S, S, 3) uint8 with K = T - C + 1. Only the
+    context is given; each prediction is fed back."""
+    ctx, past, future, _ = split_context(frames, actions, context)
+    out = []
+    for i in range(0, len(ctx), batch_size):
+        rows = slice(i, i + batch_size)
+        if context == 1:
+            pred = model.predict(ctx[rows, 0], future[rows], unroll=unroll)
+        else:
+            pred = model.predict(ctx[rows], future[rows], unroll=unroll, context_actions=past[rows])
+        out.append(np.asarray(pred))
     return np.concatenate(out)
 
 
 def k_step_errors(
-    model: Predicts, frames: Any, actions: Any, unroll: str | None = None
+    model: Predicts, frames: Any, actions: Any, unroll: str = "pixel", context: int = 1
 ) -> dict[str, Any]:
     """K-step prediction error along test trajectories, per step k = 1..K.
 
     Returns ``{"mse": [K floats], "psnr": [...], "ssim": [...], "mean_mse": float}``, each
-    averaged over the trajectories; ``unroll`` picks TEM's unroll (``pixel`` or ``latent``).
+    averaged over the trajectories; ``unroll`` picks TEM's unroll (``pixel`` or ``latent``),
+    ``context`` the observed frames before the first prediction.
     """
-    f = np.asarray(frames)
-    with unroll_as(model, unroll):
-        pred = unroll_predictions(model, f, actions)
+    pred = unroll_predictions(model, frames, actions, unroll=unroll, context=context)
+    truth = split_context(frames, actions, context)[3]
     n, k = pred.shape[:2]
-    scores = frame_scores(pred, f[:, 1:])
+    scores = frame_scores(pred, truth)
     out: dict[str, Any] = {
         name: [float(v) for v in s.view(n, k).mean(dim=0)] for name, s in scores.items()
     }
@@ -169,20 +194,57 @@ def one_step_errors(
     obs: Any,
     actions: Any,
     next_obs: Any,
-    unroll: str | None = None,
+    unroll: str = "pixel",
     batch_size: int = 64,
+    context_actions: Any = None,
 ) -> dict[str, float]:
-    """One-step error over transitions: obs (N, S, S, 3), actions (N,), next_obs -> mean scores."""
+    """One-step error over transitions: obs (N, S, S, 3), actions (N,), next_obs -> mean scores.
+
+    With ``context_actions`` (N, C - 1), obs holds each transition's C context frames
+    (N, C, S, S, 3), the last being o_t."""
     o = np.asarray(obs)
     a = np.asarray(actions).reshape(-1, 1)
-    with unroll_as(model, unroll):
-        pred = np.concatenate(
-            [
-                np.asarray(model.predict(o[i : i + batch_size], a[i : i + batch_size]))[:, 0]
-                for i in range(0, len(o), batch_size)
-            ]
-        )
+    past = None if context_actions is None else np.asarray(context_actions)
+    preds = []
+    for i in range(0, len(o), batch_size):
+        rows = slice(i, i + batch_size)
+        kw: dict[str, Any] = {"unroll": unroll}
+        if past is not None:
+            kw["context_actions"] = past[rows]
+        preds.append(np.asarray(model.predict(o[rows], a[rows], **kw))[:, 0])
+    pred = np.concatenate(preds)
     return {name: float(s.mean()) for name, s in frame_scores(pred, next_obs).items()}
+
+
+def trajectory_contexts(
+    frames: Any, actions: Any, context: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every transition (o_t, a_t, o_{t+1}) of trajectories with its C context frames, for
+    t >= C - 1: (contexts (M, C, ...), context actions (M, C - 1), a_t (M,), o_{t+1} (M, ...))."""
+    f = np.asarray(frames)
+    a = np.asarray(actions)
+    split_context(f, a, context)
+    c, steps = context, a.shape[1]
+    ctx = np.stack([f[:, t - c + 1 : t + 1] for t in range(c - 1, steps)], axis=1)
+    past = np.stack([a[:, t - c + 1 : t] for t in range(c - 1, steps)], axis=1)
+    return (
+        ctx.reshape(-1, *ctx.shape[2:]),
+        past.reshape(-1, c - 1),
+        a[:, c - 1 :].reshape(-1),
+        f[:, c:].reshape(-1, *f.shape[2:]),
+    )
+
+
+def context_one_step_errors(
+    model: Predicts, frames: Any, actions: Any, unroll: str = "pixel", context: int = 1
+) -> dict[str, float]:
+    """One-step error over every transition of test trajectories after C context frames
+    (C = 1: every transition, from its own frame only)."""
+    if context == 1:
+        obs, acts, nxt = trajectory_transitions(frames, actions)
+        return one_step_errors(model, obs, acts, nxt, unroll)
+    ctx, past, acts, nxt = trajectory_contexts(frames, actions, context)
+    return one_step_errors(model, ctx, acts, nxt, unroll, context_actions=past)
 
 
 def trajectory_transitions(frames: Any, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -197,28 +259,30 @@ def trajectory_transitions(frames: Any, actions: Any) -> tuple[np.ndarray, np.nd
 
 
 def evaluate(
-    models: dict[str, tuple[Predicts, str | None]],
+    models: dict[str, tuple[Predicts, str]],
     frames: Any,
     actions: Any,
     training_observations: Any,
+    context: int = 1,
 ) -> dict[str, Any]:
-    """Score each named (model, unroll) and the two trivial predictors on test trajectories.
+    """Score each named (model, unroll) and the two trivial predictors on test trajectories,
+    after ``context`` observed frames.
 
-    Returns ``{"horizon": K, "trajectories": N, "models": {name: {"k_step": ..., "one_step":
-    ...}}, "ratios": {name: {"mean_mse_to_copy_last": ..., "mean_mse_to_mean_image": ...,
-    "max_step_ratio_to_copy_last": ..., "one_step_to_copy_last": ...}}}``.
+    Returns ``{"horizon": K, "trajectories": N, "context": C, "models": {name: {"k_step": ...,
+    "one_step": ...}}, "ratios": {name: {"mean_mse_to_copy_last": ...,
+    "mean_mse_to_mean_image": ..., "max_step_ratio_to_copy_last": ..., "one_step_to_copy_last":
+    ..., "mse_to_copy_last": [K], "mse_to_mean_image": [K]}}}``.
     """
-    everyone: dict[str, tuple[Predicts, str | None]] = {
+    everyone: dict[str, tuple[Predicts, str]] = {
         **models,
-        "copy_last_frame": (CopyLastFrame(), None),
-        "mean_image": (MeanImage(training_observations), None),
+        "copy_last_frame": (CopyLastFrame(), "pixel"),
+        "mean_image": (MeanImage(training_observations), "pixel"),
     }
-    obs, acts, nxt = trajectory_transitions(frames, actions)
     results = {}
     for name, (model, unroll) in everyone.items():
         results[name] = {
-            "k_step": k_step_errors(model, frames, actions, unroll),
-            "one_step": one_step_errors(model, obs, acts, nxt, unroll),
+            "k_step": k_step_errors(model, frames, actions, unroll, context),
+            "one_step": context_one_step_errors(model, frames, actions, unroll, context),
         }
     copy_last = results["copy_last_frame"]["k_step"]
     mean_image = results["mean_image"]["k_step"]
@@ -233,12 +297,76 @@ def evaluate(
             ),
             "one_step_to_copy_last": results[name]["one_step"]["mse"]
             / max(results["copy_last_frame"]["one_step"]["mse"], 1e-12),
+            "mse_to_copy_last": step_ratios(mine["mse"], copy_last["mse"]),
+            "mse_to_mean_image": step_ratios(mine["mse"], mean_image["mse"]),
         }
     f = np.asarray(frames)
     return {
         "metric": "mean squared error per pixel, pixels in [0, 1]",
-        "horizon": int(f.shape[1] - 1),
+        "horizon": int(f.shape[1] - context),
+        "context": int(context),
         "trajectories": int(f.shape[0]),
         "models": results,
         "ratios": ratios,
     }
+
+
+def step_ratios(mine: list[float], reference: list[float]) -> list[float]:
+    """Per step k: my MSE over the reference predictor's."""
+    return [m / max(r, 1e-12) for m, r in zip(mine, reference, strict=True)]
+
+
+KS = (1, 10, 30, 50)
+
+
+def kstep_table(
+    curves: dict[str, dict[str, Any]],
+    ks: tuple[int, ...] = KS,
+    copy_last: str = "copy_last_frame",
+    mean_image: str = "mean_image",
+) -> list[dict[str, Any]]:
+    """Rows of the k = 1 / 10 / 30 / 50 table: per model and each k within its horizon, MSE,
+    PSNR, SSIM and the MSE ratios to the copy-last and mean-image predictors.
+
+    ``curves`` maps a model's name to its K-step scores (``{"mse": [...], "psnr": [...],
+    "ssim": [...]}``, as :func:`k_step_errors` returns, or ``{"k_step": {...}}`` as
+    :func:`evaluate` does); the two references are looked up by name when present."""
+
+    def curve(entry: dict[str, Any]) -> dict[str, Any]:
+        return entry.get("k_step", entry)
+
+    refs = {
+        "to_copy_last": curve(curves[copy_last])["mse"] if copy_last in curves else None,
+        "to_mean_image": curve(curves[mean_image])["mse"] if mean_image in curves else None,
+    }
+    rows = []
+    for name, entry in curves.items():
+        c = curve(entry)
+        for k in ks:
+            if k > len(c["mse"]):
+                continue
+            row: dict[str, Any] = {"model": name, "k": k, "mse": c["mse"][k - 1]}
+            row["psnr"] = c["psnr"][k - 1] if "psnr" in c else None
+            row["ssim"] = c["ssim"][k - 1] if "ssim" in c else None
+            for key, ref in refs.items():
+                row[key] = c["mse"][k - 1] / max(ref[k - 1], 1e-12) if ref else None
+            rows.append(row)
+    return rows
+
+
+def kstep_markdown(rows: list[dict[str, Any]]) -> str:
+    """The rows of :func:`kstep_table` as a plain-text table."""
+    lines = [
+        f"{'model':<16} {'k':>3} {'MSE':>8} {'PSNR dB':>8} {'SSIM':>6} {'/copy':>6} {'/mean':>6}"
+    ]
+    for r in rows:
+
+        def num(v: Any, fmt: str) -> str:
+            return format(v, fmt) if v is not None else "-"
+
+        lines.append(
+            f"{r['model']:<16} {r['k']:>3} {r['mse']:>8.5f} {num(r['psnr'], '8.2f'):>8} "
+            f"{num(r['ssim'], '6.3f'):>6} {num(r['to_copy_last'], '6.3f'):>6} "
+            f"{num(r['to_mean_image'], '6.3f'):>6}"
+        )
+    return "\n".join(lines)

@@ -7,8 +7,9 @@
 The encoder's convolutions have stride 2 and padding (k - 2) / 2, so each halves the frame
 exactly (the original's 8x8, 6x6, 6x6, 4x4 kernels work at 64x64: 64 -> 32 -> 16 -> 8 -> 4); the
 decoder mirrors it with transposed convolutions. ReLU throughout, no output nonlinearity, as in
-the original; inputs are centred by subtracting 0.5. One frame in (not four stacked frames as in
-the original), so the baseline sees exactly what TEM sees through the same ``predict`` call.
+the original; inputs are centred by subtracting 0.5. ``baseline.history`` frames are stacked as
+the input (the original stacks 4; the default 1 sees exactly what TEM sees with one frame); when
+fewer frames have been observed, the first is repeated.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from tem_continual.errors import ProtocolError
-from tem_continual.models.base import EnvironmentModel, quantize
+from tem_continual.models.base import EnvironmentModel, Unroll, context_form, quantize
 from tem_continual.protocol import BaselineConfig
 from tem_continual.typed import from_mapping, to_mapping
 
@@ -60,8 +61,9 @@ class OhModel(EnvironmentModel):
             raise ProtocolError(
                 f"baseline: frame size {arch.frame_size} cannot be halved {len(cfg.channels)} times"
             )
+        self.history = cfg.history
         enc: list[nn.Module] = []
-        c_in = 3
+        c_in = 3 * cfg.history
         for c, k in zip(cfg.channels, cfg.kernels, strict=True):
             enc += [nn.Conv2d(c_in, c, k, stride=2, padding=(k - 2) // 2), nn.ReLU()]
             c_in = c
@@ -84,8 +86,18 @@ class OhModel(EnvironmentModel):
     def build(cls, baseline: BaselineConfig, n_actions: int, frame_size: int) -> OhModel:
         return cls(OhArchitecture(baseline, n_actions, frame_size))
 
+    def stack(self, frames: torch.Tensor) -> torch.Tensor:
+        """The input of the last ``history`` frames of (B, C, 3, H, W) -> (B, 3 h, H, W); with
+        C < h the first frame is repeated in front."""
+        h = self.history
+        if frames.shape[1] < h:
+            pad = frames[:, :1].expand(-1, h - frames.shape[1], -1, -1, -1)
+            frames = torch.cat([pad, frames], dim=1)
+        return frames[:, -h:].flatten(1, 2)
+
     def step(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """One transition: frames x (B, 3, H, W) in [0, 1], action indices (B,) -> next frames.
+        """One transition: stacked frames x (B, 3 h, H, W) in [0, 1], action indices (B,) ->
+        the next frame (B, 3, H, W).
 
         The output is not clamped (no output nonlinearity, as in the original); training feeds
         it back as it is, so gradients flow through the model's own predictions.
@@ -96,26 +108,42 @@ class OhModel(EnvironmentModel):
         y = F.relu(self.fc_dec(h)).view(x.shape[0], self.last_channels, self.side, self.side)
         return self.decoder(y) + 0.5
 
+    def _shift(self, x: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+        """The stacked input after ``frame``: drop the oldest frame, append the new one."""
+        return frame if self.history == 1 else torch.cat([x[:, 3:], frame], dim=1)
+
     def multistep(self, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Differentiable k-step unroll (training): each raw prediction is the next input."""
+        """Differentiable k-step unroll (training) from stacked frames x (B, 3 h, H, W): each
+        raw prediction is the next input's newest frame."""
         frames = []
         for k in range(actions.shape[1]):
-            x = self.step(x, actions[:, k])
-            frames.append(x)
+            frame = self.step(x, actions[:, k])
+            frames.append(frame)
+            x = self._shift(x, frame)
         return torch.stack(frames, dim=1)
 
-    def rollout(self, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """K-step unroll from x (B, 3, H, W) along actions (B, K), predictions fed back.
+    def rollout(
+        self,
+        x: torch.Tensor,
+        actions: torch.Tensor,
+        unroll: Unroll = "pixel",
+        past: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """K-step unroll from x (B, 3, H, W) or a context (B, C, 3, H, W) along actions (B, K),
+        predictions fed back (``unroll`` is ignored: the baseline works in pixels only).
 
         Each prediction is clamped to [0, 1] and quantised to uint8 levels before it is fed back,
         as a caller of ``predict`` would feed back the frames it receives.
         """
+        ctx, _ = context_form(x, past)
+        x = self.stack(ctx)
         frames = []
         for k in range(actions.shape[1]):
-            x = quantize(self.step(x, actions[:, k]))
-            frames.append(x)
+            frame = quantize(self.step(x, actions[:, k]))
+            frames.append(frame)
+            x = self._shift(x, frame)
         if not frames:
-            return x.new_zeros((x.shape[0], 0, *x.shape[1:]))
+            return ctx.new_zeros((ctx.shape[0], 0, *ctx.shape[2:]))
         return torch.stack(frames, dim=1)
 
     def parameter_count(self) -> int:

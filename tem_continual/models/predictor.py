@@ -1,9 +1,17 @@
-"""The predictor p_ω(z_{t+1} | z_t, a_t) (paper eq. 1).
+"""The core's dynamics: the predictor p_ω(z_{t+1} | z_t, a_t) of eq. 1, Markov or recurrent.
 
-The latent and the one-hot action are aggregated by element-wise product, with learned linear
-transforms around it as in Oh et al.'s action-conditional transform:
-``f = (W_z z) ⊙ (W_a a)``, then ``Δz = MLP(W_d f)`` and ``ẑ_{t+1} = z_t + Δz``. The residual form
-makes "nothing changes" the easy default, which is what most single steps look like.
+Both aggregate the latent and the one-hot action by element-wise product, with learned linear
+transforms around it as in Oh et al.'s action-conditional transform: ``f = (W_z z) ⊙ (W_a a)``.
+
+- :class:`Predictor` (``model.dynamics: markov``, the paper's): ``Δz = MLP(W_d f)`` and
+  ``ẑ_{t+1} = z_t + Δz``. The residual form makes "nothing changes" the easy default.
+- :class:`RecurrentPredictor` (``recurrent``): a deterministic state h_t carries what one frame
+  does not show (where the agent is in a maze of look-alike corridors, its momentum):
+  ``h_{t+1} = GRU(W_d f, h_t)`` and ``ẑ_{t+1} = z_t + MLP([h_{t+1}, W_d f])``.
+
+Both expose ``step(z, a, state) -> (ẑ, state)`` (the Markov state is always ``None``) and
+``warm(z (B, C, d), a (B, C - 1))``, which runs the state over C context latents and returns
+the last latent with the state reached, so every caller unrolls either one the same way.
 """
 
 from __future__ import annotations
@@ -12,8 +20,27 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+State = torch.Tensor | None
+
+
+class _Aggregate(nn.Module):
+    """f = W_d((W_z z) ⊙ (W_a a)): the action-conditional product of eq. 1's input."""
+
+    def __init__(self, latent_dim: int, n_actions: int, factors: int, hidden: int) -> None:
+        super().__init__()
+        self.n_actions = n_actions
+        self.w_z = nn.Linear(latent_dim, factors)
+        self.w_a = nn.Linear(n_actions, factors, bias=False)
+        self.w_d = nn.Linear(factors, hidden)
+
+    def forward(self, z: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        a = F.one_hot(action, self.n_actions).to(z.dtype)
+        return self.w_d(self.w_z(z) * self.w_a(a))
+
 
 class Predictor(nn.Module):
+    """Markov p_ω: the next latent from this latent and action only (the paper's eq. 1)."""
+
     def __init__(self, latent_dim: int, n_actions: int, factors: int, hidden: int) -> None:
         super().__init__()
         self.n_actions = n_actions
@@ -30,3 +57,60 @@ class Predictor(nn.Module):
         a = F.one_hot(action, self.n_actions).to(z.dtype)
         f = self.w_z(z) * self.w_a(a)
         return z + self.out(self.mlp(self.w_d(f)))
+
+    def step(
+        self, z: torch.Tensor, action: torch.Tensor, state: State
+    ) -> tuple[torch.Tensor, State]:
+        return self(z, action), None
+
+    def warm(self, z: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, State]:
+        """Context latents (B, C, d): a Markov model uses only the last."""
+        return z[:, -1].contiguous(), None
+
+
+class RecurrentPredictor(nn.Module):
+    """Recurrent p_ω: a GRU state h_t updated from (z_t, a_t); ẑ_{t+1} predicted from h_{t+1}."""
+
+    def __init__(
+        self, latent_dim: int, n_actions: int, factors: int, hidden: int, state_dim: int
+    ) -> None:
+        super().__init__()
+        self.state_dim = state_dim
+        self.aggregate = _Aggregate(latent_dim, n_actions, factors, hidden)
+        self.cell = nn.GRUCell(hidden, state_dim)
+        self.mlp = nn.Sequential(nn.SiLU(), nn.Linear(state_dim + hidden, hidden), nn.SiLU())
+        self.out = nn.Linear(hidden, latent_dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def initial_state(self, z: torch.Tensor) -> torch.Tensor:
+        return z.new_zeros((z.shape[0], self.state_dim))
+
+    def step(
+        self, z: torch.Tensor, action: torch.Tensor, state: State
+    ) -> tuple[torch.Tensor, State]:
+        """(z_t, a_t, h_t) -> (ẑ_{t+1}, h_{t+1}); a ``None`` state starts from zeros."""
+        h = self.initial_state(z) if state is None else state
+        f = self.aggregate(z, action)
+        h = self.cell(f, h)
+        return z + self.out(self.mlp(torch.cat([h, f], dim=1))), h
+
+    def forward(self, z: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """One step from a cold (zero) state: what a single frame allows."""
+        return self.step(z, action, None)[0]
+
+    def warm(self, z: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, State]:
+        """Run h over context latents z (B, C, d) with their actions (B, C - 1)."""
+        h: State = self.initial_state(z[:, 0])
+        for t in range(z.shape[1] - 1):
+            _, h = self.step(z[:, t], actions[:, t], h)
+        return z[:, -1], h
+
+
+def build_predictor(
+    dynamics: str, latent_dim: int, n_actions: int, factors: int, hidden: int, state_dim: int
+) -> Predictor | RecurrentPredictor:
+    """The core's predictor for ``model.dynamics``."""
+    if dynamics == "recurrent":
+        return RecurrentPredictor(latent_dim, n_actions, factors, hidden, state_dim)
+    return Predictor(latent_dim, n_actions, factors, hidden)

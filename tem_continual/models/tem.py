@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from torch import nn
@@ -22,12 +22,12 @@ from tem_continual.models.abstractor import (
     SharedDecoder,
     SharedEncoder,
 )
-from tem_continual.models.base import EnvironmentModel, quantize
-from tem_continual.models.predictor import Predictor
+from tem_continual.models.base import EnvironmentModel, Unroll, context_form, quantize
+from tem_continual.models.predictor import State, build_predictor
 from tem_continual.protocol import ModelConfig
 from tem_continual.typed import from_mapping, to_mapping
 
-Unroll = Literal["pixel", "latent"]
+__all__ = ["TEM", "Core", "Head", "TEMArchitecture", "Unroll"]
 
 
 @dataclass(frozen=True)
@@ -72,7 +72,8 @@ class Head(nn.Module):
 
 
 class Core(nn.Module):
-    """The shared parts: f_S, g_S and the predictor p_ω, frozen after source training."""
+    """The shared parts: f_S, g_S and the predictor p_ω (Markov or recurrent, as
+    ``model.dynamics`` says), frozen after source training and shared by every head."""
 
     def __init__(self, arch: TEMArchitecture) -> None:
         super().__init__()
@@ -83,8 +84,13 @@ class Core(nn.Module):
         self.decoder = SharedDecoder(
             m.head_channels, m.core_channels, m.latent_dim, arch.frame_size
         )
-        self.predictor = Predictor(
-            m.latent_dim, arch.n_actions, m.predictor_factors, m.predictor_hidden
+        self.predictor = build_predictor(
+            m.dynamics,
+            m.latent_dim,
+            arch.n_actions,
+            m.predictor_factors,
+            m.predictor_hidden,
+            m.state_dim,
         )
 
 
@@ -100,7 +106,6 @@ class TEM(EnvironmentModel):
         self.frame_size = arch.frame_size
         self.head = head if head is not None else Head(arch)
         self.core = core if core is not None else Core(arch)
-        self.unroll: Unroll = "pixel"
 
     @classmethod
     def build(cls, model: ModelConfig, n_actions: int, frame_size: int) -> TEM:
@@ -122,36 +127,54 @@ class TEM(EnvironmentModel):
         return (head or self.head).decoder(self.core.decoder(z))
 
     def step_latent(self, z: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """p_ω(z, a) from one latent (a recurrent core starts from its zero state)."""
         return self.core.predictor(z, action)
+
+    def step(
+        self, z: torch.Tensor, action: torch.Tensor, state: State
+    ) -> tuple[torch.Tensor, State]:
+        """(z_t, a_t, state) -> (ẑ_{t+1}, next state); the Markov state is always None."""
+        return self.core.predictor.step(z, action, state)
+
+    def warm(self, z: torch.Tensor, past: torch.Tensor) -> tuple[torch.Tensor, State]:
+        """Context latents (B, C, d) and the C - 1 actions between them -> (z_0, state)."""
+        return self.core.predictor.warm(z, past)
 
     # Unrolling -----------------------------------------------------------------------
     def rollout(
-        self, x: torch.Tensor, actions: torch.Tensor, unroll: Unroll | None = None
+        self,
+        x: torch.Tensor,
+        actions: torch.Tensor,
+        unroll: Unroll = "pixel",
+        past: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """K-step unroll from frames x (B, 3, H, W) along actions (B, K).
+        """K-step unroll from frames x (B, 3, H, W), or context (B, C, 3, H, W) with ``past``
+        actions (B, C - 1), along actions (B, K).
 
-        ``pixel`` (the paper's): decode each prediction, quantise it to uint8 levels and encode
-        it again as the next input. ``latent``: stay in latent space, decoding only to report.
+        The state is warmed on the context latents (Markov: the last one is used). ``pixel``
+        (the paper's): decode each prediction, quantise it to uint8 levels and encode it again
+        as the next input. ``latent``: stay in latent space, decoding only to report.
         """
-        mode = unroll or self.unroll
-        z = self.encode(x)
+        if unroll not in ("pixel", "latent"):
+            raise ValueError(f"unroll must be 'pixel' or 'latent', got {unroll!r}")
+        ctx, past = context_form(x, past)
+        b, c = ctx.shape[:2]
+        z, state = self.warm(self.encode(ctx.flatten(0, 1)).view(b, c, -1), past)
         frames = []
         for k in range(actions.shape[1]):
-            z = self.step_latent(z, actions[:, k])
+            z, state = self.step(z, actions[:, k], state)
             frame = self.decode(z)
             frames.append(frame)
-            if mode == "pixel" and k + 1 < actions.shape[1]:
+            if unroll == "pixel" and k + 1 < actions.shape[1]:
                 z = self.encode(quantize(frame))
         if not frames:
-            return x.new_zeros((x.shape[0], 0, *x.shape[1:]))
+            return ctx.new_zeros((b, 0, *ctx.shape[2:]))
         return torch.stack(frames, dim=1)
 
     # Parts for the store and for adaptation ----------------------------------------------
     def with_head(self, head: Head) -> TEM:
         """A TEM sharing this core (same module objects) with another head."""
-        model = TEM(self.arch, head=head, core=self.core)
-        model.unroll = self.unroll
-        return model
+        return TEM(self.arch, head=head, core=self.core)
 
     def clone_head(self) -> Head:
         return copy.deepcopy(self.head)

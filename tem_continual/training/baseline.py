@@ -18,7 +18,9 @@ from typing import Any
 
 import torch
 
+from tem_continual.device import model_device
 from tem_continual.models.abstractor import reconstruction_error
+from tem_continual.models.base import to_float
 from tem_continual.models.oh import OhModel
 from tem_continual.protocol import BaselineConfig, CurriculumStage
 from tem_continual.training.loop import History, LossFn, train
@@ -47,12 +49,18 @@ def multistep_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def multistep_loss_fn(model: OhModel, windows: Windows) -> LossFn:
-    """The minibatch loss of a k-step stage: unroll from o_t feeding predictions back."""
+    """The minibatch loss of a k-step stage: unroll from o_t feeding predictions back.
+
+    With ``history`` h > 1 the windows hold h - 1 more steps: the first h frames are the
+    stacked input, the last k the targets."""
+    h = model.history
+    device = model_device(model)
 
     def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        x0 = windows.frames(idx, 0)
-        target = windows.frames(idx, slice(1, None))
-        pred = model.multistep(x0, windows.actions[idx])
+        frames = to_float(windows.pool[windows.index[idx]].to(device))
+        x0 = model.stack(frames[:, :h]).contiguous()
+        target = frames[:, h:].contiguous()
+        pred = model.multistep(x0, windows.actions[idx, h - 1 :].to(device))
         loss = multistep_loss(pred, target)
         return loss, {"mse": float(loss.detach()) / target[0, 0].numel()}
 
@@ -78,7 +86,7 @@ def run_curriculum(
     histories = []
     model.train()
     for i, stage in enumerate(stages):
-        windows = as_windows(data, stage.steps)
+        windows = as_windows(data, stage.steps + model.history - 1)
         n = len(windows)  # never 0: as_windows refuses data without a k-step window
         base = multistep_loss_fn(model, windows)
         histories.append(
