@@ -136,7 +136,7 @@ def test_copy_last_uses_the_last_context_frame() -> None:
 
 def test_trajectories_too_short_for_the_context_are_refused_with_a_message() -> None:
     frames = np.zeros((1, 4, S, S, 3), np.uint8)
-    with pytest.raises(TemContinualError, match="too short for evaluation.context 4"):
+    with pytest.raises(TemContinualError, match=r"too short for evaluation\.context 4"):
         k_step_errors(CopyLastFrame(), frames, np.zeros((1, 3), np.int64), context=4)
 
 
@@ -165,7 +165,8 @@ def test_evaluate_scores_models_and_both_trivial_predictors_as_plain_json() -> N
     frames = rng.integers(0, 256, (3, 5, S, S, 3), dtype=np.uint8)
     actions = rng.integers(0, 3, (3, 4))
     result = evaluate(
-        {"tem": (model, "pixel"), "tem_latent": (model, "latent"), "brighten": (Brighten(), "pixel")},
+        {"tem": (model, "pixel"), "tem_latent": (model, "latent"),
+         "brighten": (Brighten(), "pixel")},
         frames, actions, frames[:, 0],
     )  # fmt: skip
     assert set(result["models"]) == {"tem", "tem_latent", "brighten", "copy_last_frame",
