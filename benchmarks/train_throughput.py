@@ -10,12 +10,16 @@ utilisation = achieved training FLOP/s over that rate (the three timed runs toge
     python benchmarks/train_throughput.py [--protocol protocols/paper.yaml] [--seconds 20]
 
 "Images" are: phase I, frames reconstructed; phase II, predicted transitions (a window of k
-latent steps counts k); Oh, predicted frames of the 1-step stage. Ends with one JSON line.
+latent steps counts k); Oh, predicted frames of the 1-step stage. Phase II is timed for the
+protocol's core and for a recurrent core of the same sizes (``model.dynamics: recurrent``),
+warmed on ``--context`` latents (default: the protocol's) before the unroll. Ends with one JSON
+line.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -35,6 +39,7 @@ from tem_continual.training.phases import (
     encode_frames,
     phase1_loss_fn,
     phase2_loss_fn,
+    phase2_windows,
 )
 from tem_continual.training.windows import windows_from_transitions
 
@@ -88,6 +93,7 @@ def main() -> None:
     ap.add_argument("--protocol", default=str(ROOT / "protocols" / "paper.yaml"))
     ap.add_argument("--seconds", type=float, default=20.0, help="rough time per phase")
     ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--context", type=int, default=None, help="phase II warm-up latents")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     protocol = load_protocol(args.protocol)
@@ -126,19 +132,30 @@ def main() -> None:
         1,
         250,
     )
-    windows = windows_from_transitions(data, p2.unroll)
-    latents = encode_frames(tem, windows.pool)
-    run(
-        "phase2",
-        phase2_loss_fn(tem, windows, latents, p2),
-        list(tem.core.predictor.parameters()),
-        tem,
-        len(windows),
-        p2.batch_size,
-        p2.lr,
-        p2.unroll,
-        600,
-    )
+    context = args.context or protocol.phase2_context
+    windows = phase2_windows(data, p2, context)
+    for name, dynamics in (("phase2", protocol.model.dynamics), ("phase2_recurrent", "recurrent")):
+        if name == "phase2_recurrent" and dynamics == protocol.model.dynamics:
+            continue
+        torch.manual_seed(0)
+        core = TEM.build(dataclasses.replace(protocol.model, dynamics=dynamics), N_ACTIONS, size)
+        core.head, core.core.encoder, core.core.decoder = (
+            tem.head,
+            tem.core.encoder,
+            tem.core.decoder,
+        )
+        latents = encode_frames(core, windows.pool)
+        run(
+            name,
+            phase2_loss_fn(core, windows, latents, p2, context),
+            list(core.core.predictor.parameters()),
+            core,
+            len(windows),
+            p2.batch_size,
+            p2.lr,
+            p2.unroll,
+            600,
+        )
     windows1 = windows_from_transitions(data, stage.steps)
     run(
         "oh",
@@ -160,12 +177,26 @@ def main() -> None:
             {
                 "phase1_img_per_s": round(results["phase1"][0], 1),
                 "phase2_img_per_s": round(results["phase2"][0], 1),
+                **(
+                    {
+                        "phase2_recurrent_img_per_s": round(results["phase2_recurrent"][0], 1),
+                        "phase2_recurrent_gflop_per_img": round(
+                            results["phase2_recurrent"][1] / 1e9, 4
+                        ),
+                    }
+                    if "phase2_recurrent" in results
+                    else {}
+                ),
                 "oh_img_per_s": round(results["oh"][0], 1),
                 "phase1_gflop_per_img": round(results["phase1"][1] / 1e9, 4),
                 "phase2_gflop_per_img": round(results["phase2"][1] / 1e9, 4),
                 "oh_gflop_per_img": round(results["oh"][1] / 1e9, 4),
                 "matmul_gflops": round(gflops, 1),
                 "utilisation": round(utilisation, 3),
+                "utilisation_per_phase": {
+                    name: round(r * f / 1e9 / gflops, 3) for name, (r, f, _) in results.items()
+                },
+                "threads": args.threads,
             }
         )
     )
