@@ -82,6 +82,25 @@ def test_round_trip_predicts_bit_identically(store: HeadStore, model: TEM) -> No
     assert same_tensors(loaded, model)
 
 
+def test_a_recurrent_core_is_stored_with_its_state_and_rebuilt_from_the_architecture(
+    store: HeadStore,
+) -> None:
+    import dataclasses
+
+    arch = TEMArchitecture(
+        dataclasses.replace(TINY_ARCH.model, dynamics="recurrent", state_dim=8), 3, 16
+    )
+    model = tiny_model(2, arch)
+    store.save_core(model)
+    version = store.save_head("target2", model)
+    loaded = store.load("target2", version)
+    assert loaded.arch.model.dynamics == "recurrent"
+    assert any(k.startswith("core.predictor.cell.") for k in loaded.state_dict())
+    seen, kw = frames(4), {"context_actions": [0, 2, 1]}
+    assert np.array_equal(loaded.predict(seen, [1, 2], **kw), model.predict(seen, [1, 2], **kw))
+    assert same_tensors(loaded, model)
+
+
 def test_loaded_model_is_in_eval_mode_with_a_frozen_core(store: HeadStore, model: TEM) -> None:
     store.save_core(model)
     store.save_head("target2", model)
