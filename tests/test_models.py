@@ -8,6 +8,8 @@ import json
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from tem_continual.errors import ProtocolError, TemContinualError
 from tem_continual.models import TEM, OhArchitecture, OhModel, TEMArchitecture
@@ -201,3 +203,30 @@ def test_the_oh_baseline_stacks_its_history_of_frames() -> None:
     one = oh.predict(obs[-1], [0, 1])
     same = oh.predict(np.repeat(obs[-1:], 4, axis=0), [0, 1], context_actions=[0, 0, 0])
     np.testing.assert_array_equal(one, same)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    frames=st.integers(0, 4),
+    batch=st.one_of(st.none(), st.integers(1, 2)),
+    past=st.one_of(st.none(), st.lists(st.integers(-1, 3), max_size=4)),
+    actions=st.lists(st.integers(-1, 3), max_size=3),
+    unroll=st.sampled_from(["pixel", "latent", "x"]),
+)
+def test_any_predict_call_predicts_or_raises_the_projects_error(
+    frames, batch, past, actions, unroll
+) -> None:
+    model = _RECURRENT
+    shape = (frames, 32, 32, 3) if batch is None else (batch, frames, 32, 32, 3)
+    obs = np.zeros(shape, np.uint8)
+    acts = actions if batch is None else [actions] * batch
+    ctx = past if batch is None or past is None else [past] * batch
+    try:
+        out = model.predict(obs, acts, unroll=unroll, context_actions=ctx)
+    except TemContinualError as exc:
+        assert str(exc).startswith("predict: ")
+    else:
+        assert out.shape[-4:] == (len(actions), 32, 32, 3) and out.dtype == np.uint8
+
+
+_RECURRENT = recurrent_tem()

@@ -310,13 +310,17 @@ section_keys = st.sampled_from(
         "latent_dim", "head_channels", "core_channels", "predictor_hidden", "predictor_factors",
         "phase1", "phase2", "epochs", "batch_size", "lr", "schedule", "kl_weight", "free_nats",
         "beta", "unroll", "channels", "kernels", "hidden", "factors", "curriculum", "finetune",
-        "steps", "strips", "strip_steps",
+        "steps", "strips", "strip_steps", "dynamics", "state_dim", "unroll_max", "feed",
+        "context", "noise", "pixel_feedback", "history",
     ]
 )  # fmt: skip
 section_values = st.recursive(
     st.one_of(
         st.none(), st.booleans(), st.integers(-3, 3000), st.floats(allow_nan=True),
-        st.sampled_from(["onecycle", "constant", "pixel", "latent", "x"]),
+        st.sampled_from(
+            ["onecycle", "constant", "pixel", "latent", "x", "markov", "recurrent", "own",
+             "teacher"]
+        ),
     ),
     lambda kids: st.one_of(
         st.lists(kids, max_size=4), st.dictionaries(section_keys, kids, max_size=5)
@@ -326,7 +330,7 @@ section_values = st.recursive(
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.sampled_from(["model", "training", "baseline", "evaluation"]), section_values)
+@given(st.sampled_from(["model", "training", "baseline", "evaluation", "device"]), section_values)
 def test_any_model_training_baseline_or_evaluation_section_loads_or_names_its_error(
     section: str, value: object
 ) -> None:
