@@ -34,7 +34,7 @@ from tem_continual.baselines import BaselineChain
 from tem_continual.errors import TemContinualError
 from tem_continual.evaluation.alignment import alignment, translation_strip
 from tem_continual.evaluation.continual import references, score
-from tem_continual.evaluation.metrics import unroll_as, unroll_predictions
+from tem_continual.evaluation.metrics import unroll_predictions
 from tem_continual.evaluation.plots import trajectory_strip_png
 from tem_continual.evaluation.records import (
     AdaptationSummary,
@@ -239,14 +239,17 @@ class ContinualRunner:
             if n == 0:
                 continue
             frames, actions = test.frames[:n], test.actions[:n]
-            with unroll_as(model, ev.unroll):
-                tem_pred = unroll_predictions(model, frames, actions)
+            tem_pred = unroll_predictions(
+                model, frames, actions, unroll=ev.unroll, context=ev.context
+            )
             preds = {
                 "TEM": tem_pred,
-                "Oh fine-tuned (end)": unroll_predictions(finetuned, frames, actions),
+                "Oh fine-tuned (end)": unroll_predictions(
+                    finetuned, frames, actions, context=ev.context
+                ),
             }
             trajectory_strip_png(
-                np.asarray(frames),
+                np.asarray(frames)[:, ev.context - 1 :],
                 preds,
                 self.out / "figures" / f"trajectories-{env}.png",
                 steps=ev.strip_steps,
@@ -396,6 +399,7 @@ class ContinualRunner:
         started = time.perf_counter()
         record = steps[i]
         unroll = self.protocol.evaluation.unroll
+        context = self.protocol.evaluation.context
         finetuned = self.baselines.finetuned(i)
         tem_scores, oh_scores = {}, {}
         for j in range(i + 1):
@@ -404,15 +408,15 @@ class ContinualRunner:
                 raise TemContinualError(f"{self.out}: step {j} has no record to re-test from")
             test = self.family.test(past.env)
             model = self.store.load(past.env, past.tem_version)
-            tem_scores[past.env] = score(model, test.frames, test.actions, unroll)
-            oh_scores[past.env] = score(finetuned, test.frames, test.actions)
+            tem_scores[past.env] = score(model, test.frames, test.actions, unroll, context)
+            oh_scores[past.env] = score(finetuned, test.frames, test.actions, context=context)
         env = record.env
         test = self.family.test(env)
         if i == 0:
             oh_full, oh_unadapted = finetuned, finetuned
         else:
             oh_full, oh_unadapted = self.baselines.oh_full(i, env), self.baselines.source()
-        refs = references(test.frames, test.actions, oh_full, oh_unadapted)
+        refs = references(test.frames, test.actions, oh_full, oh_unadapted, context)
         found = None if i == 0 else self.align(env, record, steps.get(0))
         scores = StepScores(tem=tem_scores, finetuned=oh_scores, references=refs)
         record = record.with_scores(scores, found)

@@ -83,7 +83,8 @@ class AdaptationSweep:
         source_record = self.runner.source_record_or_learn()
         source = self.runner.store.load(source_record.env, source_record.tem_version)
         src_test = family.test(self.p.source.name)
-        before = score(source, src_test.frames, src_test.actions)
+        ev = self.p.evaluation
+        before = score(source, src_test.frames, src_test.actions, ev.unroll, ev.context)
         rows = []
         for env in plan.targets:
             d_t, test = family.transitions(env), family.test(env)
@@ -113,7 +114,8 @@ class AdaptationSweep:
             if phase == "assemble":
                 raise TemContinualError(f"{env}: no oh_full model at {chain.oh_full_path(i, env)}")
             self.runner.train_references(i)
-        refs = references(test.frames, test.actions, chain.oh_full(i, env), chain.source())
+        ctx = self.p.evaluation.context
+        refs = references(test.frames, test.actions, chain.oh_full(i, env), chain.source(), ctx)
         return {k: Curve.of(getattr(refs, k)) for k in ("copy_last", "oh_full", "oh_unadapted")}
 
     def oh_model(self, env: str, d_t: Transitions, n: int) -> Path:
@@ -135,8 +137,9 @@ class AdaptationSweep:
             return None
         oh = checkpoint.load(self.oh_model(env, d_t, n), OhModel)
         src, test = self.runner.family.test(self.p.source.name), self.runner.family.test(env)
-        s = Curve.of(score(oh, test.frames, test.actions))
-        after = score(oh, src.frames, src.actions).one_step
+        ctx = self.p.evaluation.context
+        s = Curve.of(score(oh, test.frames, test.actions, context=ctx))
+        after = score(oh, src.frames, src.actions, context=ctx).one_step
         return OhCurve(**dataclasses.asdict(s), source_one_step_after=after)
 
     def tem_row(
@@ -164,14 +167,14 @@ class AdaptationSweep:
             translation_strip(source, model, paired.frames, test.frames),
             self.out / "strips" / f"{cached.stem}.png",
         )
-        src = family.test(self.p.source.name)
-        after = score(source, src.frames, src.actions)
+        src, ev = family.test(self.p.source.name), self.p.evaluation
+        after = score(source, src.frames, src.actions, ev.unroll, ev.context)
         row = SweepRow(
             target=env,
             method=method,
             budget=budget,
             seconds=seconds,
-            tem=Curve.of(score(model, test.frames, test.actions, self.p.evaluation.unroll)),
+            tem=Curve.of(score(model, test.frames, test.actions, ev.unroll, ev.context)),
             alignment=Alignment(
                 **alignment(
                     source, model, paired.frames, test.frames, seed_for("alignment", self.p.seed)

@@ -245,7 +245,7 @@ def test_bit_flips_in_store_db_give_a_clean_error_or_a_report_never_a_silent_cha
             if not problems:
                 assert _everything(store) == seen, "verify passed but the store reads differently"
     except TemContinualError as exc:
-        assert str(exc) and "\n" not in str(exc)
+        assert str(exc) and "\n" not in str(exc), str(exc)
     for cmd in (["ls", "--all"], ["verify"], ["show", "target2", "--version", "2"]):
         r = run(*cmd, "--store", str(copy))
         _no_traceback(r)

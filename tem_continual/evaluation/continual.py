@@ -20,10 +20,9 @@ import numpy as np
 from tem_continual.evaluation.metrics import (
     CopyLastFrame,
     Predicts,
+    context_one_step_errors,
     frame_scores,
-    one_step_errors,
-    trajectory_transitions,
-    unroll_as,
+    split_context,
     unroll_predictions,
 )
 from tem_continual.evaluation.records import EnvScore, References, StepRecord
@@ -31,17 +30,18 @@ from tem_continual.evaluation.records import EnvScore, References, StepRecord
 Scored = Literal["tem", "finetuned"]
 
 
-def score(model: Predicts, frames: Any, actions: Any, unroll: str | None = None) -> EnvScore:
-    """Score ``model`` on test trajectories: K-step curves, one-step error, prediction hash."""
+def score(
+    model: Predicts, frames: Any, actions: Any, unroll: str = "pixel", context: int = 1
+) -> EnvScore:
+    """Score ``model`` on test trajectories after ``context`` observed frames: K-step curves,
+    one-step error, prediction hash."""
     f = np.asarray(frames)
     a = np.asarray(actions)
-    with unroll_as(model, unroll):
-        pred = unroll_predictions(model, f, a)
+    pred = unroll_predictions(model, f, a, unroll=unroll, context=context)
     n, k = pred.shape[:2]
-    scores = frame_scores(pred, f[:, 1:])
+    scores = frame_scores(pred, split_context(f, a, context)[3])
     curves = {name: [float(v) for v in s.view(n, k).mean(dim=0)] for name, s in scores.items()}
-    obs, acts, nxt = trajectory_transitions(f, a)
-    one = one_step_errors(model, obs, acts, nxt, unroll)
+    one = context_one_step_errors(model, f, a, unroll, context)
     return EnvScore(
         kstep=curves["mse"],
         kstep_psnr=curves["psnr"],
@@ -54,16 +54,18 @@ def score(model: Predicts, frames: Any, actions: Any, unroll: str | None = None)
     )
 
 
-def score_copy_last(frames: Any, actions: Any) -> EnvScore:
-    return score(CopyLastFrame(), frames, actions)
+def score_copy_last(frames: Any, actions: Any, context: int = 1) -> EnvScore:
+    return score(CopyLastFrame(), frames, actions, context=context)
 
 
-def references(frames: Any, actions: Any, oh_full: Predicts, oh_unadapted: Predicts) -> References:
+def references(
+    frames: Any, actions: Any, oh_full: Predicts, oh_unadapted: Predicts, context: int = 1
+) -> References:
     """A target's references: copy-last, the Oh model trained on it, the unadapted source Oh."""
     return References(
-        copy_last=score_copy_last(frames, actions),
-        oh_full=score(oh_full, frames, actions),
-        oh_unadapted=score(oh_unadapted, frames, actions),
+        copy_last=score_copy_last(frames, actions, context),
+        oh_full=score(oh_full, frames, actions, context=context),
+        oh_unadapted=score(oh_unadapted, frames, actions, context=context),
     )
 
 

@@ -253,6 +253,8 @@ def _json_or(value: Any, default: Any) -> Any:
 
 
 def _short(text: str, limit: int = 120) -> str:
+    """One line of at most ``limit`` characters (damaged schema text can hold newlines)."""
+    text = " ".join(text.split())
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
@@ -284,7 +286,9 @@ def _guarded(method: F) -> F:
         except TemContinualError:
             raise
         except sa_exc.SQLAlchemyError as exc:
-            detail = mask_secrets(str(getattr(exc, "orig", None) or exc), self._secrets)
+            detail = _short(
+                mask_secrets(str(getattr(exc, "orig", None) or exc), self._secrets), 300
+            )
             if "readonly database" in detail or "read-only" in detail:
                 detail += " (the store is read-only for this user; reading works, writing not)"
             raise StoreError(f"store {self.location}: database error: {detail}") from exc
