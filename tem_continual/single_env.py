@@ -32,6 +32,7 @@ from tem_continual.protocol import EnvSpec, Protocol
 from tem_continual.seeds import seed_for, seed_torch
 from tem_continual.training.baseline import train_oh
 from tem_continual.training.phases import train_phase1, train_phase2
+from tem_continual.typed import JsonObject
 
 N_ACTIONS = 3
 
@@ -62,7 +63,7 @@ def train_and_evaluate(
     reuse: bool = False,
     progress: bool = True,
     log: Any = print,
-) -> dict[str, Any]:
+) -> JsonObject:
     """Train the chosen models on D_T / D_O of ``spec``, score them on ``trajectories``
     (``frames`` (N, K+1, S, S, 3), ``actions`` (N, K)) and write the outputs into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
@@ -71,7 +72,7 @@ def train_and_evaluate(
     size = spec.frame_size
     seed = protocol.seed
     timings: dict[str, float] = {}
-    histories: dict[str, Any] = {}
+    histories: JsonObject = {}
     previous = _previous_metrics(out) if reuse else {}
     trained: dict[str, TEM | OhModel] = {}
     if "tem" in models:
@@ -184,7 +185,7 @@ def _save(model: TEM | OhModel, out: Path, name: str) -> None:
     (out / f"{name}.json").unlink(missing_ok=True)  # the sidecar of the old layout, now stale
 
 
-def _previous_metrics(out: Path) -> dict[str, Any]:
+def _previous_metrics(out: Path) -> JsonObject:
     try:
         return json.loads((out / "metrics.json").read_text())
     except (OSError, ValueError):
@@ -192,7 +193,7 @@ def _previous_metrics(out: Path) -> dict[str, Any]:
 
 
 def _carry_over(
-    previous: dict[str, Any], name: str, timings: dict[str, float], histories: dict[str, Any]
+    previous: JsonObject, name: str, timings: dict[str, float], histories: JsonObject
 ) -> None:
     """Keep a reused model's training wall times and history from the earlier metrics.json."""
     for key, value in previous.get("wall_seconds", {}).items():
@@ -206,7 +207,7 @@ def _fmt(terms: dict[str, float]) -> str:
     return ", ".join(f"{k} {v:.4g}" for k, v in terms.items())
 
 
-def summary(metrics: dict[str, Any]) -> str:
+def summary(metrics: JsonObject) -> str:
     lines = [f"{'model':<16} {'1-step MSE':>11} {'mean K-step':>12} {'K-step at K':>12}"]
     for name, res in metrics["models"].items():
         k = res["k_step"]["mse"]

@@ -27,6 +27,7 @@ import torch
 from torch.nn import functional as F
 
 from tem_continual.errors import TemContinualError
+from tem_continual.typed import JsonObject
 
 
 class Predicts(Protocol):
@@ -171,7 +172,7 @@ def unroll_predictions(
 
 def k_step_errors(
     model: Predicts, frames: Any, actions: Any, unroll: str = "pixel", context: int = 1
-) -> dict[str, Any]:
+) -> JsonObject:
     """K-step prediction error along test trajectories, per step k = 1..K.
 
     Returns ``{"mse": [K floats], "psnr": [...], "ssim": [...], "mean_mse": float}``, each
@@ -182,7 +183,7 @@ def k_step_errors(
     truth = split_context(frames, actions, context)[3]
     n, k = pred.shape[:2]
     scores = frame_scores(pred, truth)
-    out: dict[str, Any] = {
+    out: JsonObject = {
         name: [float(v) for v in s.view(n, k).mean(dim=0)] for name, s in scores.items()
     }
     out["mean_mse"] = float(np.mean(out["mse"])) if k else 0.0
@@ -208,7 +209,7 @@ def one_step_errors(
     preds = []
     for i in range(0, len(o), batch_size):
         rows = slice(i, i + batch_size)
-        kw: dict[str, Any] = {"unroll": unroll}
+        kw: dict[str, object] = {"unroll": unroll}
         if past is not None:
             kw["context_actions"] = past[rows]
         preds.append(np.asarray(model.predict(o[rows], a[rows], **kw))[:, 0])
@@ -264,7 +265,7 @@ def evaluate(
     actions: Any,
     training_observations: Any,
     context: int = 1,
-) -> dict[str, Any]:
+) -> JsonObject:
     """Score each named (model, unroll) and the two trivial predictors on test trajectories,
     after ``context`` observed frames.
 
@@ -320,11 +321,11 @@ KS = (1, 10, 30, 50)
 
 
 def kstep_table(
-    curves: dict[str, dict[str, Any]],
+    curves: dict[str, JsonObject],
     ks: tuple[int, ...] = KS,
     copy_last: str = "copy_last_frame",
     mean_image: str = "mean_image",
-) -> list[dict[str, Any]]:
+) -> list[JsonObject]:
     """Rows of the k = 1 / 10 / 30 / 50 table: per model and each k within its horizon, MSE,
     PSNR, SSIM and the MSE ratios to the copy-last and mean-image predictors.
 
@@ -332,7 +333,7 @@ def kstep_table(
     "ssim": [...]}``, as :func:`k_step_errors` returns, or ``{"k_step": {...}}`` as
     :func:`evaluate` does); the two references are looked up by name when present."""
 
-    def curve(entry: dict[str, Any]) -> dict[str, Any]:
+    def curve(entry: JsonObject) -> JsonObject:
         return entry.get("k_step", entry)
 
     refs = {
@@ -345,7 +346,7 @@ def kstep_table(
         for k in ks:
             if k > len(c["mse"]):
                 continue
-            row: dict[str, Any] = {"model": name, "k": k, "mse": c["mse"][k - 1]}
+            row: JsonObject = {"model": name, "k": k, "mse": c["mse"][k - 1]}
             row["psnr"] = c["psnr"][k - 1] if "psnr" in c else None
             row["ssim"] = c["ssim"][k - 1] if "ssim" in c else None
             for key, ref in refs.items():
@@ -354,7 +355,7 @@ def kstep_table(
     return rows
 
 
-def kstep_markdown(rows: list[dict[str, Any]]) -> str:
+def kstep_markdown(rows: list[JsonObject]) -> str:
     """The rows of :func:`kstep_table` as a plain-text table."""
     lines = [
         f"{'model':<16} {'k':>3} {'MSE':>8} {'PSNR dB':>8} {'SSIM':>6} {'/copy':>6} {'/mean':>6}"
