@@ -466,9 +466,13 @@ def main() -> None:
     refs = rows.rows["references"]
     print(table(summary, refs, rows.rows))
     plot(summary, refs, out / "curves.png")
-    best_name, best = min(summary.items(), key=lambda kv: kv[1]["mean_mse"])
+    # the best among the configurations measured on the most seeds (a lucky single seed does
+    # not win against a 3-seed mean)
+    most = max(len(e["seeds"]) for e in summary.values())
+    measured = {k: v for k, v in summary.items() if len(v["seeds"]) == most}
+    best_name, best = min(measured.items(), key=lambda kv: kv[1]["mean_mse"])
     strip(args, p, out, best)
-    one_frame = {k: v for k, v in summary.items() if " C=1 " in f" {k} "}
+    one_frame = {k: v for k, v in measured.items() if " C=1 " in f" {k} "}
     best_c1 = min(one_frame.items(), key=lambda kv: kv[1]["mean_mse"]) if one_frame else None
     ks = [k for k in KS if k <= refs["horizon"]]
     figures = {
