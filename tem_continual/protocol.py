@@ -362,6 +362,15 @@ class ProtocolFile:
         min_items=1, help="the environments in order; the first is the source"
     )
     seed: int = field(0, min=0, max=2**31 - 1, help="decides data, initialisation and shuffling")
+    seeds: list[int] | None = field(
+        None,
+        min_items=1,
+        max_items=100,
+        item_min=0,
+        item_limit=2**31 - 1,
+        help="run the whole protocol once per seed (each in <out>/seed-<s>/) and report every "
+        "headline number per seed and as mean ± std; null: the one `seed`",
+    )
     scenario: str = field("my_way_home", help="a ViZDoom scenario bundled in the vizdoom wheel")
     data: DataConfig = field(DataConfig(), help="datasets and the action granularity")
     model: ModelConfig = field(ModelConfig(), help="TEM's sizes")
@@ -390,6 +399,16 @@ class Protocol:
     evaluation: EvaluationConfig
     source_file: str = ""
     device: Device = "auto"
+    seeds: tuple[int, ...] = ()
+
+    @property
+    def all_seeds(self) -> tuple[int, ...]:
+        """The seeds a run covers: ``seeds``, or the one ``seed``."""
+        return self.seeds or (self.seed,)
+
+    def for_seed(self, seed: int) -> Protocol:
+        """The protocol of one seed's run (what its run key and stored provenance record)."""
+        return replace(self, seed=seed, seeds=())
 
     @property
     def source(self) -> EnvSpec:
@@ -440,6 +459,9 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
     """Validate a parsed YAML mapping into a :class:`Protocol`."""
     raw = from_mapping(ProtocolFile, data, source=source)
     _check_shapes(raw, source)
+    for i, s in enumerate(raw.seeds or ()):
+        if (raw.seeds or []).index(s) != i:
+            raise ProtocolError(f"{source}: seeds[{i}]: duplicate seed {s}")
     names = [e.name for e in raw.sequence]
     for i, n in enumerate(names):
         if names.index(n) != i:
@@ -468,6 +490,7 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
         evaluation=raw.evaluation,
         source_file=source,
         device=raw.device,
+        seeds=tuple(raw.seeds or ()),
     )
 
 

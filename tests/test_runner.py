@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -162,6 +163,40 @@ def test_another_seed_gives_another_report(finished_run, tmp_path: Path) -> None
     for model in ("tem", "finetuned", "oh_full", "copy_last"):
         assert report["kstep"][model] != expected["kstep"][model], model
     assert report["forgetting"]["tem"] == {"source": 0.0, "target1": 0.0}
+
+
+def test_several_seeds_give_a_report_per_seed_and_their_mean_and_std(
+    finished_run, tmp_path: Path
+) -> None:
+    _, _, seed0 = finished_run
+    multi = tmp_path / "seeds.yaml"
+    multi.write_text(TINY.read_text().replace("seed: 0", "seed: 0\nseeds: [0, 1]"))
+    store, out = tmp_path / "store", tmp_path / "out"
+    args = ["run", str(multi), "--store", str(store), "--out", str(out), "--quiet"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    per_seed = {s: json.loads((out / f"seed-{s}" / "report.json").read_text()) for s in (0, 1)}
+    assert _without_seconds(per_seed[0]) == _without_seconds(seed0), "seed 0 is the plain run"
+    summary = json.loads((out / "report.json").read_text())
+    assert summary["seeds"] == [0, 1] and summary["envs"] == ["source", "target1"]
+    tem = summary["transfer"]["target1"]["tem"]
+    values = [per_seed[s]["transfer"]["target1"]["mean_kstep"]["tem"] for s in (0, 1)]
+    assert tem["per_seed"] == values
+    assert tem["mean"] == pytest.approx(np.mean(values))
+    assert tem["std"] == pytest.approx(np.std(values, ddof=1))
+    assert summary["forgetting"]["tem"]["target1"]["mean"] == 0.0
+    assert all(summary["bit_identical"].values())
+    assert len(summary["kstep"]["tem"]["source"]) == 4
+    md = (out / "report.md").read_text()
+    assert "±" in md and (out / "figures" / "kstep-target1.png").stat().st_size > 0
+
+
+def test_duplicate_seeds_are_refused() -> None:
+    from tem_continual.errors import ProtocolError
+
+    raw = yaml.safe_load(TINY.read_text()) | {"seeds": [0, 1, 0]}
+    with pytest.raises(ProtocolError, match=r"seeds\[2\]: duplicate seed 0"):
+        protocol_from_mapping(raw, "dup.yaml")
 
 
 def test_an_output_folder_of_another_protocol_is_refused(finished_run, tmp_path: Path) -> None:

@@ -147,34 +147,44 @@ def register(main: click.Group) -> None:
         out = out or Path("runs") / p.name
         store = HeadStore(store_location, blob_dir=blob_dir, create=True)
         progress = not quiet
-
-        def on_step(i: int, env: str, record: StepRecord) -> None:
-            s = record.scored.tem[env]
-            click.echo(
-                f"[{i + 1}/{len(p.sequence)}] {env}: TEM head v{record.tem_version}, "
-                f"one-step MSE {s.one_step:.5f}",
-                err=True,
-            )
-
         where = str(store.directory.resolve()) if store.directory else str(store_location)
-        context = RunContext(
-            p, where, blob_dir and str(Path(blob_dir).resolve()), str(out.resolve())
-        )
-        runner = ContinualRunner(
-            p,
-            store,
-            EnvironmentFamily(p, progress=progress),
-            TEMTrainer(p, progress),
-            OhTrainer(p, progress),
-            out,
-            on_step=on_step,
-            executor=executor,
-            context=context,
-        )
-        steps = runner.run()
-        report = runner.write_report(steps)
-        for line in _summary(report):
-            click.echo(line)
+        blobs = str(Path(blob_dir).resolve()) if blob_dir else None
+        seeds = p.all_seeds
+        reports = {}
+        for seed in seeds:
+            ps = p.for_seed(seed) if len(seeds) > 1 else p
+            folder = out / f"seed-{seed}" if len(seeds) > 1 else out
+            if len(seeds) > 1:
+                click.echo(
+                    f"seed {seed} ({seeds.index(seed) + 1}/{len(seeds)}): {folder}", err=True
+                )
+
+            def on_step(i: int, env: str, record: StepRecord) -> None:
+                s = record.scored.tem[env]
+                click.echo(
+                    f"[{i + 1}/{len(p.sequence)}] {env}: TEM head v{record.tem_version}, "
+                    f"one-step MSE {s.one_step:.5f}",
+                    err=True,
+                )
+
+            runner = ContinualRunner(
+                ps,
+                store,
+                EnvironmentFamily(ps, progress=progress),
+                TEMTrainer(ps, progress),
+                OhTrainer(ps, progress),
+                folder,
+                on_step=on_step,
+                executor=executor,
+                context=RunContext(ps, where, blobs, str(folder.resolve())),
+            )
+            reports[seed] = runner.write_report(runner.run())
+            for line in _summary(reports[seed]):
+                click.echo(line)
+        if len(seeds) > 1:
+            from tem_continual.evaluation.multiseed import summarise, write_summary
+
+            write_summary(summarise(reports), out)
         click.echo(f"report: {out / 'report.md'}")
 
     @main.command("predict")
