@@ -64,6 +64,7 @@ from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM
 from tem_continual.models.base import to_float, to_uint8
 from tem_continual.protocol import Protocol, load_protocol
+from tem_continual.seeds import seed_torch
 from tem_continual.trainers import OhTrainer
 from tem_continual.training.baseline import train_oh
 from tem_continual.training.phases import encode_frames, phase2_windows, train_phase1, train_phase2
@@ -132,7 +133,7 @@ def abstractor(
 ) -> tuple[TEM, float]:
     """Phase I for (data size, seed), trained once and kept as safetensors."""
     path = out / "abstractors" / f"T{n}-s{seed}.safetensors"
-    torch.manual_seed(seed)
+    seed_torch(seed)
     model = TEM.build(p.model, N_ACTIONS, p.data.frame_size)
     seconds = 0.0
     if path.exists():
@@ -223,7 +224,7 @@ def run_cells(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> N
             for dyn, c, tr in todo:
                 key = f"T{n}-s{seed}-{dyn}-c{c}-{tr}"
                 cfg = dataclasses.replace(p.model, dynamics=dyn)
-                torch.manual_seed(seed)
+                seed_torch(seed)
                 cell = TEM.build(cfg, N_ACTIONS, p.data.frame_size)
                 cell.head, cell.core.encoder, cell.core.decoder = (
                     model.head,

@@ -138,7 +138,7 @@ def main() -> None:
     for name, dynamics in (("phase2", protocol.model.dynamics), ("phase2_recurrent", "recurrent")):
         if name == "phase2_recurrent" and dynamics == protocol.model.dynamics:
             continue
-        torch.manual_seed(0)
+        seed_torch(0)
         core = TEM.build(dataclasses.replace(protocol.model, dynamics=dynamics), N_ACTIONS, size)
         core.head, core.core.encoder, core.core.decoder = (
             tem.head,
