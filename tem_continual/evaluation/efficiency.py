@@ -15,6 +15,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from tem_continual.evaluation.plots import save_figure
 from tem_continual.evaluation.records import EfficiencyCurve, SweepRow
 
 
@@ -85,10 +86,7 @@ def plot_curve(rows: list[SweepRow], path: Path) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def attach_to_report(run_dir: Path, rows: list[SweepRow]) -> bool:

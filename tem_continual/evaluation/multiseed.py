@@ -20,6 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from tem_continual.evaluation.plots import save_figure
 from tem_continual.evaluation.records import Report, to_json
 from tem_continual.evaluation.report import METRIC
 from tem_continual.typed import field
@@ -122,10 +123,7 @@ def _plot_bands(summary: SeedSummary, env: str, path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def write_summary(summary: SeedSummary, out: Path) -> tuple[Path, Path]:

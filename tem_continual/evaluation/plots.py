@@ -22,6 +22,15 @@ COLOURS = {
 }
 
 
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Write a laid-out matplotlib figure to ``path`` (its folder made) and close it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def error_curves_png(
     scores: dict[str, Any], path: str | Path, title: str = "", metric: str = "mse"
 ) -> Path:
@@ -43,9 +52,7 @@ def error_curves_png(
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def trajectory_strip_png(
@@ -85,6 +92,4 @@ def trajectory_strip_png(
                 if c == 0:
                     ax.set_ylabel(f"#{t} {name}" if r == 0 else name, fontsize=6)
     fig.tight_layout(pad=0.2, h_pad=0.1, w_pad=0.1)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

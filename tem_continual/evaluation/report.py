@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from tem_continual.evaluation.continual import bit_identical, forgetting, one_step_matrix
+from tem_continual.evaluation.plots import save_figure
 from tem_continual.evaluation.records import (
     AdaptationSummary,
     EfficiencyCurve,
@@ -132,10 +133,7 @@ def _plot_transfer(report: Report, env: str, path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _plot_continual(report: Report, path: Path) -> Path:
@@ -152,10 +150,7 @@ def _plot_continual(report: Report, path: Path) -> Path:
     axes[0].set_ylabel("one-step MSE per pixel")
     axes[1].legend(fontsize=7)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _fmt(v: Any) -> str:
