@@ -10,6 +10,7 @@ test trajectories in the source to make those pairs explicitly.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import cached_property
 from pathlib import Path
 
@@ -20,11 +21,41 @@ from tem_continual.data import (
     Transitions,
     load_or_collect_trajectories,
     load_or_collect_transitions,
+    load_or_replay_transitions,
     observations,
     replay,
 )
+from tem_continual.envs.looks import UNSEEN_STREAM, draw_looks
 from tem_continual.protocol import EnvSpec, Protocol
 from tem_continual.seeds import seed_for
+
+
+def family_looks(protocol: Protocol) -> list[EnvSpec]:
+    """The source's family beyond the source itself: looks 1..M-1 as env specs named
+    ``<source>.look<i>`` (empty without ``family:``)."""
+    fam, src = protocol.family, protocol.source
+    if fam is None or fam.looks <= 1:
+        return []
+    drawn = draw_looks(protocol.scenario, fam.looks, fam.seed, (fam.light[0], fam.light[1]))
+    return [
+        replace(src, name=f"{src.name}.look{i:02d}", appearance=a)
+        for i, a in enumerate(drawn)
+        if i > 0
+    ]
+
+
+def unseen_looks(protocol: Protocol) -> list[EnvSpec]:
+    """``evaluation.unseen_looks`` looks nobody trains on, named ``unseen<i>``: drawn like the
+    family's (its seed and light range, or the protocol's seed and 120-255 without one) from
+    a disjoint stream."""
+    n = protocol.evaluation.unseen_looks
+    fam = protocol.family
+    seed = fam.seed if fam is not None else protocol.seed
+    light = (fam.light[0], fam.light[1]) if fam is not None else (120, 255)
+    drawn = draw_looks(protocol.scenario, n, seed, light, stream=UNSEEN_STREAM)
+    return [
+        replace(protocol.source, name=f"unseen{i:02d}", appearance=a) for i, a in enumerate(drawn)
+    ]
 
 
 class EnvironmentFamily:
@@ -37,15 +68,53 @@ class EnvironmentFamily:
         self._transitions: dict[str, Transitions] = {}
         self._tests: dict[str, Trajectories] = {}
         self._paired: dict[str, Trajectories] = {}
+        self._extra = {s.name: s for s in [*family_looks(protocol), *unseen_looks(protocol)]}
 
     @property
     def names(self) -> list[str]:
         return [s.name for s in self.protocol.sequence]
 
+    @property
+    def look_names(self) -> list[str]:
+        """The family's drawn looks (the source's own look is ``names[0]``)."""
+        return [s.name for s in family_looks(self.protocol)]
+
+    @property
+    def unseen_names(self) -> list[str]:
+        return [s.name for s in unseen_looks(self.protocol)]
+
     def spec(self, name: str) -> EnvSpec:
+        if name in self._extra:
+            return self._extra[name]
         return self.protocol.env(name)
 
+    def look_transitions(self, name: str) -> Transitions:
+        """A drawn look's D_T: the source D_T's first ``family.transitions`` transitions
+        replayed in it, so transition i is the source's transition i in another look."""
+        fam = self.protocol.family
+        count = fam.transitions if fam is not None else None
+        return load_or_replay_transitions(
+            self.spec(name),
+            self.transitions(self.protocol.source.name),
+            count,
+            cache_dir=self.cache_dir,
+            progress=self.progress,
+        )
+
+    def look_frames(self) -> torch.Tensor:
+        """Pose-paired frames of the whole family (M, N, S, S, 3) uint8: look 0 is the source;
+        N is ``family.transitions`` (or all of D_T)."""
+        source = self.transitions(self.protocol.source.name)
+        others = [self.look_transitions(n).obs for n in self.look_names]
+        fam = self.protocol.family
+        n = min([len(source), *(len(o) for o in others)])
+        n = min(n, fam.transitions or n) if fam is not None else n
+        return torch.stack([source.obs[:n], *(o[:n] for o in others)])
+
     def index(self, name: str) -> int:
+        """Sequence position (its data seed); the extra looks come after the sequence."""
+        if name in self._extra:
+            return len(self.names) + list(self._extra).index(name)
         return self.names.index(name)
 
     def transitions(self, name: str, count: int | None = None) -> Transitions:
@@ -88,6 +157,12 @@ class EnvironmentFamily:
             t = self.test(name)
             self._paired[name] = replay(self.protocol.source, list(t.seeds), t.actions)
         return self._paired[name]
+
+    def dataset_hash(self, name: str) -> str:
+        """sha256 of the D_T file behind ``name``: its own, or a drawn look's replay."""
+        if name in self.look_names:
+            return self.look_transitions(name).meta.get("sha256", "")
+        return self.dataset_hashes[name]
 
     @cached_property
     def dataset_hashes(self) -> dict[str, str]:

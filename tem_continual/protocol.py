@@ -49,9 +49,45 @@ class Appearance:
 
 
 @dataclass(frozen=True)
+class FamilyConfig:
+    """A family of random looks the core is trained over (domain randomisation): look 0 is the
+    source's own appearance, looks 1..M-1 are drawn (envs/looks.py)."""
+
+    looks: int = field(
+        4, min=1, limit=4096, help="M, the looks of the family, the source's own included"
+    )
+    seed: int = field(0, min=0, max=2**31 - 1, help="decides the drawn looks")
+    light: list[int] = field(
+        [120, 255],
+        min_items=2,
+        max_items=2,
+        item_min=0,
+        item_limit=255,
+        help="[low, high]: each drawn look's light level is drawn from this range",
+    )
+    transitions: int | None = field(
+        None,
+        min=1,
+        limit=10_000_000,
+        help="transitions per drawn look: the source D_T's first episodes replayed in it "
+        "(pose-paired); null: all of D_T",
+    )
+
+    def __post_init__(self) -> None:
+        lo, hi = self.light
+        if lo > hi:
+            raise ProtocolError(f"light: low {lo} is above high {hi}")
+
+
+@dataclass(frozen=True)
 class SequenceEntry:
     name: str = field(help="store key of the environment: ^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
     appearance: Appearance = field(Appearance(), help="how it looks; empty = the scenario as is")
+    family: FamilyConfig | None = field(
+        None,
+        help="source only: train the core over a family of random looks of the scenario "
+        "(null: the source's look alone, the paper's)",
+    )
 
     def __post_init__(self) -> None:
         try:
@@ -112,6 +148,14 @@ class ModelConfig:
         "(a GRU state h_t updated from z_t and a_t; part of the core)",
     )
     state_dim: int = field(256, min=1, limit=65_536, help="recurrent: size of the GRU state h_t")
+    look_dim: int = field(
+        0,
+        min=0,
+        limit=4096,
+        help="0: plain heads (the paper's); L > 0: the core also holds a look encoder (frame -> "
+        "an L-vector) and per-channel scales and shifts of a template head computed from it, "
+        "so one frame of a look gives its head (adapt.method zero-shot)",
+    )
 
 
 @dataclass(frozen=True)
@@ -124,6 +168,18 @@ class Phase1Config:
     schedule: Schedule = field("onecycle")
     kl_weight: float = field(0.1, min=0.0, help="weight of the KL term of eq. 4")
     free_nats: float = field(0.0, min=0.0, help="per-image KL floor below which KL is not pushed")
+    translate_weight: float = field(
+        1.0,
+        min=0.0,
+        help="family cores: weight of decoding one look's latent with another look's head "
+        "into that look's frame of the same pose",
+    )
+    align_weight: float = field(
+        1.0,
+        min=0.0,
+        help="family cores: weight of the squared distance between two looks' latent means "
+        "of one pose",
+    )
 
 
 @dataclass(frozen=True)
@@ -252,11 +308,13 @@ class AdaptConfig:
 
     method: str = field(
         "auto",
-        choices=("auto", "paper", "colour", "adversarial", "dynamics"),
+        choices=("auto", "paper", "colour", "adversarial", "dynamics", "zero-shot"),
         help="auto: the best method measured for the budget `transitions` (docs/results.md); "
         "paper: Algorithm 1 as published; colour: colour-map head, same loss; "
         "adversarial: the same loss plus CycleGAN's image discriminators; "
-        "dynamics: a head taught by `transitions` target transitions",
+        "dynamics: a head taught by `transitions` target transitions; "
+        "zero-shot: no training, the head a look-conditioned core makes from the target "
+        "observation(s) (model.look_dim > 0)",
     )
     init: Literal["clone", "random"] = field("clone", help="Θ_Y starts as a copy of Θ_X or random")
     target_observations: int = field(
@@ -315,6 +373,14 @@ class EvaluationConfig:
         limit=1000,
         help="observed frames (with their actions) a model sees before it predicts K steps; "
         "1 is the paper's protocol",
+    )
+    unseen_looks: int = field(
+        0,
+        min=0,
+        limit=4096,
+        help="U further random looks nobody trained on (drawn like the family's, from a "
+        "disjoint stream of the family seed), each given a zero-interaction head from its "
+        "first observation and scored against copy-last and the unadapted baseline",
     )
     strips: int = field(3, min=0, limit=100, help="test trajectories shown in the strip PNG")
     strip_steps: int = field(
@@ -400,6 +466,7 @@ class Protocol:
     source_file: str = ""
     device: Device = "auto"
     seeds: tuple[int, ...] = ()
+    family: FamilyConfig | None = None
 
     @property
     def all_seeds(self) -> tuple[int, ...]:
@@ -462,6 +529,16 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
     for i, s in enumerate(raw.seeds or ()):
         if (raw.seeds or []).index(s) != i:
             raise ProtocolError(f"{source}: seeds[{i}]: duplicate seed {s}")
+    for i, e in enumerate(raw.sequence[1:], start=1):
+        if e.family is not None:
+            raise ProtocolError(
+                f"{source}: sequence[{i}].family: only the source (the first entry) has a family"
+            )
+    family = raw.sequence[0].family
+    if raw.adapt.method == "zero-shot" and not raw.model.look_dim:
+        raise ProtocolError(
+            f"{source}: adapt.method: zero-shot needs a look-conditioned core (model.look_dim > 0)"
+        )
     names = [e.name for e in raw.sequence]
     for i, n in enumerate(names):
         if names.index(n) != i:
@@ -491,6 +568,7 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
         source_file=source,
         device=raw.device,
         seeds=tuple(raw.seeds or ()),
+        family=family,
     )
 
 

@@ -43,6 +43,7 @@ from tem_continual.evaluation.records import (
     Report,
     StepRecord,
     StepScores,
+    UnseenLook,
     read_record,
     to_json,
 )
@@ -53,7 +54,7 @@ from tem_continual.protocol import Protocol
 from tem_continual.seeds import seed_for
 from tem_continual.trainers import OhTrainer, TEMTrainer
 from tem_continual.training.adapt import resolve
-from tem_continual.typed import JsonObject
+from tem_continual.typed import JsonObject, to_mapping
 
 RUN_SECTIONS = (
     "scenario",
@@ -64,8 +65,9 @@ RUN_SECTIONS = (
     "baseline",
     "adapt",
     "evaluation",
+    "family",
 )
-SOURCE_SECTIONS = ("scenario", "data", "model", "training")
+SOURCE_SECTIONS = ("scenario", "data", "model", "training", "family")
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -263,7 +265,13 @@ class ContinualRunner:
             transitions=a.transitions,
         )
         report = build_report(
-            self.protocol.name, steps, heads, core_params, adaptation, unroll=ev.unroll
+            self.protocol.name,
+            steps,
+            heads,
+            core_params,
+            adaptation,
+            unroll=ev.unroll,
+            unseen=self.unseen(),
         )
         write_report(report, self.out)
         return report
@@ -285,6 +293,9 @@ class ContinualRunner:
             self.family.test(env)
         transitions = self.family.transitions(name)
         obs = self.family.observations(name)
+        looks = self.family.look_frames() if self.protocol.family is not None else None
+        for env in self.family.unseen_names:
+            self.family.test(env)
         seconds["collect"] = round(time.perf_counter() - t, 3)
         key = self.source_key()
         found = self.store.find_source(key, name)
@@ -293,7 +304,10 @@ class ContinualRunner:
             reused = True
         else:
             t = time.perf_counter()
-            model = self.tem_trainer.train_source(obs, transitions)
+            if looks is not None and not self.protocol.model.look_dim:
+                # one shared head under randomisation: phase I sees every look's frames
+                obs = looks.flatten(0, 1)
+            model = self.tem_trainer.train_source(obs, transitions, looks)
             seconds["tem_source"] = round(time.perf_counter() - t, 3)
             core_id = self.store.save_core(model, key=key)
             version = self.store.save_head(
@@ -303,6 +317,7 @@ class ContinualRunner:
                 protocol=self.protocol.to_dict(),
                 provenance=self.provenance(name, "source", len(transitions.actions), 0),
             )
+            self.store_family_heads(model, core_id, looks)
             reused = False
         oh_seconds = self.baselines.ensure_source(transitions, seed=self._seed("oh_source"))
         if oh_seconds:
@@ -315,6 +330,25 @@ class ContinualRunner:
             tem_reused=reused,
             seconds=seconds,
         )
+
+    def store_family_heads(self, model: TEM, core_id: str, looks: Any) -> None:
+        """A family core's own looks, each stored as a version of its look: the head the core
+        makes from the look's first frames (a plain core's family shares the source head)."""
+        if looks is None:
+            return
+        from tem_continual.models.base import to_float
+        from tem_continual.trainers import LOOK_FRAMES
+
+        for m, env in enumerate(self.family.look_names, start=1):
+            frames = to_float(looks[m, :LOOK_FRAMES])
+            head = model.look_head(frames) if model.core.looks is not None else model.clone_head()
+            self.store.save_head(
+                env,
+                model.with_head(head),
+                core_id,
+                protocol=self.protocol.to_dict(),
+                provenance=self.provenance(env, "family", LOOK_FRAMES, 0),
+            )
 
     # Steps 1..n: the targets --------------------------------------------------------------
     def adapt_target(self, i: int) -> StepRecord:
@@ -392,6 +426,52 @@ class ContinualRunner:
             env=self.protocol.source.name, step=0, core_id=core_id, tem_version=version
         )
 
+    # Looks nobody trained on -----------------------------------------------------------------
+    def unseen(self) -> dict[str, UnseenLook]:
+        """``evaluation.unseen_looks``: each look's head adapted from its first observation(s)
+        with the protocol's method (core frozen, nothing stored), scored against copy-last and
+        the source Oh model; kept in ``<out>/unseen.json``, so a rerun scores them once."""
+        names = self.family.unseen_names
+        if not names:
+            return {}
+        path = self.out / "unseen.json"
+        if path.exists():
+            from tem_continual.typed import from_mapping
+
+            raw = json.loads(path.read_text())
+            return {k: from_mapping(UnseenLook, v, source=str(path)) for k, v in raw.items()}
+        source = self.source_record()
+        source_model: TEM = self.store.load(source.env, source.tem_version)
+        source_obs = self.family.observations(self.protocol.source.name)
+        oh = self.baselines.source()
+        ev, cfg = self.protocol.evaluation, self.protocol.adapt
+        out: dict[str, UnseenLook] = {}
+        for k, env in enumerate(names):
+            need = max(cfg.target_observations, cfg.transitions)
+            transitions = self.family.transitions(env, count=need)
+            adaptation = self.tem_trainer.adapt(
+                source_model, source_obs, transitions, step=len(self.family.names) + k
+            )
+            test = self.family.test(env)
+            model = source_model.with_head(adaptation.head)
+            refs = references(test.frames, test.actions, oh, oh, ev.context)
+            curves = {
+                "tem": score(model, test.frames, test.actions, ev.unroll, ev.context).kstep,
+                "copy_last": refs.copy_last.kstep,
+                "oh_unadapted": refs.oh_unadapted.kstep,
+            }
+            mean = {name: float(np.mean(c)) for name, c in curves.items()}
+            out[env] = UnseenLook(
+                appearance=to_mapping(self.family.spec(env).appearance),
+                method=adaptation.method,
+                kstep=curves,
+                mean_kstep=mean,
+                tem_to_copy_last=mean["tem"] / max(mean["copy_last"], 1e-12),
+                tem_to_oh_unadapted=mean["tem"] / max(mean["oh_unadapted"], 1e-12),
+            )
+        _write_json(path, {k: to_json(v) for k, v in out.items()})
+        return out
+
     # Re-testing ---------------------------------------------------------------------------
     def retest_step(self, i: int, steps: dict[int, StepRecord]) -> StepRecord:
         """Step i's scores: every environment so far, TEM loaded back from the store and the
@@ -451,7 +531,7 @@ class ContinualRunner:
         return {
             "env_spec": spec.to_dict(),
             "spec_hash": spec.spec_hash(),
-            "dataset_hash": self.family.dataset_hashes[env],
+            "dataset_hash": self.family.dataset_hash(env),
             "method": method,
             "target_observations": observations,
             "target_transitions": transitions,

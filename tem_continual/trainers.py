@@ -13,13 +13,18 @@ import torch
 from tem_continual.data import Transitions, observations
 from tem_continual.device import resolve_device
 from tem_continual.envs import ACTIONS
+from tem_continual.models.base import to_float
 from tem_continual.models.oh import OhModel
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Protocol
 from tem_continual.seeds import seed_for, seed_torch
 from tem_continual.training.adapt import Adaptation, adapt
 from tem_continual.training.baseline import finetune, train_oh
+from tem_continual.training.family import train_family_phase1
 from tem_continual.training.phases import train_phase1, train_phase2
+
+#: Frames whose mean look vector makes a family look's stored head (its first ones).
+LOOK_FRAMES = 64
 
 
 class TEMTrainer:
@@ -29,12 +34,28 @@ class TEMTrainer:
         self.protocol = protocol
         self.progress = progress
 
-    def train_source(self, observations: torch.Tensor, transitions: object) -> TEM:
+    def train_source(
+        self, observations: torch.Tensor, transitions: object, looks: torch.Tensor | None = None
+    ) -> TEM:
+        """Phase I then II. A look-conditioned core (``model.look_dim``) runs phase I over the
+        pose-paired frames of its family ``looks`` (M, N, S, S, 3) (the source's observations
+        alone when there is none), and its source head is the one it makes for the source."""
         p = self.protocol
         seed_torch(seed_for("tem_init", p.seed))
         model = TEM.build(p.model, len(ACTIONS), p.data.frame_size).to(resolve_device(p.device))
         phase1, phase2 = seed_for("phase1", p.seed), seed_for("phase2", p.seed)
-        train_phase1(model, observations, p.training.phase1, seed=phase1, progress=self.progress)
+        if p.model.look_dim:
+            frames = looks if looks is not None else torch.as_tensor(observations)[None]
+            train_family_phase1(
+                model, frames, p.training.phase1, seed=phase1, progress=self.progress
+            )
+            device = next(model.parameters()).device
+            source = torch.as_tensor(observations)[:LOOK_FRAMES].to(device)
+            model.head = model.look_head(to_float(source))
+        else:
+            train_phase1(
+                model, observations, p.training.phase1, seed=phase1, progress=self.progress
+            )
         train_phase2(
             model,
             transitions,

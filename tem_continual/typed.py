@@ -251,6 +251,11 @@ def describe(cls: type, prefix: str = "") -> list[tuple[str, str, str, str]]:
             rows.append((path, "mapping", "", str(f.metadata.get("help", ""))))
             rows.extend(describe(tp, f"{path}."))
             continue
+        optional = _optional_dataclass(tp)
+        if optional is not None:
+            rows.append((path, "mapping or null", _show(default), str(f.metadata.get("help", ""))))
+            rows.extend(describe(optional, f"{path}."))
+            continue
         item = _dataclass_item(tp)
         if item is not None:
             shown = "required" if default is _MISSING else _show(to_mapping(default))
@@ -266,6 +271,15 @@ def _show(value: Any) -> str:
     import json
 
     return json.dumps(value)
+
+
+def _optional_dataclass(tp: Any) -> Any:
+    """The dataclass X of ``X | None``, else None."""
+    if get_origin(tp) in (Union, types.UnionType):
+        inner = [a for a in get_args(tp) if a is not type(None)]
+        if len(inner) == 1 and dataclasses.is_dataclass(inner[0]):
+            return inner[0]
+    return None
 
 
 def _dataclass_item(tp: Any) -> Any:

@@ -443,6 +443,99 @@ def replay(
     return _stack_trajectories(episodes, seeds, meta)
 
 
+def episode_bounds(transitions: Transitions) -> list[tuple[int, int]]:
+    """(start, end) of each exploring episode of a D_T, in collection order: a transition whose
+    ``next_obs`` is not the following ``obs`` ends an episode (the next one starts at a spawn)."""
+    n = len(transitions)
+    if n == 0:
+        return []
+    same = (transitions.next_obs[:-1] == transitions.obs[1:]).flatten(1).all(dim=1)
+    ends = [int(i) + 1 for i in torch.nonzero(~same).flatten()] + [n]
+    starts = [0, *ends[:-1]]
+    return list(zip(starts, ends, strict=True))
+
+
+def replay_transitions(
+    spec: EnvSpec,
+    source: Transitions,
+    count: int | None = None,
+    progress: bool = False,
+    workers: int | None = None,
+) -> Transitions:
+    """The first ``count`` transitions of D_T ``source`` rendered again in ``spec``'s look.
+
+    Episode j of a D_T collected with seed s starts from engine seed ``train_seed(s, j)``;
+    replaying its actions gives the same poses in any look of the scenario (checked: a pose
+    that differs raises), so transition i here is transition i of ``source`` in another look.
+    """
+    n = len(source) if count is None else min(_check_count("count", count), len(source))
+    seed = int(source.meta.get("seed", "0"))
+    bounds = [(a, b) for a, b in episode_bounds(source) if a < n]
+    jobs = [(j, a, min(b, n)) for j, (a, b) in enumerate(bounds)]
+
+    def job(env: Any, k: int) -> _Episode:
+        j, a, b = jobs[k]
+        return _run_episode(env, train_seed(seed, j), None, b - a, actions=source.actions[a:b])
+
+    episodes = _trajectories(
+        spec, list(range(len(jobs))), 0, job, progress, workers, f"{spec.name} replay"
+    )
+    obs, nxt, acts, poses = [], [], [], []
+    for (j, a, b), ep in zip(jobs, episodes, strict=True):
+        got = torch.from_numpy(ep.poses[: b - a])
+        if len(ep.actions) != b - a or not torch.allclose(got, source.poses[a:b], atol=1e-3):
+            raise DatasetError(
+                f"{spec.name}: replay of episode {j} (engine seed {train_seed(seed, j)}) does "
+                "not follow the source's poses; the looks do not share the scenario's geometry"
+            )
+        obs.append(ep.frames[:-1])
+        nxt.append(ep.frames[1:])
+        acts.append(ep.actions)
+        poses.append(ep.poses[:-1])
+    meta = _base_meta(spec, "transitions", seed, None)
+    meta.update(count=str(n), source_sha256=source.meta.get("sha256", ""))
+    return Transitions(
+        obs=torch.from_numpy(np.concatenate(obs)),
+        actions=torch.from_numpy(np.concatenate(acts)),
+        next_obs=torch.from_numpy(np.concatenate(nxt)),
+        poses=torch.from_numpy(np.concatenate(poses)),
+        meta=meta,
+    )
+
+
+def load_or_replay_transitions(
+    spec: EnvSpec,
+    source: Transitions,
+    count: int | None = None,
+    cache_dir: Path | None = None,
+    progress: bool = False,
+    workers: int | None = None,
+) -> Transitions:
+    """:func:`replay_transitions` from the cache, else replayed and cached (keyed by the look
+    and the source D_T's content hash)."""
+    n = len(source) if count is None else min(count, len(source))
+    sha = source.meta.get("sha256", "")
+    path = dataset_path(
+        spec,
+        "replayed",
+        int(source.meta.get("seed", "0")),
+        ExploreConfig(),
+        cache_dir,
+        count=n,
+        source=int(sha[:12] or "0", 16),
+    )
+    expected = {"spec_hash": spec.spec_hash(), "count": str(n), "source_sha256": sha}
+    data = _cached(
+        path,
+        load_transitions,
+        expected,
+        lambda: replay_transitions(spec, source, n, progress, workers),
+        save_transitions,
+    )
+    data.meta["env_name"] = spec.name
+    return data
+
+
 def _stack_trajectories(
     episodes: list[_Episode], seeds: list[int], meta: dict[str, str]
 ) -> Trajectories:

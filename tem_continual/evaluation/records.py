@@ -134,6 +134,19 @@ class Transfer:
 
 
 @dataclass(frozen=True)
+class UnseenLook:
+    """A look nobody trained on (``evaluation.unseen_looks``): its zero-interaction head's
+    K-step curve against copy-last and the source Oh model, never shown the look."""
+
+    appearance: JsonObject = field(help="the drawn textures and light")
+    method: str = field(help="the adaptation method that made the head")
+    kstep: dict[str, list[float]] = field(help="tem, copy_last, oh_unadapted -> K-step curve")
+    mean_kstep: dict[str, float] = field()
+    tem_to_copy_last: float = field()
+    tem_to_oh_unadapted: float = field()
+
+
+@dataclass(frozen=True)
 class HeadSize:
     version: int = field(min=1)
     params: int = field(min=0)
@@ -178,6 +191,7 @@ class Report:
     seconds: dict[str, float] = field()
     data_efficiency: dict[str, EfficiencyCurve] | None = field(None)
     unroll: str = field("pixel", choices=("pixel", "latent"), help="TEM's K-step unroll")
+    unseen: dict[str, UnseenLook] = field({}, help="evaluation.unseen_looks: look -> scores")
 
     def with_efficiency(self, curve: dict[str, EfficiencyCurve]) -> Report:
         return replace(self, data_efficiency=curve)

@@ -25,6 +25,7 @@ from tem_continual.evaluation.records import (
     Report,
     StepRecord,
     Transfer,
+    UnseenLook,
     read_record,
     to_json,
 )
@@ -57,6 +58,7 @@ def build_report(
     core_params: int,
     adaptation: AdaptationSummary,
     unroll: str = "pixel",
+    unseen: dict[str, UnseenLook] | None = None,
 ) -> Report:
     """The report from the step records (one per environment, in sequence order)."""
     envs = [s.env for s in steps]
@@ -108,6 +110,7 @@ def build_report(
         core_params=core_params,
         seconds=seconds,
         unroll=unroll,
+        unseen=unseen or {},
     )
 
 
@@ -197,6 +200,34 @@ def _efficiency_lines(curve: dict[str, EfficiencyCurve] | None, figs: Path) -> l
     return lines
 
 
+def _unseen_lines(report: Report) -> list[str]:
+    """The table of looks nobody trained on (claim C2 as a distribution, not three points)."""
+    if not report.unseen:
+        return []
+    rows = report.unseen.values()
+    below_copy = sum(u.tem_to_copy_last < 1 for u in rows)
+    below_oh = sum(u.tem_to_oh_unadapted < 1 for u in rows)
+    lines = [
+        "## Looks nobody trained on (evaluation.unseen_looks)",
+        "",
+        f"Each look's head comes from its first observation alone. TEM is below copy-last on "
+        f"{below_copy} of {len(rows)} and below the unadapted baseline on {below_oh} of "
+        f"{len(rows)}.",
+        "",
+        "| look | light | method | TEM | copy last | Oh unadapted | TEM / copy last | "
+        "TEM / Oh unadapted |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for env, u in report.unseen.items():
+        m = u.mean_kstep
+        lines.append(
+            f"| {env} | {u.appearance.get('light')} | {u.method} | {m['tem']:.5f} | "
+            f"{m['copy_last']:.5f} | {m['oh_unadapted']:.5f} | {u.tem_to_copy_last:.2f} | "
+            f"{u.tem_to_oh_unadapted:.2f} |"
+        )
+    return [*lines, ""]
+
+
 def write_report(report: Report, out: Path) -> tuple[Path, Path]:
     """Write report.json and report.md (with its figures) into ``out``."""
     import json
@@ -278,6 +309,7 @@ def write_report(report: Report, out: Path) -> tuple[Path, Path]:
                 f"![alignment {env}](figures/alignment-{env}.png)",
                 "",
             ]
+    lines += _unseen_lines(report)
     lines += ["## Predicted trajectories (Fig. 10)", ""]
     for env in envs:
         if (figs / f"trajectories-{env}.png").exists():

@@ -22,6 +22,7 @@ from tem_continual.models.abstractor import (
     SharedEncoder,
 )
 from tem_continual.models.base import EnvironmentModel, Unroll, context_form, quantize
+from tem_continual.models.looks import LookConditioner
 from tem_continual.models.predictor import State, build_predictor
 from tem_continual.protocol import ModelConfig
 from tem_continual.typed import JsonObject, from_mapping, to_mapping
@@ -91,6 +92,8 @@ class Core(nn.Module):
             m.predictor_hidden,
             m.state_dim,
         )
+        # A family core (model.look_dim > 0) also makes a look's head from one of its frames.
+        self.looks = LookConditioner(m.head_channels, m.look_dim) if m.look_dim else None
 
 
 class TEM(EnvironmentModel):
@@ -171,6 +174,21 @@ class TEM(EnvironmentModel):
         return torch.stack(frames, dim=1)
 
     # Parts for the store and for adaptation ----------------------------------------------
+    @torch.no_grad()
+    def look_head(self, frames: torch.Tensor) -> Head:
+        """The head a family core makes for the look of ``frames`` (N, 3, S, S) in [0, 1]:
+        the template conditioned on their mean look vector (no gradient step)."""
+        if self.core.looks is None:
+            from tem_continual.errors import TemContinualError
+
+            raise TemContinualError(
+                "this core has no look encoder (model.look_dim is 0): train it over a family "
+                "of looks with model.look_dim > 0 to make heads from one frame"
+            )
+        s = self.core.looks.look(frames).mean(dim=0)
+        head = Head(self.arch).to(frames.device)
+        return self.core.looks.head_for(s, head)
+
     def with_head(self, head: Head) -> TEM:
         """A TEM sharing this core (same module objects) with another head."""
         return TEM(self.arch, head=head, core=self.core)

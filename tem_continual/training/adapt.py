@@ -167,7 +167,7 @@ def adapt_paper(
     x_frames = as_tensor(source_observations)
     y_frames = _target_frames(target_observations)
     y = to_float(y_frames)
-    head_y = init_head(model, cfg.init, seed)
+    head_y = init_head(model, cfg.init, seed, y_frames)
     head_y.train()
     loss_fn = _transfer_loss_fn(model, head_y, x_frames, y, cfg, kl_weight, free_nats)
     history = _fit(
@@ -200,7 +200,7 @@ def adapt_colour(
     x_frames = as_tensor(source_observations)
     y_frames = _target_frames(target_observations)
     y = to_float(y_frames)
-    mapped = ColourMappedHead(model.head)
+    mapped = ColourMappedHead(init_head(model, "clone", seed, y_frames))
     loss_fn = _transfer_loss_fn(model, mapped, x_frames, y, cfg, kl_weight, free_nats)
     history = _fit(
         loss_fn, mapped.trainable(), len(x_frames), model, mapped, cfg, seed, progress, desc
@@ -270,10 +270,10 @@ def adapt_dynamics(
         raise TemContinualError("adapt.transitions: 'dynamics' needs at least one transition")
     head_y: nn.Module
     if cfg.head == "colour":
-        head_y = ColourMappedHead(model.head)
+        head_y = ColourMappedHead(init_head(model, "clone", seed, obs[:1]))
         params = head_y.trainable()
     else:
-        head_y = init_head(model, cfg.init, seed)
+        head_y = init_head(model, cfg.init, seed, obs[:1])
         head_y.train()
         params = list(head_y.parameters())
 
@@ -315,7 +315,7 @@ def adapt_adversarial(
     x_frames = as_tensor(source_observations)
     y_frames = _target_frames(target_observations)
     y = to_float(y_frames)
-    head_y = adversarial_head(model, cfg, seed)
+    head_y = adversarial_head(model, cfg, seed, y_frames)
     colour = isinstance(head_y, ColourMappedHead)
     params = head_y.trainable() if colour else list(head_y.parameters())
     transfer = _transfer_loss_fn(model, head_y, x_frames, y, cfg, kl_weight, free_nats)
@@ -326,11 +326,33 @@ def adapt_adversarial(
     return Adaptation(head, history, "adversarial", len(y_frames), 0)
 
 
+def adapt_zero_shot(
+    model: TEM,
+    source_observations: Any,
+    target_observations: Any,
+    cfg: AdaptConfig,
+    *,
+    kl_weight: float = 1.0,
+    free_nats: float = 0.0,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "adapt (zero-shot)",
+    target_transitions: Any = None,
+) -> Adaptation:
+    """No training: the head a family core makes from the target observations' look vector
+    (models/looks.py). Needs a core trained with ``model.look_dim > 0``."""
+    y_frames = _target_frames(target_observations)
+    head = model.look_head(to_float(y_frames))
+    head.eval()
+    return Adaptation(head, History(desc), "zero-shot", len(y_frames), 0)
+
+
 METHODS = {
     "paper": adapt_paper,
     "colour": adapt_colour,
     "adversarial": adapt_adversarial,
     "dynamics": adapt_dynamics,
+    "zero-shot": adapt_zero_shot,
 }
 
 

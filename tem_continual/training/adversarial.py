@@ -115,10 +115,13 @@ def adversarial_loss_fn(
     return loss_fn
 
 
-def adversarial_head(model: TEM, cfg: AdaptConfig, seed: int) -> nn.Module:
-    """Θ_Y for this method: colour maps around Θ_X (``head: colour``) or a whole head."""
+def adversarial_head(
+    model: TEM, cfg: AdaptConfig, seed: int, target: torch.Tensor | None = None
+) -> nn.Module:
+    """Θ_Y for this method: colour maps around Θ_X (``head: colour``) or a whole head (on a
+    family core both start from the look head of ``target``)."""
     if cfg.head == "colour":
-        return ColourMappedHead(model.head)
-    head = init_head(model, cfg.init, seed)
+        return ColourMappedHead(init_head(model, "clone", seed, target))
+    head = init_head(model, cfg.init, seed, target)
     head.train()
     return head

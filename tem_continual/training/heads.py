@@ -19,6 +19,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from tem_continual.errors import TemContinualError
+from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM, Head
 from tem_continual.seeds import seed_torch
 
@@ -96,9 +97,15 @@ class ColourMappedHead(nn.Module):
         return head
 
 
-def init_head(model: TEM, init: str, seed: int) -> Head:
-    """Θ_Y's starting point: a copy of Θ_X (``clone``) or a fresh random head (``random``)."""
+def init_head(model: TEM, init: str, seed: int, target: torch.Tensor | None = None) -> Head:
+    """Θ_Y's starting point: a copy of Θ_X (``clone``) or a fresh random head (``random``).
+
+    On a family core (one with a look encoder) ``clone`` starts from the head the core makes
+    for the look of ``target`` (uint8 frames (n, S, S, 3)), the zero-shot head, instead of Θ_X.
+    """
     if init == "clone":
+        if target is not None and model.core.looks is not None:
+            return model.look_head(to_float(target.to(next(model.parameters()).device)))
         return model.clone_head()
     if init == "random":
         with torch.random.fork_rng():

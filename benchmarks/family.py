@@ -1,0 +1,346 @@
+"""The scaling figure of issue 12: transfer to looks nobody trained on, against the family size M.
+
+For each M (``--looks 1,4,16,64``) and seed (``--seeds 0,1,2``), the protocol's core is trained
+over a family of M looks (look 0 the source's, the rest drawn with the seed; each drawn look
+gets ``--per-look`` of the source's transitions replayed in it, pose-paired), phase I running
+``--images`` images whatever M, so a bigger family is not more optimisation. Then every
+evaluation look, the protocol's targets and ``--unseen`` looks drawn from a stream no family
+uses (the same looks for every M and seed), gets its head with no gradient step from its first
+observation (``adapt.method: zero-shot`` on a look-conditioned core; the source head on a plain
+one) and is scored on its test trajectories:
+
+- TEM's K-step error (mean, last step, one step), against copy-last, the source Oh model never
+  shown the look, and (``--oh-full``) an Oh model trained from scratch on the look's own D_T;
+- latent alignment (0 = perfect, 1 = chance) and pose retrieval over pose-paired test frames;
+- the price on the source: the family core's source error against M = 1's.
+
+Finished cells are kept in ``rows.json`` under ``--out`` (models as safetensors checkpoints),
+so a rerun resumes. Writes ``scaling.png`` (mean ± std over seeds) and ends with one JSON line.
+
+    flock /tmp/tem-cpu.lock python benchmarks/family.py protocols/quick-family.yaml \\
+        --looks 1,4,16,64 --seeds 0,1,2 --unseen 8 --out /root/tem-runs/family-scaling
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from tem_continual.atomic import write_atomic
+from tem_continual.data import load_or_collect_trajectories, load_or_collect_transitions, replay
+from tem_continual.envs.looks import UNSEEN_STREAM, draw_looks
+from tem_continual.evaluation.alignment import alignment
+from tem_continual.evaluation.continual import score, score_copy_last
+from tem_continual.evaluation.plots import save_figure
+from tem_continual.family import EnvironmentFamily
+from tem_continual.models import checkpoint
+from tem_continual.models.oh import OhModel
+from tem_continual.models.tem import TEM
+from tem_continual.protocol import EnvSpec, FamilyConfig, Protocol, load_protocol
+from tem_continual.seeds import seed_for
+from tem_continual.trainers import OhTrainer, TEMTrainer
+
+#: The unseen looks' draw: one fixed seed, the unseen stream (never a family's).
+UNSEEN_SEED = 1_000
+
+
+def _list(text: str, cast=str) -> list:
+    return [cast(v) for v in text.split(",") if v]
+
+
+def matmul_gflops(n: int = 1024, repeats: int = 8) -> float:
+    """A reference rate of this machine, measured in the same run as the timings."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    t = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * n**3 * repeats / (time.perf_counter() - t) / 1e9
+
+
+def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace) -> Protocol:
+    """The protocol for one cell: its seed, a family of ``looks`` and phase I's image budget."""
+    per_look = args.per_look
+    fam = FamilyConfig(looks=looks, seed=seed, light=list(args.light), transitions=per_look)
+    epochs = max(1, round(args.images / (looks * per_look)))
+    phase1 = dataclasses.replace(p.training.phase1, epochs=epochs)
+    training = dataclasses.replace(p.training, phase1=phase1)
+    model = dataclasses.replace(p.model, look_dim=p.model.look_dim or 32)
+    return dataclasses.replace(
+        p.for_seed(seed), family=fam, training=training, model=model, device=args.device
+    )
+
+
+class Rows:
+    """rows.json under --out: every finished cell, so a rerun resumes."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / "rows.json"
+        self.rows: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {}
+
+    def add(self, key: str, row: Any) -> None:
+        self.rows[key] = row
+        write_atomic(self.path, (json.dumps(self.rows, indent=1) + "\n").encode())
+
+
+def eval_looks(p: Protocol, unseen: int) -> list[EnvSpec]:
+    """The protocol's targets, then ``unseen`` looks from the unseen stream."""
+    drawn = draw_looks(p.scenario, unseen, UNSEEN_SEED, (120, 255), stream=UNSEEN_STREAM)
+    extra = [
+        dataclasses.replace(p.source, name=f"unseen{i:02d}", appearance=a)
+        for i, a in enumerate(drawn)
+    ]
+    return [*p.targets, *extra]
+
+
+def first_observation(p: Protocol, spec: EnvSpec, index: int) -> torch.Tensor:
+    """The look's first observation of its own D_T (never a test frame), uint8 (1, S, S, 3)."""
+    t = load_or_collect_transitions(
+        spec, 1, seed_for("explore", p.seed, env=index), p.data.explore, progress=False
+    )
+    return t.obs[:1]
+
+
+def source_oh(p: Protocol, family: EnvironmentFamily, out: Path, seed: int) -> OhModel:
+    path = out / "oh" / f"source-s{seed}.safetensors"
+    if not path.exists():
+        model = OhTrainer(p, progress=False).train(
+            family.transitions(p.source.name), seed_for("oh_source", seed)
+        )
+        checkpoint.save(model, path)
+    return checkpoint.load(path, OhModel)
+
+
+def oh_full(p: Protocol, spec: EnvSpec, index: int, out: Path, seed: int) -> OhModel:
+    """Oh trained from scratch on the look's own ``data.transitions`` (baseline.oh_full)."""
+    path = out / "oh" / f"full-{spec.name}-s{seed}.safetensors"
+    if not path.exists():
+        transitions = load_or_collect_transitions(
+            spec,
+            p.data.transitions,
+            seed_for("explore", p.seed, env=index),
+            p.data.explore,
+            progress=False,
+        )
+        model = OhTrainer(p, progress=False).train(transitions, seed_for("oh_full", seed))
+        checkpoint.save(model, path)
+    return checkpoint.load(path, OhModel)
+
+
+def core_for(p: Protocol, family: EnvironmentFamily, out: Path, key: str) -> tuple[TEM, float]:
+    path = out / "cores" / f"{key}.safetensors"
+    if path.exists():
+        return checkpoint.load(path, TEM), 0.0
+    t = time.perf_counter()
+    source = p.source.name
+    looks = family.look_frames()
+    model = TEMTrainer(p, progress=True).train_source(
+        family.observations(source), family.transitions(source), looks
+    )
+    seconds = time.perf_counter() - t
+    checkpoint.save(model, path)
+    return model, seconds
+
+
+def run_cell(
+    base: Protocol, looks: int, seed: int, args: argparse.Namespace, out: Path, rows: Rows
+) -> None:
+    key = f"M{looks}-s{seed}"
+    if key in rows.rows:
+        return
+    p = family_protocol(base, looks, seed, args)
+    family = EnvironmentFamily(p, progress=False)
+    model, seconds = core_for(p, family, out, key)
+    model.eval()
+    oh = source_oh(p, family, out, seed)
+    cell: dict[str, Any] = {"looks": looks, "seed": seed, "train_seconds": round(seconds, 1)}
+    src_test = family.test(p.source.name)
+    cell["source"] = score(model, src_test.frames, src_test.actions).mean_kstep
+    cell["envs"] = {}
+    names = [s.name for s in p.sequence]
+    for i, spec in enumerate(eval_looks(base, args.unseen)):
+        # a target's first observation is the runner's (its D_T's first); unseen looks follow
+        index = names.index(spec.name) if spec.name in names else len(names) + i
+        test = load_or_collect_trajectories(
+            spec,
+            p.data.test_trajectories,
+            p.test_steps(spec.name),
+            p.seed,
+            p.data.explore,
+            progress=False,
+        )
+        head = model.look_head(_float(first_observation(p, spec, index)))
+        tem = model.with_head(head)
+        s = score(tem, test.frames, test.actions)
+        row = {
+            "tem": s.mean_kstep,
+            "tem_last": s.kstep[-1],
+            "tem_one_step": s.one_step,
+            "copy_last": score_copy_last(test.frames, test.actions).mean_kstep,
+            "oh_unadapted": score(oh, test.frames, test.actions).mean_kstep,
+        }
+        if args.oh_full:
+            row["oh_full"] = score(
+                oh_full(p, spec, index, out, seed), test.frames, test.actions
+            ).mean_kstep
+        paired = replay(p.source, list(test.seeds), test.actions)
+        a = alignment(model, tem, paired.frames, test.frames, seed=seed)
+        row["latent"] = a["latent"] / max(a["latent_chance"], 1e-12)
+        row["retrieval"] = a["retrieval"]
+        row["retrieval_chance"] = a["retrieval_chance"]
+        cell["envs"][spec.name] = row
+        print(
+            f"{key} {spec.name}: TEM {row['tem']:.5f} copy-last {row['copy_last']:.5f} "
+            f"Oh unadapted {row['oh_unadapted']:.5f} alignment {row['latent']:.2f} "
+            f"retrieval {row['retrieval']:.2f}",
+            flush=True,
+        )
+    rows.add(key, cell)
+
+
+def _float(frames: torch.Tensor) -> torch.Tensor:
+    from tem_continual.models.base import to_float
+
+    return to_float(frames)
+
+
+def summary(rows: Rows, looks: list[int], seeds: list[int], targets: list[str]) -> dict:
+    """Per M: mean ± std over seeds of the per-look medians and shares (targets, unseen)."""
+    out: dict[str, Any] = {}
+    for m in looks:
+        cells = [rows.rows[f"M{m}-s{s}"] for s in seeds if f"M{m}-s{s}" in rows.rows]
+        if not cells:
+            continue
+        per: dict[str, list[float]] = {}
+        for c in cells:
+            for group, names in (
+                ("targets", [n for n in c["envs"] if n in targets]),
+                ("unseen", [n for n in c["envs"] if n not in targets]),
+            ):
+                envs = [c["envs"][n] for n in names]
+                if not envs:
+                    continue
+                ratio = [e["tem"] / e["copy_last"] for e in envs]
+                ratio_oh = [e["tem"] / e["oh_unadapted"] for e in envs]
+                values = {
+                    "to_copy_last": float(np.mean(ratio)),
+                    "below_copy_last": float(np.mean([r < 1 for r in ratio])),
+                    "to_oh_unadapted": float(np.mean(ratio_oh)),
+                    "below_oh_unadapted": float(np.mean([r < 1 for r in ratio_oh])),
+                    "alignment": float(np.mean([e["latent"] for e in envs])),
+                    "retrieval": float(np.mean([e["retrieval"] for e in envs])),
+                }
+                if all("oh_full" in e for e in envs):
+                    values["to_oh_full"] = float(np.mean([e["tem"] / e["oh_full"] for e in envs]))
+                for k, v in values.items():
+                    per.setdefault(f"{group}_{k}", []).append(v)
+            per.setdefault("source", []).append(c["source"])
+            per.setdefault("train_seconds", []).append(c["train_seconds"])
+        out[str(m)] = {
+            k: {
+                "mean": float(np.mean(v)),
+                "std": float(np.std(v, ddof=1)) if len(v) > 1 else 0.0,
+                "n": len(v),
+            }
+            for k, v in per.items()
+        }
+    return out
+
+
+def plot(figures: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ms = sorted(int(m) for m in figures)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    panels = (
+        ("TEM / copy-last (mean K-step)", ("to_copy_last", "to_oh_unadapted", "to_oh_full")),
+        ("latent alignment / chance", ("alignment",)),
+        ("pose retrieval", ("retrieval",)),
+    )
+    for ax, (title, keys) in zip(axes, panels, strict=True):
+        for group, style in (("unseen", "-"), ("targets", "--")):
+            for key in keys:
+                name = f"{group}_{key}"
+                if not all(name in figures[str(m)] for m in ms):
+                    continue
+                mean = np.array([figures[str(m)][name]["mean"] for m in ms])
+                std = np.array([figures[str(m)][name]["std"] for m in ms])
+                label = f"{group}: {key.replace('to_', 'TEM / ')}" if len(keys) > 1 else group
+                line = ax.plot(ms, mean, style, marker="o", label=label)[0]
+                ax.fill_between(ms, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        if len(keys) > 1:
+            ax.axhline(1.0, color="grey", lw=0.8)
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("looks in the family (M)")
+        ax.set_title(title)
+        ax.legend(fontsize=7)
+    fig.suptitle("A core trained over M random looks: heads from one image of a new look")
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("protocol")
+    ap.add_argument("--looks", default="1,4,16,64", help="family sizes M")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--unseen", type=int, default=8, help="looks nobody trained on")
+    ap.add_argument("--per-look", type=int, default=500, help="transitions per look")
+    ap.add_argument("--images", type=int, default=24_000, help="phase I images, any M")
+    ap.add_argument("--light", default="120,255")
+    ap.add_argument("--oh-full", action="store_true", help="also train Oh on each look")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--out", default="runs/family-scaling")
+    args = ap.parse_args()
+    args.light = _list(args.light, int)
+    looks, seeds = _list(args.looks, int), _list(args.seeds, int)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = load_protocol(args.protocol)
+    rows = Rows(out)
+    started = time.perf_counter()
+    gflops = matmul_gflops()
+    for seed in seeds:
+        for m in looks:
+            run_cell(base, m, seed, args, out, rows)
+    targets = [s.name for s in base.targets]
+    figures = summary(rows, looks, seeds, targets)
+    plot(figures, out / "scaling.png")
+    (out / "summary.json").write_text(json.dumps(figures, indent=1) + "\n")
+    for m, f in figures.items():
+        u = f.get("unseen_to_copy_last", {})
+        print(
+            f"M={m}: unseen TEM / copy-last {u.get('mean', float('nan')):.3f} ± "
+            f"{u.get('std', float('nan')):.3f}; below copy-last "
+            f"{f.get('unseen_below_copy_last', {}).get('mean', float('nan')):.2f}; "
+            f"alignment {f.get('unseen_alignment', {}).get('mean', float('nan')):.2f}; "
+            f"source {f['source']['mean']:.5f}"
+        )
+    print(
+        json.dumps(
+            {
+                "benchmark": "family",
+                "protocol": base.name,
+                "looks": looks,
+                "seeds": seeds,
+                "unseen": args.unseen,
+                "matmul_gflops": round(gflops, 1),
+                "seconds": round(time.perf_counter() - started, 1),
+                "figures": figures,
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""Random look families: M appearances of one scenario, drawn reproducibly (domain randomisation).
+
+A look replaces every texture slot of the map with a freedoom2 name of the same kind (a wall
+texture for a slot drawn on walls, a flat for a slot drawn on floors or ceilings) and sets every
+sector's light to a level drawn from a range. Geometry is untouched, so every look moves exactly
+like the scenario (the premise of a core shared across looks). Names come from the sorted
+catalogue of the bundled freedoom2.wad, so a (scenario, seed) pair draws the same family on
+every machine; sky textures are left out (they render as the sky, not as a wall).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tem_continual.envs.pwad import flat_names, scenario_map, wall_texture_names
+from tem_continual.envs.textmap import _TEXTURE_RE
+from tem_continual.errors import EnvironmentSpecError
+from tem_continual.protocol import Appearance
+
+__all__ = ["FAMILY_STREAM", "UNSEEN_STREAM", "draw_look", "draw_looks", "texture_slots"]
+
+_FLAT_KEYS = ("texturefloor", "textureceiling")
+
+
+def texture_slots(scenario: str) -> dict[str, str]:
+    """Texture names the scenario's map uses -> ``"flat"`` (drawn on a floor or ceiling) or
+    ``"wall"``, in the map's order of first use."""
+    _, _, text = scenario_map(scenario)
+    slots: dict[str, str] = {}
+    for m in _TEXTURE_RE.finditer(text):
+        name = m.group(2).upper()
+        if not name or name == "-":
+            continue
+        key = m.group(1).split("=")[0].strip().lower()
+        kind = "flat" if key in _FLAT_KEYS else "wall"
+        if slots.get(name) != "flat":  # a name on a floor anywhere is drawn as a flat
+            slots[name] = kind
+    return slots
+
+
+def _pool(kind: str) -> list[str]:
+    names = flat_names() if kind == "flat" else wall_texture_names()
+    return sorted(n for n in names if not n.startswith(("SKY", "F_SKY")))
+
+
+def draw_look(
+    scenario: str, rng: np.random.Generator, light: tuple[int, int] = (120, 255)
+) -> Appearance:
+    """One random look of ``scenario``: every slot a random name of its kind, light in
+    ``light`` (inclusive)."""
+    lo, hi = light
+    if not 0 <= lo <= hi <= 255:
+        raise EnvironmentSpecError(
+            f"family.light: expected 0 <= low <= high <= 255, got [{lo}, {hi}]"
+        )
+    pools = {kind: _pool(kind) for kind in ("wall", "flat")}
+    textures = {
+        slot: pools[kind][int(rng.integers(len(pools[kind])))]
+        for slot, kind in texture_slots(scenario).items()
+    }
+    return Appearance(textures=textures, light=int(rng.integers(lo, hi + 1)))
+
+
+#: Stream tags: a family's looks and the unseen looks drawn beside it never share a draw.
+FAMILY_STREAM, UNSEEN_STREAM = 7, 8
+
+
+def draw_looks(
+    scenario: str,
+    count: int,
+    seed: int,
+    light: tuple[int, int] = (120, 255),
+    stream: int = FAMILY_STREAM,
+) -> list[Appearance]:
+    """``count`` looks, look i drawn from its own stream ``(stream, seed, i)`` (so a family of
+    M looks is the first M looks of a larger one with the same seed)."""
+    return [
+        draw_look(scenario, np.random.default_rng(np.random.SeedSequence([stream, seed, i])), light)
+        for i in range(count)
+    ]

@@ -1,0 +1,124 @@
+"""Phase I over a family of looks: the abstractor of a look-conditioned core (``model.look_dim``).
+
+The family's frames are pose-paired: transition i of every look is the source's transition i
+rendered in that look (data.replay_transitions). A sample is one pose p seen in two looks m and
+m'; each look's head comes from the look vector of *another* frame of the same look (so the
+vector cannot carry the pose, and one frame is what a new look will give at test time):
+
+    s_m = E(x_m(q)),  z_m ~ F_m(x_m(p)),  z_m' ~ F_m'(x_m'(p))
+    L = Σ_{m, m'} [ ||G_m(z_m) - x_m(p)||² + w_KL KL_m ]                       (eq. 4, per look)
+        + w_T [ ||G_m'(z_m) - x_m'(p)||² + ||G_m(z_m') - x_m(p)||² ] / 2       (translation)
+        + w_A ||μ_m - μ_m'||²                                                 (alignment)
+
+The translation term asks the shared latent to hold what two looks of one pose share (the
+geometry) and the head to supply what differs (the look); the alignment term pulls the two
+posterior means together directly. Both need shared poses, which one-look data cannot give.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from tem_continual.device import model_device
+from tem_continual.errors import DatasetError, TemContinualError
+from tem_continual.models.abstractor import kl_to_standard_normal, reconstruction_error
+from tem_continual.models.base import to_float
+from tem_continual.models.tem import TEM
+from tem_continual.protocol import Phase1Config
+from tem_continual.training.loop import History, LossFn, train
+
+__all__ = ["family_loss_fn", "family_parameters", "train_family_phase1"]
+
+
+def family_parameters(model: TEM) -> list[torch.nn.Parameter]:
+    """What phase I over a family trains: the look conditioner and f_S, g_S."""
+    if model.core.looks is None:
+        raise TemContinualError("phase I over a family needs model.look_dim > 0")
+    return [
+        *model.core.looks.parameters(),
+        *model.core.encoder.parameters(),
+        *model.core.decoder.parameters(),
+    ]
+
+
+def family_loss_fn(model: TEM, looks: torch.Tensor, cfg: Phase1Config) -> LossFn:
+    """The minibatch loss over pose-paired frames ``looks`` (M, N, S, S, 3) uint8; sample
+    index i is pose ``i % N`` in look ``i // N``, its partner look and code frames drawn."""
+    conditioner = model.core.looks
+    assert conditioner is not None
+    m_looks, n = looks.shape[:2]
+    device = model_device(model)
+    flat = looks.flatten(0, 1)
+
+    def frames(look: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+        return to_float(flat[look * n + pose].to(device))
+
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        b = idx.shape[0]
+        pose, look = idx % n, idx // n
+        # the partner: another look when there is one (a family of one is plain phase I)
+        shift = torch.randint(1, max(2, m_looks), (b,)) if m_looks > 1 else torch.zeros_like(look)
+        other = (look + shift) % m_looks
+        x, x2 = frames(look, pose), frames(other, pose)
+        s = conditioner.look(frames(look, torch.randint(0, n, (b,))))
+        s2 = conditioner.look(frames(other, torch.randint(0, n, (b,))))
+        mean, logvar = model.core.encoder(conditioner.encode(x, s))
+        mean2, logvar2 = model.core.encoder(conditioner.encode(x2, s2))
+        z = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
+        z2 = mean2 + torch.randn_like(mean2) * (0.5 * logvar2).exp()
+        h, h2 = model.core.decoder(z), model.core.decoder(z2)
+        rec = reconstruction_error(conditioner.decode(h, s), x)
+        rec2 = reconstruction_error(conditioner.decode(h2, s2), x2)
+        kl = kl_to_standard_normal(mean, logvar).clamp(min=cfg.free_nats)
+        kl2 = kl_to_standard_normal(mean2, logvar2).clamp(min=cfg.free_nats)
+        vae = 0.5 * (rec + rec2 + cfg.kl_weight * (kl + kl2))
+        loss = vae.mean()
+        terms: dict[str, float] = {}
+        if m_looks > 1 and cfg.translate_weight > 0:
+            cross = reconstruction_error(conditioner.decode(h, s2), x2)
+            cross2 = reconstruction_error(conditioner.decode(h2, s), x)
+            translate = 0.5 * (cross + cross2).mean()
+            loss = loss + cfg.translate_weight * translate
+            terms["translate_mse"] = float(translate.detach()) / x[0].numel()
+        if m_looks > 1 and cfg.align_weight > 0:
+            align = (mean - mean2).pow(2).sum(dim=1).mean()
+            loss = loss + cfg.align_weight * align
+            terms["align"] = float(align.detach())
+        pixels = x[0].numel()
+        terms["recon_mse"] = float(0.5 * (rec + rec2).detach().mean()) / pixels
+        terms["kl"] = float(0.5 * (kl + kl2).detach().mean())
+        return loss, terms
+
+    return loss_fn
+
+
+def train_family_phase1(
+    model: TEM,
+    looks: torch.Tensor,
+    cfg: Phase1Config,
+    *,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "phase I (abstractor over the family)",
+) -> History:
+    """Phase I of a family core on pose-paired frames (M, N, S, S, 3) uint8; an epoch is one
+    pass over every (look, pose). ``model.head`` is left as it is (the caller makes the
+    source's head from the trained conditioner)."""
+    if looks.ndim != 5 or looks.shape[0] < 1 or looks.shape[1] < 1:
+        raise DatasetError(
+            f"phase I over a family: expected frames (M, N, S, S, 3), got {tuple(looks.shape)}"
+        )
+    model.train()
+    return train(
+        family_loss_fn(model, looks, cfg),
+        family_parameters(model),
+        looks.shape[0] * looks.shape[1],
+        epochs=cfg.epochs,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        schedule=cfg.schedule,
+        seed=seed,
+        model=model,
+        desc=desc,
+        progress=progress,
+    )

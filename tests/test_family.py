@@ -1,0 +1,193 @@
+"""A core over a family of random looks (issue 12): the draw, pose-paired replays, the
+look-conditioned head, phase I over the family, zero-shot adaptation and a run end to end."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tem_continual import HeadStore, load_protocol
+from tem_continual.cli import main
+from tem_continual.data import collect_transitions, episode_bounds, replay_transitions
+from tem_continual.envs import make_env
+from tem_continual.envs.looks import UNSEEN_STREAM, draw_looks, texture_slots
+from tem_continual.envs.pwad import flat_names, wall_texture_names
+from tem_continual.errors import ProtocolError, TemContinualError
+from tem_continual.models.base import to_float
+from tem_continual.models.tem import TEM
+from tem_continual.protocol import EnvSpec, ExploreConfig, ModelConfig, protocol_from_mapping
+from tem_continual.training.adapt import adapt
+from tem_continual.training.family import train_family_phase1
+
+HERE = Path(__file__).parent
+TINY = HERE / "protocols" / "tiny_family.yaml"
+SMALL = ModelConfig(
+    latent_dim=8,
+    head_channels=4,
+    core_channels=[8, 16],
+    predictor_hidden=16,
+    predictor_factors=16,
+    look_dim=6,
+)
+
+
+def test_a_family_is_reproducible_and_each_slot_gets_a_name_of_its_kind() -> None:
+    looks = draw_looks("my_way_home", 5, seed=3, light=(100, 140))
+    assert looks == draw_looks("my_way_home", 5, seed=3, light=(100, 140))
+    assert looks[:3] == draw_looks("my_way_home", 3, seed=3, light=(100, 140))
+    assert looks != draw_looks("my_way_home", 5, seed=4, light=(100, 140))
+    unseen = draw_looks("my_way_home", 5, seed=3, light=(100, 140), stream=UNSEEN_STREAM)
+    assert not set(map(repr, unseen)) & set(map(repr, looks))
+    slots = texture_slots("my_way_home")
+    assert slots["FLAT1_1"] == "flat" and slots["BIGBRIK1"] == "wall"
+    for look in looks:
+        assert 100 <= look.light <= 140
+        assert set(look.textures) == set(slots)
+        for slot, name in look.textures.items():
+            assert name in (flat_names() if slots[slot] == "flat" else wall_texture_names())
+
+
+def test_a_drawn_look_renders_the_same_place_in_other_colours() -> None:
+    spec = EnvSpec(name="source", frame_size=32)
+    look = replace(spec, name="look", appearance=draw_looks("my_way_home", 2, seed=0)[1])
+    frames = []
+    for s in (spec, look):
+        env = make_env(s, seed=5)
+        try:
+            obs, info = env.reset(seed=5)
+            frames.append((obs, info["pose"]))
+        finally:
+            env.close()
+    (a, pose_a), (b, pose_b) = frames
+    assert pose_a == pose_b
+    assert (a.astype(int) - b.astype(int)).__abs__().mean() > 5  # another look, not the same
+
+
+def test_replayed_transitions_follow_the_source_poses_in_another_look() -> None:
+    spec = EnvSpec(name="source", frame_size=32)
+    source = collect_transitions(spec, 40, 3, ExploreConfig(episode_steps=16), progress=False)
+    assert [b - a for a, b in episode_bounds(source)] == [16, 16, 8]
+    look = replace(spec, name="look", appearance=draw_looks("my_way_home", 2, seed=1)[1])
+    replayed = replay_transitions(look, source, 30)
+    assert len(replayed) == 30
+    assert torch.equal(replayed.actions, source.actions[:30])
+    assert torch.allclose(replayed.poses, source.poses[:30], atol=1e-3)
+    assert not torch.equal(replayed.obs, source.obs[:30])
+
+
+def test_a_look_head_is_a_plain_head_equal_to_the_conditioned_one() -> None:
+    torch.manual_seed(0)
+    model = TEM.build(SMALL, 3, 32)
+    looks = model.core.looks
+    assert looks is not None
+    torch.nn.init.normal_(looks.film.weight, std=0.5)
+    torch.nn.init.normal_(looks.film.bias, std=0.5)
+    o = torch.rand(4, 3, 32, 32)
+    s = looks.look(o[:1])
+    head = model.look_head(o[:1])
+    conditioned = looks.decode(looks.encode(o, s.expand(4, -1)), s.expand(4, -1))
+    plain = head.decoder(head.encoder(o))
+    assert torch.allclose(conditioned, plain, atol=1e-5)
+    assert sorted(head.state_dict()) == sorted(model.head.state_dict())
+
+
+def test_family_phase_one_trains_and_zero_shot_makes_a_head_without_training() -> None:
+    torch.manual_seed(0)
+    model = TEM.build(SMALL, 3, 32)
+    p = load_protocol(TINY)
+    frames = torch.randint(0, 256, (3, 24, 32, 32, 3), dtype=torch.uint8)
+    history = train_family_phase1(model, frames, p.training.phase1, seed=0, progress=False)
+    assert {"recon_mse", "translate_mse", "align", "kl"} <= set(history.epochs[-1])
+    model.eval()
+    result = adapt(model, frames[0], frames[1, :1], p.adapt)
+    assert result.method == "zero-shot" and result.history.samples == 0
+    expected = model.look_head(to_float(frames[1, :1]))
+    for name, value in expected.state_dict().items():
+        assert torch.equal(result.head.state_dict()[name], value)
+
+
+def test_zero_shot_needs_a_look_conditioned_core() -> None:
+    plain = TEM.build(replace(SMALL, look_dim=0), 3, 32)
+    with pytest.raises(TemContinualError, match="look_dim"):
+        plain.look_head(torch.rand(1, 3, 32, 32))
+    raw = json.loads(json.dumps(_tiny_mapping()))
+    raw["model"]["look_dim"] = 0
+    with pytest.raises(ProtocolError, match="zero-shot needs a look-conditioned core"):
+        protocol_from_mapping(raw, "tiny_family.yaml")
+
+
+def _tiny_mapping() -> dict:
+    import yaml
+
+    return yaml.safe_load(TINY.read_text())
+
+
+def test_only_the_source_has_a_family() -> None:
+    raw = _tiny_mapping()
+    raw["sequence"][1]["family"] = {"looks": 2}
+    with pytest.raises(ProtocolError, match=r"sequence\[1\]\.family: only the source"):
+        protocol_from_mapping(raw, "tiny_family.yaml")
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    family=st.one_of(
+        st.none(),
+        st.integers(-3, 3),
+        st.dictionaries(
+            st.sampled_from(["looks", "seed", "light", "transitions", "colour"]),
+            st.one_of(
+                st.integers(-5, 300),
+                st.lists(st.integers(-5, 300), max_size=3),
+                st.text(max_size=4),
+                st.none(),
+            ),
+            max_size=4,
+        ),
+    )
+)
+def test_any_family_section_loads_or_fails_with_a_message(family) -> None:
+    raw = _tiny_mapping()
+    raw["sequence"][0]["family"] = family
+    try:
+        p = protocol_from_mapping(raw, "tiny_family.yaml")
+    except ProtocolError as exc:
+        assert "tiny_family.yaml" in str(exc) and "family" in str(exc)
+        return
+    if family is not None:
+        assert p.family is not None and p.family.light[0] <= p.family.light[1]
+
+
+@pytest.mark.slow
+def test_a_family_run_stores_the_family_heads_and_scores_unseen_looks(tmp_path: Path) -> None:
+    store, out = tmp_path / "store", tmp_path / "out"
+    result = CliRunner().invoke(
+        main, ["run", str(TINY), "--store", str(store), "--out", str(out), "--quiet"]
+    )
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["forgetting"]["tem"] == {"source": 0.0, "target1": 0.0}
+    assert all(report["bit_identical"]["tem"].values())
+    assert report["adaptation"]["method"] == "zero-shot"
+    assert sorted(report["unseen"]) == ["unseen00", "unseen01"]
+    for look in report["unseen"].values():
+        assert len(look["kstep"]["tem"]) == 3 and look["method"] == "zero-shot"
+        assert look["tem_to_copy_last"] > 0
+    assert "Looks nobody trained on" in (out / "report.md").read_text()
+    with HeadStore(store) as s:
+        names = {e.name for e in s.list()}
+        assert {"source", "target1", "source.look01", "source.look02"} <= names
+        family_head = s.load("source.look01")
+        assert family_head.core.looks is not None
+    again = CliRunner().invoke(
+        main, ["run", str(TINY), "--store", str(store), "--out", str(out), "--quiet"]
+    )
+    assert again.exit_code == 0, again.output
+    assert json.loads((out / "report.json").read_text())["unseen"] == report["unseen"]
