@@ -168,6 +168,14 @@ class Phase1Config:
     schedule: Schedule = field("onecycle")
     kl_weight: float = field(0.1, min=0.0, help="weight of the KL term of eq. 4")
     free_nats: float = field(0.0, min=0.0, help="per-image KL floor below which KL is not pushed")
+    family_epochs: int = field(
+        6,
+        min=0,
+        limit=10_000,
+        help="family cores: passes over the family's (look, pose) pairs after `epochs` on the "
+        "source alone (which gives a latent the family pass starts from; from scratch the "
+        "family pass stalls at each look's mean image)",
+    )
     translate_weight: float = field(
         1.0,
         min=0.0,

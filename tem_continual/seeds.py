@@ -27,6 +27,7 @@ STREAMS: dict[str, int] = {
     "tem_init": 10,  # TEM's initial weights
     "phase1": 11,  # phase I: batches and the reparameterisation noise
     "phase2": 12,  # phase II: batches
+    "phase1_family": 16,  # phase I's pass over a family of looks: batches, partners, noise
     "adapt": 13,  # a target's head (``step``)
     "adversarial_init": 14,  # the discriminators of ``adapt.method: adversarial``
     "adversarial_batches": 15,  # their augmented target batches
@@ -36,6 +37,8 @@ STREAMS: dict[str, int] = {
     "oh_budget": 23,  # the adaptation sweep's Oh model fine-tuned on ``budget`` transitions
     "curriculum_stage": 24,  # stage ``stage`` of an Oh curriculum
     "alignment": 30,  # the chance permutation of the alignment diagnostic
+    "family_look": 40,  # look ``look`` of a family drawn with the family's seed
+    "unseen_look": 41,  # look ``look`` of evaluation.unseen_looks (never a family's)
 }
 
 

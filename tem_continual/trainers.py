@@ -8,6 +8,8 @@ uninterrupted one would.
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from tem_continual.data import Transitions, observations
@@ -20,7 +22,7 @@ from tem_continual.protocol import Protocol
 from tem_continual.seeds import seed_for, seed_torch
 from tem_continual.training.adapt import Adaptation, adapt
 from tem_continual.training.baseline import finetune, train_oh
-from tem_continual.training.family import train_family_phase1
+from tem_continual.training.family import start_family, train_family_phase1
 from tem_continual.training.phases import train_phase1, train_phase2
 
 #: Frames whose mean look vector makes a family look's stored head (its first ones).
@@ -44,18 +46,23 @@ class TEMTrainer:
         seed_torch(seed_for("tem_init", p.seed))
         model = TEM.build(p.model, len(ACTIONS), p.data.frame_size).to(resolve_device(p.device))
         phase1, phase2 = seed_for("phase1", p.seed), seed_for("phase2", p.seed)
-        if p.model.look_dim:
+        train_phase1(model, observations, p.training.phase1, seed=phase1, progress=self.progress)
+        if model.core.looks is not None:
             frames = looks if looks is not None else torch.as_tensor(observations)[None]
+            start_family(model)
+            family_cfg = dataclasses.replace(
+                p.training.phase1, epochs=p.training.phase1.family_epochs
+            )
             train_family_phase1(
-                model, frames, p.training.phase1, seed=phase1, progress=self.progress
+                model,
+                frames,
+                family_cfg,
+                seed=seed_for("phase1_family", p.seed),
+                progress=self.progress,
             )
             device = next(model.parameters()).device
             source = torch.as_tensor(observations)[:LOOK_FRAMES].to(device)
             model.head = model.look_head(to_float(source))
-        else:
-            train_phase1(
-                model, observations, p.training.phase1, seed=phase1, progress=self.progress
-            )
         train_phase2(
             model,
             transitions,

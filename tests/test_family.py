@@ -24,7 +24,7 @@ from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import EnvSpec, ExploreConfig, ModelConfig, protocol_from_mapping
 from tem_continual.training.adapt import adapt
-from tem_continual.training.family import train_family_phase1
+from tem_continual.training.family import start_family, train_family_phase1
 
 HERE = Path(__file__).parent
 TINY = HERE / "protocols" / "tiny_family.yaml"
@@ -96,6 +96,15 @@ def test_a_look_head_is_a_plain_head_equal_to_the_conditioned_one() -> None:
     plain = head.decoder(head.encoder(o))
     assert torch.allclose(conditioned, plain, atol=1e-5)
     assert sorted(head.state_dict()) == sorted(model.head.state_dict())
+
+
+def test_the_family_pass_starts_from_the_source_head() -> None:
+    torch.manual_seed(0)
+    model = TEM.build(SMALL, 3, 32)
+    start_family(model)
+    head = model.look_head(torch.rand(1, 3, 32, 32))
+    for name, value in model.head.state_dict().items():
+        assert torch.equal(head.state_dict()[name], value), name
 
 
 def test_family_phase_one_trains_and_zero_shot_makes_a_head_without_training() -> None:

@@ -51,14 +51,25 @@ def envs() -> None:
     default=None,
     help="Start seed of the shared sequence [default: the protocol's seed].",
 )
-def show(protocol: str, out: str, steps: int, frames: int, seed: int | None) -> None:
+@click.option(
+    "--looks",
+    type=click.IntRange(0, 64),
+    default=4,
+    show_default=True,
+    help="Drawn looks shown: the first of the source's family and of evaluation.unseen_looks.",
+)
+def show(protocol: str, out: str, steps: int, frames: int, seed: int | None, looks: int) -> None:
     """Draw every environment: its map from above, its first observation and a few frames of
-    one action sequence shared by all (same poses, different looks)."""
+    one action sequence shared by all (same poses, different looks); with a family, a sample
+    of its drawn looks and of the unseen ones."""
     from tem_continual.evaluation.family_figure import draw_family  # matplotlib: load on use
 
     proto = _checked(protocol)
-    path = draw_family(proto, Path(out), steps=steps, frames=frames, seed=seed)
-    click.echo(f"wrote {path} ({len(proto.sequence)} environments, {steps} shared steps)")
+    path = draw_family(proto, Path(out), steps=steps, frames=frames, seed=seed, looks=looks)
+    click.echo(
+        f"wrote {path} ({len(proto.sequence)} environments, up to {looks} drawn looks of the "
+        f"family and of the unseen, {steps} shared steps)"
+    )
 
 
 @click.command()

@@ -16,6 +16,7 @@ from tem_continual.envs.pwad import flat_names, scenario_map, wall_texture_names
 from tem_continual.envs.textmap import _TEXTURE_RE
 from tem_continual.errors import EnvironmentSpecError
 from tem_continual.protocol import Appearance
+from tem_continual.seeds import seed_for
 
 __all__ = ["FAMILY_STREAM", "UNSEEN_STREAM", "draw_look", "draw_looks", "texture_slots"]
 
@@ -61,8 +62,8 @@ def draw_look(
     return Appearance(textures=textures, light=int(rng.integers(lo, hi + 1)))
 
 
-#: Stream tags: a family's looks and the unseen looks drawn beside it never share a draw.
-FAMILY_STREAM, UNSEEN_STREAM = 7, 8
+#: Named seed streams (seeds.py): a family's looks and the unseen looks never share a draw.
+FAMILY_STREAM, UNSEEN_STREAM = "family_look", "unseen_look"
 
 
 def draw_looks(
@@ -70,11 +71,11 @@ def draw_looks(
     count: int,
     seed: int,
     light: tuple[int, int] = (120, 255),
-    stream: int = FAMILY_STREAM,
+    stream: str = FAMILY_STREAM,
 ) -> list[Appearance]:
-    """``count`` looks, look i drawn from its own stream ``(stream, seed, i)`` (so a family of
+    """``count`` looks, look i drawn from ``seed_for(stream, seed, look=i)`` (so a family of
     M looks is the first M looks of a larger one with the same seed)."""
     return [
-        draw_look(scenario, np.random.default_rng(np.random.SeedSequence([stream, seed, i])), light)
+        draw_look(scenario, np.random.default_rng(seed_for(stream, seed, look=i)), light)
         for i in range(count)
     ]

@@ -104,9 +104,15 @@ def _draw_map(ax: Any, spec: EnvSpec, poses: np.ndarray) -> None:
 
 
 def draw_family(
-    proto: Protocol, out: Path, steps: int = 10, frames: int = 5, seed: int | None = None
+    proto: Protocol,
+    out: Path,
+    steps: int = 10,
+    frames: int = 5,
+    seed: int | None = None,
+    looks: int = 4,
 ) -> Path:
-    """Write the family picture: one row per environment (map, first observation, frames)."""
+    """Write the family picture: one row per environment (map, first observation, frames),
+    then up to ``looks`` of the source's drawn family looks and of the unseen looks."""
     from matplotlib.figure import Figure
 
     from tem_continual.data import replay
@@ -116,12 +122,15 @@ def draw_family(
         seed = _open_view_seed(proto.source, proto.seed)
     seeds, actions = _shared_sequence(proto, steps, seed)
     shown = sorted({round(float(t)) for t in np.linspace(1, steps, frames)})
-    rows = len(proto.sequence)
+    from tem_continual.family import family_looks, unseen_looks
+
+    specs = [*proto.sequence, *family_looks(proto)[:looks], *unseen_looks(proto)[:looks]]
+    rows = len(specs)
     cols = 2 + len(shown)
     fig = Figure(figsize=(2.1 * cols + 1.5, 2.2 * rows + 0.6))
     widths = [2.2, 1.9] + [1.0] * len(shown)
     grid = fig.add_gridspec(rows, cols, width_ratios=widths, wspace=0.06, hspace=0.16)
-    for r, spec in enumerate(proto.sequence):
+    for r, spec in enumerate(specs):
         traj = replay(spec, seeds, actions)
         poses = traj.poses[0].numpy()
         ax = fig.add_subplot(grid[r, 0])

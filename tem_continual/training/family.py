@@ -27,7 +27,7 @@ from tem_continual.models.tem import TEM
 from tem_continual.protocol import Phase1Config
 from tem_continual.training.loop import History, LossFn, train
 
-__all__ = ["family_loss_fn", "family_parameters", "train_family_phase1"]
+__all__ = ["family_loss_fn", "family_parameters", "start_family", "train_family_phase1"]
 
 
 def family_parameters(model: TEM) -> list[torch.nn.Parameter]:
@@ -39,6 +39,19 @@ def family_parameters(model: TEM) -> list[torch.nn.Parameter]:
         *model.core.encoder.parameters(),
         *model.core.decoder.parameters(),
     ]
+
+
+@torch.no_grad()
+def start_family(model: TEM) -> None:
+    """Start the family pass from the source's abstractor: the template head becomes Θ_X
+    (and every look starts as the source, FiLM being zero), so the latent the source pass
+    learnt is there from the first step. Trained from scratch, the pass stalls where each
+    look's head paints that look's mean image and z carries nothing (measured: KL to 0)."""
+    looks = model.core.looks
+    if looks is None:
+        raise TemContinualError("start_family: the core has no look conditioner")
+    looks.template_encoder.load_state_dict(model.head.encoder.state_dict())
+    looks.template_decoder.load_state_dict(model.head.decoder.state_dict())
 
 
 def family_loss_fn(model: TEM, looks: torch.Tensor, cfg: Phase1Config) -> LossFn:

@@ -17,7 +17,7 @@ data:
   explore: {episode_steps: 32}
 model: {latent_dim: 8, head_channels: 4, core_channels: [8, 16], predictor_hidden: 16, predictor_factors: 16, look_dim: 6}
 training:
-  phase1: {epochs: 1, batch_size: 16}
+  phase1: {epochs: 1, batch_size: 16, family_epochs: 1}
   phase2: {epochs: 1, batch_size: 16}
 baseline:
   channels: [8, 8]
