@@ -2,8 +2,9 @@
 
 For each M (``--looks 1,4,16,64``) and seed (``--seeds 0,1,2``), the protocol's core is trained
 over a family of M looks (look 0 the source's, the rest drawn with the seed; each drawn look
-gets ``--per-look`` of the source's transitions replayed in it, pose-paired), phase I running
-``--images`` images whatever M, so a bigger family is not more optimisation. Then every
+gets ``--per-look`` of the source's transitions replayed in it, pose-paired), the family pass
+of phase I running ``--images`` (look, pose) samples whatever M, so a bigger family is not more
+optimisation (the source pass before it is the protocol's). Then every
 evaluation look, the protocol's targets and ``--unseen`` looks drawn from a stream no family
 uses (the same looks for every M and seed), gets its head with no gradient step from its first
 observation (``adapt.method: zero-shot`` on a look-conditioned core; the source head on a plain
@@ -70,7 +71,7 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
     per_look = args.per_look
     fam = FamilyConfig(looks=looks, seed=seed, light=list(args.light), transitions=per_look)
     epochs = max(1, round(args.images / (looks * per_look)))
-    phase1 = dataclasses.replace(p.training.phase1, epochs=epochs)
+    phase1 = dataclasses.replace(p.training.phase1, family_epochs=epochs)
     training = dataclasses.replace(p.training, phase1=phase1)
     model = dataclasses.replace(p.model, look_dim=p.model.look_dim or 32)
     return dataclasses.replace(
