@@ -264,7 +264,10 @@ def plot(figures: dict, path: Path) -> None:
     ms = sorted(int(m) for m in figures)
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     panels = (
-        ("TEM / copy-last (mean K-step)", ("to_copy_last", "to_oh_unadapted", "to_oh_full")),
+        (
+            "TEM's mean K-step error / a reference",
+            ("to_copy_last", "to_oh_unadapted", "to_oh_full"),
+        ),
         ("latent alignment / chance", ("alignment",)),
         ("pose retrieval", ("retrieval",)),
     )
@@ -281,6 +284,7 @@ def plot(figures: dict, path: Path) -> None:
                 ax.fill_between(ms, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         if len(keys) > 1:
             ax.axhline(1.0, color="grey", lw=0.8)
+            ax.set_yscale("log")
         ax.set_xscale("log", base=2)
         ax.set_xlabel("looks in the family (M)")
         ax.set_title(title)

@@ -309,7 +309,7 @@ class ContinualRunner:
                 obs = looks.flatten(0, 1)
             model = self.tem_trainer.train_source(obs, transitions, looks)
             seconds["tem_source"] = round(time.perf_counter() - t, 3)
-            core_id = self.store.save_core(model, key=key)
+            core_id = self.store.save_core(model, key=key, tags=self.core_provenance())
             version = self.store.save_head(
                 name,
                 model,
@@ -330,6 +330,15 @@ class ContinualRunner:
             tem_reused=reused,
             seconds=seconds,
         )
+
+    def core_provenance(self) -> JsonObject:
+        """What the core was trained over, kept in its tags: the family (seed, M, light, the
+        drawn looks' appearances) or the source look alone."""
+        fam = self.protocol.family
+        if fam is None:
+            return {"family": None}
+        looks = {n: to_mapping(self.family.spec(n).appearance) for n in self.family.look_names}
+        return {"family": {**to_mapping(fam), "drawn_looks": looks}}
 
     def store_family_heads(self, model: TEM, core_id: str, looks: Any) -> None:
         """A family core's own looks, each stored as a version of its look: the head the core

@@ -195,6 +195,9 @@ def test_a_family_run_stores_the_family_heads_and_scores_unseen_looks(tmp_path: 
         assert {"source", "target1", "source.look01", "source.look02"} <= names
         family_head = s.load("source.look01")
         assert family_head.core.looks is not None
+        (core,) = s.list_cores()
+        assert core.tags["family"]["looks"] == 3 and core.tags["family"]["seed"] == 0
+        assert sorted(core.tags["family"]["drawn_looks"]) == ["source.look01", "source.look02"]
     again = CliRunner().invoke(
         main, ["run", str(TINY), "--store", str(store), "--out", str(out), "--quiet"]
     )
