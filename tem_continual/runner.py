@@ -141,6 +141,17 @@ def run_piece(context: RunContext, piece: str, args: tuple[Any, ...], item: int)
         runner.store.close()
 
 
+def run_seed(context: RunContext) -> JsonObject:
+    """One seed's whole run in this process, its report written into its own folder and
+    returned as JSON: the piece a protocol's ``seeds:`` fan out to when the executor runs
+    pieces elsewhere (each seed then runs serially inside its task)."""
+    runner = context.runner()
+    try:
+        return to_json(runner.write_report(runner.run()))
+    finally:
+        runner.store.close()
+
+
 class ContinualRunner:
     """Algorithm 2 over ``protocol.sequence``, with its collaborators handed in.
 

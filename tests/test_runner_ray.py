@@ -72,3 +72,58 @@ def test_a_serial_run_needs_no_context_but_another_executor_does(tmp_path: Path)
             tmp_path / "out",
             executor=Elsewhere(),
         )
+
+
+def test_seeds_as_ray_tasks_give_the_serial_reports(tmp_path: Path) -> None:
+    """``seeds:`` with --executor ray: each seed's whole run is one task (one thread), and
+    every seed's report is the one a serial run at one thread writes."""
+    pytest.importorskip("ray")
+    import torch
+    from click.testing import CliRunner
+
+    from tem_continual.cli import main
+
+    multi = tmp_path / "seeds.yaml"
+    multi.write_text(TINY.read_text().replace("seed: 0", "seed: 0\nseeds: [0, 1]"))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as inside a task of num_cpus=1
+    try:
+        serial = CliRunner().invoke(
+            main,
+            [
+                "run",
+                str(multi),
+                "--store",
+                str(tmp_path / "s1"),
+                "--out",
+                str(tmp_path / "serial"),
+                "--quiet",
+            ],
+        )
+    finally:
+        torch.set_num_threads(threads)
+    assert serial.exit_code == 0, serial.output
+    through_ray = CliRunner().invoke(
+        main,
+        [
+            "run",
+            str(multi),
+            "--store",
+            str(tmp_path / "s2"),
+            "--out",
+            str(tmp_path / "ray"),
+            "--quiet",
+            "--executor",
+            "ray",
+        ],
+    )
+    assert through_ray.exit_code == 0, through_ray.output
+    for seed in (0, 1):
+        a = json.loads((tmp_path / "serial" / f"seed-{seed}" / "report.json").read_text())
+        b = json.loads((tmp_path / "ray" / f"seed-{seed}" / "report.json").read_text())
+        a.pop("seconds"), b.pop("seconds")
+        assert a == b, seed
+    summary = json.loads((tmp_path / "ray" / "report.json").read_text())
+    assert summary["seeds"] == [0, 1]
+    with HeadStore(tmp_path / "s2") as store:
+        assert store.verify() == []

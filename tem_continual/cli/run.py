@@ -151,7 +151,26 @@ def register(main: click.Group) -> None:
         blobs = str(Path(blob_dir).resolve()) if blob_dir else None
         seeds = p.all_seeds
         reports = {}
-        for seed in seeds:
+        if len(seeds) > 1 and executor.name != "serial":
+            # each seed is one task; inside it the run's pieces run serially
+            from tem_continual.evaluation.records import Report, from_json
+            from tem_continual.runner import run_seed
+
+            contexts = [
+                RunContext(p.for_seed(s), where, blobs, str((out / f"seed-{s}").resolve()))
+                for s in seeds
+            ]
+            click.echo(f"{len(seeds)} seeds as {executor.name} tasks: {out}/seed-*/", err=True)
+            for seed, data in zip(
+                seeds, executor.map(run_seed, contexts, num_cpus=1, name="seed"), strict=True
+            ):
+                reports[seed] = from_json(Report, data, f"seed {seed}'s report")
+                for line in _summary(reports[seed]):
+                    click.echo(line)
+            seeds_left: tuple[int, ...] = ()
+        else:
+            seeds_left = seeds
+        for seed in seeds_left:
             ps = p.for_seed(seed) if len(seeds) > 1 else p
             folder = out / f"seed-{seed}" if len(seeds) > 1 else out
             if len(seeds) > 1:
