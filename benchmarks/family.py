@@ -71,7 +71,7 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
     per_look = args.per_look
     fam = FamilyConfig(looks=looks, seed=seed, light=list(args.light), transitions=per_look)
     epochs = max(1, round(args.images / (looks * per_look)))
-    phase1 = dataclasses.replace(p.training.phase1, family_epochs=epochs)
+    phase1 = dataclasses.replace(p.training.phase1, family_epochs=epochs, family_start=args.start)
     training = dataclasses.replace(p.training, phase1=phase1)
     model = dataclasses.replace(p.model, look_dim=p.model.look_dim or 32)
     return dataclasses.replace(
@@ -191,6 +191,7 @@ def run_cell(
             row["oh_full"] = score(
                 oh_full(p, spec, index, out, seed), test.frames, test.actions
             ).mean_kstep
+        row.update(latent_use(tem, test.frames))
         paired = replay(p.source, list(test.seeds), test.actions)
         a = alignment(model, tem, paired.frames, test.frames, seed=seed)
         row["latent"] = a["latent"] / max(a["latent_chance"], 1e-12)
@@ -204,6 +205,21 @@ def run_cell(
             flush=True,
         )
     rows.add(key, cell)
+
+
+@torch.no_grad()
+def latent_use(model: TEM, frames: torch.Tensor) -> dict[str, float]:
+    """Does the look's head use the latent? The spread of its posterior means over the test
+    frames, its reconstruction error and that of the frames' mean image (a head that ignores
+    z can do no better than the latter)."""
+    x = _float(torch.as_tensor(frames).flatten(0, 1))
+    mean = model.encode(x)
+    recon = float((model.decode(mean) - x).pow(2).mean())
+    return {
+        "z_std": float(mean.std(dim=0).mean()),
+        "recon": recon,
+        "mean_image": float((x.mean(dim=0, keepdim=True) - x).pow(2).mean()),
+    }
 
 
 def _float(frames: torch.Tensor) -> torch.Tensor:
@@ -237,6 +253,12 @@ def summary(rows: Rows, looks: list[int], seeds: list[int], targets: list[str]) 
                     "below_oh_unadapted": float(np.mean([r < 1 for r in ratio_oh])),
                     "alignment": float(np.mean([e["latent"] for e in envs])),
                     "retrieval": float(np.mean([e["retrieval"] for e in envs])),
+                    "z_std": float(np.mean([e.get("z_std", np.nan) for e in envs])),
+                    "recon_to_mean_image": float(
+                        np.mean(
+                            [e.get("recon", np.nan) / e.get("mean_image", np.nan) for e in envs]
+                        )
+                    ),
                 }
                 if all("oh_full" in e for e in envs):
                     values["to_oh_full"] = float(np.mean([e["tem"] / e["oh_full"] for e in envs]))
@@ -304,6 +326,12 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=24_000, help="phase I images, any M")
     ap.add_argument("--light", default="120,255")
     ap.add_argument("--oh-full", action="store_true", help="also train Oh on each look")
+    ap.add_argument(
+        "--start",
+        choices=("source", "scratch"),
+        default="source",
+        help="the family pass starts from the source pass (training.phase1.family_start)",
+    )
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="runs/family-scaling")
     args = ap.parse_args()

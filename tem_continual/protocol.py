@@ -176,6 +176,11 @@ class Phase1Config:
         "source alone (which gives a latent the family pass starts from; from scratch the "
         "family pass stalls at each look's mean image)",
     )
+    family_start: Literal["source", "scratch"] = field(
+        "source",
+        help="family cores: start the family pass from the source pass's abstractor, or from "
+        "scratch (no source pass; measured to stall at each look's mean image)",
+    )
     translate_weight: float = field(
         1.0,
         min=0.0,

@@ -39,17 +39,21 @@ class TEMTrainer:
     def train_source(
         self, observations: torch.Tensor, transitions: object, looks: torch.Tensor | None = None
     ) -> TEM:
-        """Phase I then II. A look-conditioned core (``model.look_dim``) runs phase I over the
-        pose-paired frames of its family ``looks`` (M, N, S, S, 3) (the source's observations
-        alone when there is none), and its source head is the one it makes for the source."""
+        """Phase I then II. A look-conditioned core (``model.look_dim``) follows phase I on the
+        source (unless ``family_start: scratch``) with the family pass over the pose-paired
+        frames ``looks`` (M, N, S, S, 3) (the source's observations alone when there is none),
+        and its source head is the one it makes for the source's first frames."""
         p = self.protocol
         seed_torch(seed_for("tem_init", p.seed))
         model = TEM.build(p.model, len(ACTIONS), p.data.frame_size).to(resolve_device(p.device))
         phase1, phase2 = seed_for("phase1", p.seed), seed_for("phase2", p.seed)
-        train_phase1(model, observations, p.training.phase1, seed=phase1, progress=self.progress)
+        cfg1 = p.training.phase1
+        if model.core.looks is None or cfg1.family_start == "source":
+            train_phase1(model, observations, cfg1, seed=phase1, progress=self.progress)
         if model.core.looks is not None:
             frames = looks if looks is not None else torch.as_tensor(observations)[None]
-            start_family(model)
+            if cfg1.family_start == "source":
+                start_family(model)
             family_cfg = dataclasses.replace(
                 p.training.phase1, epochs=p.training.phase1.family_epochs
             )
