@@ -15,7 +15,8 @@ one) and is scored on its test trajectories:
 - latent alignment (0 = perfect, 1 = chance) and pose retrieval over pose-paired test frames;
 - the price on the source: the family core's source error against M = 1's.
 
-Finished cells are kept in ``rows.json`` under ``--out`` (models as safetensors checkpoints),
+``--budget T`` splits a fixed T frames between the M looks instead (T // M per look): the split
+of one transition budget between looks. Finished cells are kept in ``rows.json`` under ``--out`` (models as safetensors checkpoints),
 so a rerun resumes. Writes ``scaling.png`` (mean ± std over seeds) and ends with one JSON line.
 
     flock /tmp/tem-cpu.lock python benchmarks/family.py protocols/quick-family.yaml \\
@@ -68,7 +69,7 @@ def matmul_gflops(n: int = 1024, repeats: int = 8) -> float:
 
 def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace) -> Protocol:
     """The protocol for one cell: its seed, a family of ``looks`` and phase I's image budget."""
-    per_look = args.per_look
+    per_look = args.budget // looks if args.budget else args.per_look
     fam = FamilyConfig(looks=looks, seed=seed, light=list(args.light), transitions=per_look)
     epochs = max(1, round(args.images / (looks * per_look)))
     phase1 = dataclasses.replace(p.training.phase1, family_epochs=epochs, family_start=args.start)
@@ -323,6 +324,13 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--unseen", type=int, default=8, help="looks nobody trained on")
     ap.add_argument("--per-look", type=int, default=500, help="transitions per look")
+    ap.add_argument(
+        "--budget",
+        type=int,
+        default=0,
+        help="split this many frames between the M looks (per look: budget // M) instead of "
+        "--per-look each",
+    )
     ap.add_argument("--images", type=int, default=24_000, help="phase I images, any M")
     ap.add_argument("--light", default="120,255")
     ap.add_argument("--oh-full", action="store_true", help="also train Oh on each look")

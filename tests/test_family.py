@@ -203,3 +203,38 @@ def test_a_family_run_stores_the_family_heads_and_scores_unseen_looks(tmp_path: 
     )
     assert again.exit_code == 0, again.output
     assert json.loads((out / "report.json").read_text())["unseen"] == report["unseen"]
+
+
+@pytest.mark.slow
+def test_the_scaling_benchmark_ends_with_its_figures(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    root = HERE.parent
+    cmd = [
+        sys.executable,
+        str(root / "benchmarks" / "family.py"),
+        str(TINY),
+        "--looks",
+        "1,2",
+        "--seeds",
+        "0",
+        "--unseen",
+        "1",
+        "--per-look",
+        "16",
+        "--images",
+        "32",
+        "--out",
+        str(tmp_path),
+    ]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    figures = json.loads(done.stdout.strip().splitlines()[-1])
+    assert figures["benchmark"] == "family" and figures["looks"] == [1, 2]
+    for m in ("1", "2"):
+        row = figures["figures"][m]
+        assert {"unseen_to_copy_last", "targets_to_copy_last", "source", "unseen_z_std"} <= set(row)
+    assert (tmp_path / "scaling.png").stat().st_size > 0
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=root)
+    assert json.loads(again.stdout.strip().splitlines()[-1])["figures"] == figures["figures"]
