@@ -16,8 +16,10 @@ one) and is scored on its test trajectories:
 - the price on the source: the family core's source error against M = 1's.
 
 ``--budget T`` splits a fixed T frames between the M looks instead (T // M per look): the split
-of one transition budget between looks. Finished cells are kept in ``rows.json`` under ``--out`` (models as safetensors checkpoints),
-so a rerun resumes. Writes ``scaling.png`` (mean ± std over seeds) and ends with one JSON line.
+of one transition budget between looks. ``--align``, ``--align-weight``, ``--translate-weight``
+and ``--start`` change the family pass (training.phase1's keys of those names). Finished cells
+are kept in ``rows.json`` under ``--out`` (models as safetensors checkpoints), so a rerun
+resumes. Writes ``scaling.png`` (mean ± std over seeds) and ends with one JSON line.
 
     flock /tmp/tem-cpu.lock python benchmarks/family.py protocols/quick-family.yaml \\
         --looks 1,4,16,64 --seeds 0,1,2 --unseen 8 --out /root/tem-runs/family-scaling
@@ -72,7 +74,18 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
     per_look = args.budget // looks if args.budget else args.per_look
     fam = FamilyConfig(looks=looks, seed=seed, light=list(args.light), transitions=per_look)
     epochs = max(1, round(args.images / (looks * per_look)))
-    phase1 = dataclasses.replace(p.training.phase1, family_epochs=epochs, family_start=args.start)
+    phase1 = dataclasses.replace(
+        p.training.phase1,
+        family_epochs=epochs,
+        family_start=args.start,
+        align=args.align or p.training.phase1.align,
+        align_weight=p.training.phase1.align_weight
+        if args.align_weight is None
+        else args.align_weight,
+        translate_weight=p.training.phase1.translate_weight
+        if args.translate_weight is None
+        else args.translate_weight,
+    )
     training = dataclasses.replace(p.training, phase1=phase1)
     model = dataclasses.replace(p.model, look_dim=p.model.look_dim or 32)
     return dataclasses.replace(

@@ -190,8 +190,13 @@ class Phase1Config:
     align_weight: float = field(
         1.0,
         min=0.0,
-        help="family cores: weight of the squared distance between two looks' latent means "
-        "of one pose",
+        help="family cores: weight of the alignment term between two looks' latent means of "
+        "one pose",
+    )
+    align: Literal["mse", "contrastive"] = field(
+        "mse",
+        help="family cores: the alignment term: mse (their squared distance) or contrastive "
+        "(InfoNCE: nearer than the batch's other poses, both ways)",
     )
 
 

@@ -8,16 +8,18 @@ vector cannot carry the pose, and one frame is what a new look will give at test
     s_m = E(x_m(q)),  z_m ~ F_m(x_m(p)),  z_m' ~ F_m'(x_m'(p))
     L = Σ_{m, m'} [ ||G_m(z_m) - x_m(p)||² + w_KL KL_m ]                       (eq. 4, per look)
         + w_T [ ||G_m'(z_m) - x_m'(p)||² + ||G_m(z_m') - x_m(p)||² ] / 2       (translation)
-        + w_A ||μ_m - μ_m'||²                                                 (alignment)
+        + w_A ||μ_m - μ_m'||²   (or w_A InfoNCE(μ_m, μ_m'), ``align: contrastive``)  (alignment)
 
 The translation term asks the shared latent to hold what two looks of one pose share (the
 geometry) and the head to supply what differs (the look); the alignment term pulls the two
-posterior means together directly. Both need shared poses, which one-look data cannot give.
+posterior means of one pose together (``contrastive`` also pushes the batch's other poses away).
+Both need shared poses, which one-look data cannot give.
 """
 
 from __future__ import annotations
 
 import torch
+from torch.nn import functional as F
 
 from tem_continual.device import model_device
 from tem_continual.errors import DatasetError, TemContinualError
@@ -27,7 +29,13 @@ from tem_continual.models.tem import TEM
 from tem_continual.protocol import Phase1Config
 from tem_continual.training.loop import History, LossFn, train
 
-__all__ = ["family_loss_fn", "family_parameters", "start_family", "train_family_phase1"]
+__all__ = [
+    "contrastive_alignment",
+    "family_loss_fn",
+    "family_parameters",
+    "start_family",
+    "train_family_phase1",
+]
 
 
 def family_parameters(model: TEM) -> list[torch.nn.Parameter]:
@@ -52,6 +60,17 @@ def start_family(model: TEM) -> None:
         raise TemContinualError("start_family: the core has no look conditioner")
     looks.template_encoder.load_state_dict(model.head.encoder.state_dict())
     looks.template_decoder.load_state_dict(model.head.decoder.state_dict())
+
+
+def contrastive_alignment(mean: torch.Tensor, mean2: torch.Tensor) -> torch.Tensor:
+    """InfoNCE over a batch of pose pairs: sample i of look m should be nearer (in squared
+    distance, scaled by the latent size) to sample i of look m' than to any other pose of the
+    batch, both ways. A plain ||μ_m - μ_m'||² pull has the trivial minimum of one latent for
+    every frame (measured: weight 30 collapses z); the other poses push it apart."""
+    d = mean.shape[1]
+    logits = -torch.cdist(mean, mean2).pow(2) / d
+    target = torch.arange(len(mean), device=mean.device)
+    return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
 
 
 def family_loss_fn(model: TEM, looks: torch.Tensor, cfg: Phase1Config) -> LossFn:
@@ -94,7 +113,10 @@ def family_loss_fn(model: TEM, looks: torch.Tensor, cfg: Phase1Config) -> LossFn
             loss = loss + cfg.translate_weight * translate
             terms["translate_mse"] = float(translate.detach()) / x[0].numel()
         if m_looks > 1 and cfg.align_weight > 0:
-            align = (mean - mean2).pow(2).sum(dim=1).mean()
+            if cfg.align == "contrastive":
+                align = contrastive_alignment(mean, mean2)
+            else:
+                align = (mean - mean2).pow(2).sum(dim=1).mean()
             loss = loss + cfg.align_weight * align
             terms["align"] = float(align.detach())
         pixels = x[0].numel()
