@@ -40,6 +40,13 @@ def _summary(report: Report) -> list[str]:
             f"  {env:<12} TEM {m['tem']:.5f}  Oh full {m['oh_full']:.5f}  "
             f"Oh unadapted {m['oh_unadapted']:.5f}  copy-last {m['copy_last']:.5f}"
         )
+    if report.unseen:
+        rows = report.unseen.values()
+        lines.append(
+            f"looks nobody trained on: TEM below copy-last on "
+            f"{sum(u.tem_to_copy_last < 1 for u in rows)} of {len(rows)}, below the unadapted "
+            f"baseline on {sum(u.tem_to_oh_unadapted < 1 for u in rows)} of {len(rows)}"
+        )
     total = sum(report.seconds.values())
     lines.append(f"time: {total:.0f} s in all")
     return lines
