@@ -49,6 +49,9 @@ baseline:
   curriculum:
     - {steps: 1, epochs: 4, lr: 0.001, batch_size: 32, schedule: onecycle}
     - {steps: 3, epochs: 1, lr: 0.0003, batch_size: 16}
+  # the fine-tuned chain's model right after each target: one Oh training fewer per target, so
+  # the main job stays within 5 minutes on 2 cores (benchmarks/family.py trains it from scratch)
+  oh_full: finetuned
 adapt:
   method: zero-shot
   target_observations: 1
