@@ -1,4 +1,4 @@
-# protocols/quick.yaml with a core trained over a family of random looks (issue 12): the main job.
+# protocols/quick.yaml with a core trained over a family of 16 random looks (issue 12): the main job.
 # The core holds a look encoder, so each target's head is made from its first observation with no
 # gradient step (adapt.method: zero-shot); four further looks nobody trained on are scored too.
 name: quick-family
@@ -6,7 +6,7 @@ seed: 0
 scenario: my_way_home
 sequence:
   - name: source
-    family: {looks: 8, seed: 0, light: [120, 255], transitions: 500}
+    family: {looks: 16, seed: 0, light: [120, 255], transitions: 500}
   - name: target1
     appearance:
       textures: {BIGBRIK1: STONE2, BIGDOOR2: WOOD1, CEIL4_2: REDWALL1, CRATE2: PGREEN,
@@ -39,7 +39,9 @@ model:
   predictor_factors: 256
   look_dim: 32
 training:
-  phase1: {epochs: 6, batch_size: 32, lr: 0.002, kl_weight: 0.1}
+  # the source pass (6 epochs), then 3 passes over the family's 16 x 500 (look, pose) pairs: the
+  # settings of benchmarks/family.py's M = 16 (docs/results.md section 12)
+  phase1: {epochs: 6, batch_size: 32, lr: 0.002, kl_weight: 0.1, family_epochs: 3}
   phase2: {epochs: 6, batch_size: 32, lr: 0.002, beta: 0.1, unroll: 3}
 baseline:
   channels: [16, 32, 32, 32]
