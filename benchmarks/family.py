@@ -353,6 +353,9 @@ def main() -> None:
         default="source",
         help="the family pass starts from the source pass (training.phase1.family_start)",
     )
+    ap.add_argument("--align", choices=("mse", "contrastive"), default=None)
+    ap.add_argument("--align-weight", type=float, default=None)
+    ap.add_argument("--translate-weight", type=float, default=None)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="runs/family-scaling")
     args = ap.parse_args()

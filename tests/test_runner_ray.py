@@ -118,11 +118,20 @@ def test_seeds_as_ray_tasks_give_the_serial_reports(tmp_path: Path) -> None:
         ],
     )
     assert through_ray.exit_code == 0, through_ray.output
+    versions = set()
     for seed in (0, 1):
         a = json.loads((tmp_path / "serial" / f"seed-{seed}" / "report.json").read_text())
         b = json.loads((tmp_path / "ray" / f"seed-{seed}" / "report.json").read_text())
         a.pop("seconds"), b.pop("seconds")
+        # the seeds share one store and run at once, so which seed's heads are version 1 and
+        # which version 2 depends on who saved first; everything else is the serial report
+        heads_a, heads_b = a.pop("heads"), b.pop("heads")
+        assert {e: h["params"] for e, h in heads_a.items()} == {
+            e: h["params"] for e, h in heads_b.items()
+        }
+        versions |= {h["version"] for h in heads_b.values()}
         assert a == b, seed
+    assert versions == {1, 2}
     summary = json.loads((tmp_path / "ray" / "report.json").read_text())
     assert summary["seeds"] == [0, 1]
     with HeadStore(tmp_path / "s2") as store:
