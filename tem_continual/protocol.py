@@ -173,13 +173,13 @@ class Phase1Config:
         min=0,
         limit=10_000,
         help="family cores: passes over the family's (look, pose) pairs after `epochs` on the "
-        "source alone (which gives a latent the family pass starts from; from scratch the "
-        "family pass stalls at each look's mean image)",
+        "source alone (see family_start)",
     )
     family_start: Literal["source", "scratch"] = field(
         "source",
-        help="family cores: start the family pass from the source pass's abstractor, or from "
-        "scratch (no source pass; measured to stall at each look's mean image)",
+        help="family cores: start the family pass from the source pass's abstractor (a latent "
+        "that already carries the pose), or from scratch (no source pass); docs/results.md "
+        "section 12 measures both",
     )
     translate_weight: float = field(
         1.0,

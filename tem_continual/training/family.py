@@ -53,8 +53,11 @@ def family_parameters(model: TEM) -> list[torch.nn.Parameter]:
 def start_family(model: TEM) -> None:
     """Start the family pass from the source's abstractor: the template head becomes Θ_X
     (and every look starts as the source, FiLM being zero), so the latent the source pass
-    learnt is there from the first step. Trained from scratch, the pass stalls where each
-    look's head paints that look's mean image and z carries nothing (measured: KL to 0)."""
+    learnt is there from the first step. A VAE trained from scratch first sits where each
+    head paints its look's mean image and z carries almost nothing, and a look-conditioned
+    head makes that resting place better than a plain one; starting from a latent in use
+    avoids depending on how soon it leaves (``family_start: scratch`` measures the other way,
+    docs/results.md section 12)."""
     looks = model.core.looks
     if looks is None:
         raise TemContinualError("start_family: the core has no look conditioner")
