@@ -39,6 +39,7 @@ import torch
 
 from tem_continual.atomic import write_atomic
 from tem_continual.data import load_or_collect_trajectories, load_or_collect_transitions, replay
+from tem_continual.device import matmul_gflops
 from tem_continual.envs.looks import UNSEEN_STREAM, draw_looks
 from tem_continual.evaluation.alignment import alignment
 from tem_continual.evaluation.continual import score, score_copy_last
@@ -57,16 +58,6 @@ UNSEEN_SEED = 1_000
 
 def _list(text: str, cast=str) -> list:
     return [cast(v) for v in text.split(",") if v]
-
-
-def matmul_gflops(n: int = 1024, repeats: int = 8) -> float:
-    """A reference rate of this machine, measured in the same run as the timings."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    t = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    return 2 * n**3 * repeats / (time.perf_counter() - t) / 1e9
 
 
 def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace) -> Protocol:
@@ -366,7 +357,7 @@ def main() -> None:
     base = load_protocol(args.protocol)
     rows = Rows(out)
     started = time.perf_counter()
-    gflops = matmul_gflops()
+    gflops = matmul_gflops(1024, 8)
     for seed in seeds:
         for m in looks:
             run_cell(base, m, seed, args, out, rows)

@@ -15,20 +15,11 @@ import json
 import resource
 import time
 
-import torch
+from tem_continual.device import matmul_gflops
 
 
 def noop(x: int) -> int:
     return x
-
-
-def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    t = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    return 2 * n**3 * repeats / (time.perf_counter() - t) / 1e9
 
 
 def main() -> None:

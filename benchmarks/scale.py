@@ -31,19 +31,10 @@ from typing import Any
 
 import torch
 
+from tem_continual.device import matmul_gflops
 from tem_continual.executor import RayExecutor, SerialExecutor
 
 PHASES = ("adapt", "oh_full")
-
-
-def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
-    """float32 n x n matmul rate with this process's thread count (the shared-machine yardstick)."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    t = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    return 2 * n**3 * repeats / (time.perf_counter() - t) / 1e9
 
 
 def _digest(module: torch.nn.Module) -> str:

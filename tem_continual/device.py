@@ -35,3 +35,16 @@ def model_device(model: torch.nn.Module) -> torch.device:
     for p in model.parameters():
         return p.device
     return torch.device("cpu")
+
+
+def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
+    """float32 n x n matmul rate with this process's thread count: the yardstick every timing
+    is given beside, since machines (and a shared machine from minute to minute) differ."""
+    import time
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    t = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * n**3 * repeats / (time.perf_counter() - t) / 1e9
