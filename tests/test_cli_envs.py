@@ -47,6 +47,40 @@ def test_envs_show_writes_the_family_picture(tmp_path, protocol):
 
 
 @pytest.mark.slow
+def test_envs_show_draws_a_sample_of_the_family_and_the_unseen_looks(tmp_path):
+    from PIL import Image
+
+    family = tmp_path / "family.yaml"
+    family.write_text(
+        TINY.replace("  - name: source\n", "  - name: source\n    family: {looks: 3}\n")
+        + "evaluation: {unseen_looks: 2}\n"
+    )
+    sizes = {}
+    for looks in (0, 2):
+        out = tmp_path / f"looks-{looks}.png"
+        result = CliRunner().invoke(
+            main,
+            [
+                "envs",
+                "show",
+                str(family),
+                "--out",
+                str(out),
+                "--steps",
+                "3",
+                "--frames",
+                "2",
+                "--looks",
+                str(looks),
+            ],
+        )
+        assert result.exit_code == 0, result.output
+        sizes[looks] = Image.open(out).size
+    # two drawn family looks and two unseen ones: four more rows, same width
+    assert sizes[2][1] > sizes[0][1] * 1.6 and abs(sizes[2][0] - sizes[0][0]) < 40
+
+
+@pytest.mark.slow
 def test_collect_caches_every_dataset_and_reuses_it(tmp_path, protocol):
     args = ["collect", str(protocol), "--cache-dir", str(tmp_path / "c"), "--quiet", "--json"]
     first = CliRunner().invoke(main, args)
