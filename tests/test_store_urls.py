@@ -67,7 +67,9 @@ _QUERY_VALUE = st.text(
 def test_a_password_in_the_user_part_is_always_masked(password, scheme, port, prefix) -> None:
     text = f"{prefix}{scheme}://user:{password}@db-host{port}/tem trailing"
     masked = mask_secrets(text)
-    assert password not in masked and "db-host" in masked and masked.endswith(" trailing")
+    # the text around the password is fixed: a password that is part of it (say "psycop" in
+    # the scheme) may stay visible there; where the password was must be masked
+    assert masked == f"{prefix}{scheme}://user:***@db-host{port}/tem trailing"
 
 
 @given(
