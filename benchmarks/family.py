@@ -40,12 +40,12 @@ import torch
 from tem_continual.atomic import write_atomic
 from tem_continual.data import load_or_collect_trajectories, load_or_collect_transitions, replay
 from tem_continual.device import matmul_gflops
-from tem_continual.envs.looks import UNSEEN_STREAM, draw_looks
 from tem_continual.evaluation.alignment import alignment
 from tem_continual.evaluation.continual import score, score_copy_last
 from tem_continual.evaluation.plots import save_figure
-from tem_continual.family import EnvironmentFamily
+from tem_continual.family import EnvironmentFamily, unseen_looks
 from tem_continual.models import checkpoint
+from tem_continual.models.base import to_float
 from tem_continual.models.oh import OhModel
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import EnvSpec, FamilyConfig, Protocol, load_protocol
@@ -97,13 +97,9 @@ class Rows:
 
 
 def eval_looks(p: Protocol, unseen: int) -> list[EnvSpec]:
-    """The protocol's targets, then ``unseen`` looks from the unseen stream."""
-    drawn = draw_looks(p.scenario, unseen, UNSEEN_SEED, (120, 255), stream=UNSEEN_STREAM)
-    extra = [
-        dataclasses.replace(p.source, name=f"unseen{i:02d}", appearance=a)
-        for i, a in enumerate(drawn)
-    ]
-    return [*p.targets, *extra]
+    """The protocol's targets, then ``unseen`` looks drawn from the unseen stream of one fixed
+    seed (the same looks whatever the cell's family)."""
+    return [*p.targets, *unseen_looks(p, count=unseen, seed=UNSEEN_SEED)]
 
 
 def first_observation(p: Protocol, spec: EnvSpec, index: int) -> torch.Tensor:
@@ -182,7 +178,7 @@ def run_cell(
             p.data.explore,
             progress=False,
         )
-        head = model.look_head(_float(first_observation(p, spec, index)))
+        head = model.look_head(to_float(first_observation(p, spec, index)))
         tem = model.with_head(head)
         s = score(tem, test.frames, test.actions)
         row = {
@@ -217,7 +213,7 @@ def latent_use(model: TEM, frames: torch.Tensor) -> dict[str, float]:
     """Does the look's head use the latent? The spread of its posterior means over the test
     frames, its reconstruction error and that of the frames' mean image (a head that ignores
     z can do no better than the latter)."""
-    x = _float(torch.as_tensor(frames).flatten(0, 1))
+    x = to_float(torch.as_tensor(frames).flatten(0, 1))
     mean = model.encode(x)
     recon = float((model.decode(mean) - x).pow(2).mean())
     return {
@@ -225,12 +221,6 @@ def latent_use(model: TEM, frames: torch.Tensor) -> dict[str, float]:
         "recon": recon,
         "mean_image": float((x.mean(dim=0, keepdim=True) - x).pow(2).mean()),
     }
-
-
-def _float(frames: torch.Tensor) -> torch.Tensor:
-    from tem_continual.models.base import to_float
-
-    return to_float(frames)
 
 
 def summary(rows: Rows, looks: list[int], seeds: list[int], targets: list[str]) -> dict:

@@ -44,13 +44,16 @@ def family_looks(protocol: Protocol) -> list[EnvSpec]:
     ]
 
 
-def unseen_looks(protocol: Protocol) -> list[EnvSpec]:
-    """``evaluation.unseen_looks`` looks nobody trains on, named ``unseen<i>``: drawn like the
-    family's (its seed and light range, or the protocol's seed and 120-255 without one) from
-    a disjoint stream."""
-    n = protocol.evaluation.unseen_looks
+def unseen_looks(
+    protocol: Protocol, count: int | None = None, seed: int | None = None
+) -> list[EnvSpec]:
+    """``evaluation.unseen_looks`` (or ``count``) looks nobody trains on, named ``unseen<i>``:
+    drawn like the family's (its light range, or 120-255 without one) from a disjoint stream of
+    ``seed`` (default: the family's seed, or the protocol's without one)."""
+    n = protocol.evaluation.unseen_looks if count is None else count
     fam = protocol.family
-    seed = fam.seed if fam is not None else protocol.seed
+    if seed is None:
+        seed = fam.seed if fam is not None else protocol.seed
     light = (fam.light[0], fam.light[1]) if fam is not None else (120, 255)
     drawn = draw_looks(protocol.scenario, n, seed, light, stream=UNSEEN_STREAM)
     return [

@@ -44,15 +44,17 @@ from tem_continual.evaluation.records import (
     StepRecord,
     StepScores,
     UnseenLook,
+    from_json,
     read_record,
     to_json,
 )
 from tem_continual.evaluation.report import build_report, save_png, write_report
 from tem_continual.family import EnvironmentFamily
+from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Protocol
 from tem_continual.seeds import seed_for
-from tem_continual.trainers import OhTrainer, TEMTrainer
+from tem_continual.trainers import LOOK_FRAMES, OhTrainer, TEMTrainer
 from tem_continual.training.adapt import resolve
 from tem_continual.typed import JsonObject, to_mapping
 
@@ -356,9 +358,6 @@ class ContinualRunner:
         makes from the look's first frames (a plain core's family shares the source head)."""
         if looks is None:
             return
-        from tem_continual.models.base import to_float
-        from tem_continual.trainers import LOOK_FRAMES
-
         for m, env in enumerate(self.family.look_names, start=1):
             frames = to_float(looks[m, :LOOK_FRAMES])
             head = model.look_head(frames) if model.core.looks is not None else model.clone_head()
@@ -456,10 +455,13 @@ class ContinualRunner:
             return {}
         path = self.out / "unseen.json"
         if path.exists():
-            from tem_continual.typed import from_mapping
-
-            raw = json.loads(path.read_text())
-            return {k: from_mapping(UnseenLook, v, source=str(path)) for k, v in raw.items()}
+            try:
+                raw = json.loads(path.read_text())
+                return {k: from_json(UnseenLook, v, f"{path}: {k}") for k, v in raw.items()}
+            except (OSError, ValueError, AttributeError) as exc:
+                raise TemContinualError(
+                    f"{path}: unreadable scores of the unseen looks ({exc}); remove it to redo"
+                ) from None
         source = self.source_record()
         source_model: TEM = self.store.load(source.env, source.tem_version)
         source_obs = self.family.observations(self.protocol.source.name)

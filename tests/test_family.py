@@ -203,6 +203,13 @@ def test_a_family_run_stores_the_family_heads_and_scores_unseen_looks(tmp_path: 
     )
     assert again.exit_code == 0, again.output
     assert json.loads((out / "report.json").read_text())["unseen"] == report["unseen"]
+    (out / "unseen.json").write_text("{not json")
+    broken = CliRunner().invoke(
+        main, ["run", str(TINY), "--store", str(store), "--out", str(out), "--quiet"]
+    )
+    assert broken.exit_code != 0
+    assert "unseen.json: unreadable scores of the unseen looks" in broken.output
+    assert "remove it to redo" in broken.output
 
 
 @pytest.mark.slow
