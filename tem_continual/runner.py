@@ -315,6 +315,8 @@ class ContinualRunner:
         if found is not None:
             core_id, version = found
             reused = True
+            if looks is not None:  # a run killed between the source and its family's heads
+                self.store_family_heads(self.store.load(name, version), core_id, looks)
         else:
             t = time.perf_counter()
             if looks is not None and not self.protocol.model.look_dim:
@@ -354,11 +356,14 @@ class ContinualRunner:
         return {"family": {**to_mapping(fam), "drawn_looks": looks}}
 
     def store_family_heads(self, model: TEM, core_id: str, looks: Any) -> None:
-        """A family core's own looks, each stored as a version of its look: the head the core
-        makes from the look's first frames (a plain core's family shares the source head)."""
+        """A family core's own looks, each stored once as a version of its look: the head the
+        core makes from the look's first frames (a plain core's family shares the source head).
+        Looks already stored on this core are skipped, so a resumed run completes the set."""
         if looks is None:
             return
         for m, env in enumerate(self.family.look_names, start=1):
+            if self.store.find_head(env, core_id=core_id, method="family") is not None:
+                continue  # stored already (a resumed run)
             frames = to_float(looks[m, :LOOK_FRAMES])
             head = model.look_head(frames) if model.core.looks is not None else model.clone_head()
             self.store.save_head(

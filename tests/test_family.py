@@ -203,6 +203,16 @@ def test_a_family_run_stores_the_family_heads_and_scores_unseen_looks(tmp_path: 
     )
     assert again.exit_code == 0, again.output
     assert json.loads((out / "report.json").read_text())["unseen"] == report["unseen"]
+    with HeadStore(store) as s:  # as if killed after the source, before its family's heads
+        s.rm("source.look02")
+    fresh = tmp_path / "out2"
+    resumed = CliRunner().invoke(
+        main, ["run", str(TINY), "--store", str(store), "--out", str(fresh), "--quiet"]
+    )
+    assert resumed.exit_code == 0, resumed.output
+    with HeadStore(store) as s:  # the source is reused; only the missing look is stored again
+        assert s.versions("source") == [1] and s.versions("source.look01") == [1]
+        assert s.versions("source.look02") == [2]
     (out / "unseen.json").write_text("{not json")
     broken = CliRunner().invoke(
         main, ["run", str(TINY), "--store", str(store), "--out", str(out), "--quiet"]
