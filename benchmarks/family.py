@@ -15,6 +15,8 @@ one) and is scored on its test trajectories:
 - latent alignment (0 = perfect, 1 = chance) and pose retrieval over pose-paired test frames;
 - the price on the source: the family core's source error against M = 1's.
 
+``--method`` makes each head with an adapt.method started from the zero-shot head instead
+(``--cores DIR`` reuses another run's cores and Oh models, trained with the same settings).
 ``--budget T`` splits a fixed T frames between the M looks instead (T // M per look): the split
 of one transition budget between looks. ``--align``, ``--align-weight``, ``--translate-weight``
 and ``--start`` change the family pass (training.phase1's keys of those names). Finished cells
@@ -38,7 +40,12 @@ import numpy as np
 import torch
 
 from tem_continual.atomic import write_atomic
-from tem_continual.data import load_or_collect_trajectories, load_or_collect_transitions, replay
+from tem_continual.data import (
+    Transitions,
+    load_or_collect_trajectories,
+    load_or_collect_transitions,
+    replay,
+)
 from tem_continual.device import matmul_gflops
 from tem_continual.evaluation.alignment import alignment
 from tem_continual.evaluation.continual import score, score_copy_last
@@ -102,12 +109,26 @@ def eval_looks(p: Protocol, unseen: int) -> list[EnvSpec]:
     return [*p.targets, *unseen_looks(p, count=unseen, seed=UNSEEN_SEED)]
 
 
-def first_observation(p: Protocol, spec: EnvSpec, index: int) -> torch.Tensor:
-    """The look's first observation of its own D_T (never a test frame), uint8 (1, S, S, 3)."""
-    t = load_or_collect_transitions(
+def first_transition(p: Protocol, spec: EnvSpec, index: int) -> Transitions:
+    """The look's first transition of its own D_T (never a test frame): only its observation
+    o_0 is used."""
+    return load_or_collect_transitions(
         spec, 1, seed_for("explore", p.seed, env=index), p.data.explore, progress=False
     )
-    return t.obs[:1]
+
+
+def head_for(
+    p: Protocol, model: TEM, family: EnvironmentFamily, spec: EnvSpec, index: int, method: str
+) -> torch.nn.Module:
+    """The look's head from its first observation: zero-shot (no gradient step), or
+    ``method`` (adapt.method) starting from that zero-shot head, with the protocol's adapt
+    settings."""
+    first = first_transition(p, spec, index)
+    if method == "zero-shot":
+        return model.look_head(to_float(first.obs[:1]))
+    q = dataclasses.replace(p, adapt=dataclasses.replace(p.adapt, method=method, transitions=0))
+    source_obs = family.observations(p.source.name)
+    return TEMTrainer(q, progress=False).adapt(model, source_obs, first, step=index).head
 
 
 def source_oh(p: Protocol, family: EnvironmentFamily, out: Path, seed: int) -> OhModel:
@@ -159,10 +180,16 @@ def run_cell(
         return
     p = family_protocol(base, looks, seed, args)
     family = EnvironmentFamily(p, progress=False)
-    model, seconds = core_for(p, family, out, key)
+    models = Path(args.cores) if args.cores else out  # --cores: another run's, same settings
+    model, seconds = core_for(p, family, models, key)
     model.eval()
-    oh = source_oh(p, family, out, seed)
-    cell: dict[str, Any] = {"looks": looks, "seed": seed, "train_seconds": round(seconds, 1)}
+    oh = source_oh(p, family, models, seed)
+    cell: dict[str, Any] = {
+        "looks": looks,
+        "seed": seed,
+        "method": args.method,
+        "train_seconds": round(seconds, 1),
+    }
     src_test = family.test(p.source.name)
     cell["source"] = score(model, src_test.frames, src_test.actions).mean_kstep
     cell["envs"] = {}
@@ -178,8 +205,7 @@ def run_cell(
             p.data.explore,
             progress=False,
         )
-        head = model.look_head(to_float(first_observation(p, spec, index)))
-        tem = model.with_head(head)
+        tem = model.with_head(head_for(p, model, family, spec, index, args.method))
         s = score(tem, test.frames, test.actions)
         row = {
             "tem": s.mean_kstep,
@@ -190,7 +216,7 @@ def run_cell(
         }
         if args.oh_full:
             row["oh_full"] = score(
-                oh_full(p, spec, index, out, seed), test.frames, test.actions
+                oh_full(p, spec, index, models, seed), test.frames, test.actions
             ).mean_kstep
         row.update(latent_use(tem, test.frames))
         paired = replay(p.source, list(test.seeds), test.actions)
@@ -337,6 +363,14 @@ def main() -> None:
     ap.add_argument("--align", choices=("mse", "contrastive"), default=None)
     ap.add_argument("--align-weight", type=float, default=None)
     ap.add_argument("--translate-weight", type=float, default=None)
+    ap.add_argument(
+        "--method",
+        choices=("zero-shot", "paper", "colour", "adversarial"),
+        default="zero-shot",
+        help="each look's head from its first observation: no gradient step, or this "
+        "adapt.method started from that head",
+    )
+    ap.add_argument("--cores", default=None, help="reuse the cores (and Oh models) of this --out")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="runs/family-scaling")
     args = ap.parse_args()

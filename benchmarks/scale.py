@@ -119,7 +119,7 @@ def prepare(protocol_path: str, out: Path) -> tuple[Any, str]:
     family = EnvironmentFamily(p, progress=False)
     key = f"benchmarks/scale {p.name} seed {p.seed} {family.dataset_hashes[p.source.name]}"
     store_dir = str(out / "store")
-    with HeadStore(store_dir) as store:
+    with HeadStore(store_dir, create=True) as store:
         if store.find_source(key, p.source.name) is None:
             src = p.source.name
             model = TEMTrainer(p, progress=False).train_source(

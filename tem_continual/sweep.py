@@ -11,13 +11,18 @@ core and Θ_X are frozen, and that is checked per row).
 
 Every row and Oh model is kept under ``out``, so an interrupted sweep resumes; ``phase`` splits
 the work across processes (``tem``: heads only, ``oh``: Oh models only, ``assemble``: train
-nothing). :func:`auto_table` turns rows into the table ``adapt.method: auto`` reads.
+nothing). Given an executor that runs elsewhere (Ray), every row, every Oh model and every
+from-scratch oh_full is one task (:func:`sweep_piece`), and the sweep then assembles what they
+kept. :func:`auto_table` turns rows, of one seed or several, into the table ``adapt.method:
+auto`` reads.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import statistics
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,10 +44,12 @@ from tem_continual.evaluation.records import (
     to_json,
 )
 from tem_continual.evaluation.report import save_png
+from tem_continual.family import EnvironmentFamily
 from tem_continual.models import OhModel, checkpoint
-from tem_continual.runner import ContinualRunner
+from tem_continual.runner import ContinualRunner, RunContext
 from tem_continual.seeds import seed_for
-from tem_continual.trainers import TEMTrainer
+from tem_continual.store import HeadStore
+from tem_continual.trainers import OhTrainer, TEMTrainer
 from tem_continual.typed import JsonObject
 
 ZERO = ("paper", "colour", "adversarial")
@@ -71,20 +78,36 @@ def first(d_t: Transitions, n: int) -> Transitions:
 class AdaptationSweep:
     """Method x budget x target over one run's source model and baselines."""
 
-    def __init__(self, runner: ContinualRunner, out: Path, progress: bool = True) -> None:
+    def __init__(
+        self,
+        runner: ContinualRunner,
+        out: Path,
+        progress: bool = True,
+        *,
+        executor: Any = None,
+        context: RunContext | None = None,
+    ) -> None:
         self.runner = runner
         self.p = runner.protocol
         self.out = Path(out)
         self.progress = progress
         self.order = runner.family.names
+        self.executor = executor
+        self.context = context
+        if executor is not None and executor.name != "serial" and context is None:
+            raise TemContinualError(
+                f"the {executor.name} executor runs sweep pieces in other processes: "
+                "AdaptationSweep needs a RunContext (context=) to rebuild the run there"
+            )
 
     def run(self, plan: SweepPlan, phase: Phase = "all", log: Any = print) -> list[SweepRow]:
         family = self.runner.family
         source_record = self.runner.source_record_or_learn()
+        if self.executor is not None and self.executor.name != "serial" and phase != "assemble":
+            self.fan_out(plan, phase)
+            phase = "assemble" if phase == "all" else phase  # every piece is kept now
         source = self.runner.store.load(source_record.env, source_record.tem_version)
-        src_test = family.test(self.p.source.name)
-        ev = self.p.evaluation
-        before = score(source, src_test.frames, src_test.actions, ev.unroll, ev.context)
+        before = self.source_score(source)
         rows = []
         for env in plan.targets:
             d_t, test = family.transitions(env), family.test(env)
@@ -106,6 +129,55 @@ class AdaptationSweep:
                         log(describe(rows[-1]))
         return rows
 
+    def pieces(self, plan: SweepPlan, phase: Phase) -> list[tuple[str, str, str, int]]:
+        """The sweep's independent pieces still to do, heaviest kind first: (kind, target,
+        method, budget) with kind ``references`` (a from-scratch oh_full), ``oh`` (the source Oh
+        model fine-tuned on N) or ``row`` (one head, adapted and scored)."""
+        refs, ohs, rows = [], [], []
+        for env in plan.targets:
+            n = len(self.runner.family.transitions(env))
+            budgets = [b for b in plan.budgets if b <= n]
+            i = self.order.index(env)
+            if phase != "tem" and not self.runner.baselines.oh_full_path(i, env).exists():
+                refs.append(("references", env, "", 0))
+            if env in plan.oh_targets and phase != "tem":
+                ohs += [
+                    ("oh", env, "", b) for b in budgets if b and not self.oh_path(env, b).exists()
+                ]
+            if phase == "oh":
+                continue
+            rows += [
+                ("row", env, m, b)
+                for b in budgets
+                for m in plan.methods
+                if (m.split(":")[0] in ZERO) == (b == 0) and not self.row_path(env, m, b).exists()
+            ]
+        return refs + ohs + rows
+
+    def fan_out(self, plan: SweepPlan, phase: Phase) -> None:
+        """Run every piece still to do through the executor (the source, TEM and Oh, is made
+        here first, so no two tasks train it). A fine-tuned oh_full is a chain, trained here in
+        order; a from-scratch one is a task like any row."""
+        assert self.context is not None  # checked in __init__
+        todo = self.pieces(plan, phase)
+        if self.p.baseline.oh_full == "finetuned":
+            for _, env, _, _ in (p for p in todo if p[0] == "references"):
+                self.runner.train_references(self.order.index(env))
+            todo = [p for p in todo if p[0] != "references"]
+        fn = functools.partial(sweep_piece, self.context, str(self.out))
+        self.executor.map(fn, todo, num_cpus=1, name="sweep piece")
+
+    def source_score(self, source: Any) -> EnvScore:
+        """TEM's source predictions, which no row may change (checked per row)."""
+        test, ev = self.runner.family.test(self.p.source.name), self.p.evaluation
+        return score(source, test.frames, test.actions, ev.unroll, ev.context)
+
+    def oh_path(self, env: str, n: int) -> Path:
+        return self.out / "oh" / f"{env}-{n}.safetensors"
+
+    def row_path(self, env: str, method: str, budget: int) -> Path:
+        return self.out / "rows" / f"{env}-{method.replace(':', '_')}-{budget}.json"
+
     # Pieces ---------------------------------------------------------------------------
     def references(self, env: str, test: Any, d_t: Transitions, phase: Phase) -> dict[str, Curve]:
         """copy-last, oh_unadapted and oh_full on the target's test trajectories."""
@@ -120,7 +192,7 @@ class AdaptationSweep:
 
     def oh_model(self, env: str, d_t: Transitions, n: int) -> Path:
         """The source Oh model fine-tuned on the first n transitions (kept under out/oh)."""
-        path = self.out / "oh" / f"{env}-{n}.safetensors"
+        path = self.oh_path(env, n)
         if not path.exists():
             oh = self.runner.oh_trainer.finetune(
                 self.runner.baselines.source(),
@@ -132,7 +204,7 @@ class AdaptationSweep:
         return path
 
     def oh_curve(self, env: str, d_t: Transitions, n: int, phase: Phase) -> OhCurve | None:
-        path = self.out / "oh" / f"{env}-{n}.safetensors"
+        path = self.oh_path(env, n)
         if phase == "assemble" and not path.exists():
             return None
         oh = checkpoint.load(self.oh_model(env, d_t, n), OhModel)
@@ -146,7 +218,7 @@ class AdaptationSweep:
         self, source: Any, before: EnvScore, env: str, method: str, budget: int, phase: Phase
     ) -> SweepRow | None:
         """Adapt one head with (method, budget) and score it; kept under out/rows."""
-        cached = self.out / "rows" / f"{env}-{method.replace(':', '_')}-{budget}.json"
+        cached = self.row_path(env, method, budget)
         if cached.exists():
             return read_record(SweepRow, cached)
         if phase == "assemble":
@@ -181,6 +253,7 @@ class AdaptationSweep:
                 )
             ),
             tem_source_unchanged=after.predictions_sha256 == before.predictions_sha256,
+            seed=self.p.seed,
         )
         write_atomic(cached, json.dumps(to_json(row), indent=1).encode())
         return row
@@ -193,6 +266,79 @@ class AdaptationSweep:
         )
         plot_curve(rows, self.out / "data_efficiency.png")
         return run_dir is not None and attach_to_report(run_dir, rows)
+
+
+def sweep_piece(context: RunContext, out: str, piece: tuple[str, str, str, int]) -> str:
+    """One piece of a sweep (:meth:`AdaptationSweep.pieces`) in this process, kept under
+    ``out`` (rows and Oh models are written whole or not at all, so a retried task redoes a
+    piece a killed attempt left unfinished)."""
+    kind, env, method, budget = piece
+    runner = context.runner()
+    try:
+        sweep = AdaptationSweep(runner, Path(out), progress=False)
+        if kind == "references":
+            runner.train_references(sweep.order.index(env))
+        elif kind == "oh":
+            sweep.oh_model(env, runner.family.transitions(env), budget)
+        elif kind == "row":
+            record = runner.source_record()
+            source = runner.store.load(record.env, record.tem_version)
+            sweep.tem_row(source, sweep.source_score(source), env, method, budget, "all")
+        else:
+            raise TemContinualError(f"sweep piece {piece!r}: unknown kind {kind!r}")
+        return f"{kind} {env} {method} {budget}".strip()
+    finally:
+        runner.store.close()
+
+
+def sweep_seeds(
+    protocol: Any,
+    plan: SweepPlan,
+    out: Path,
+    store: str,
+    *,
+    seeds: tuple[int, ...] | None = None,
+    run_dir: Path | None = None,
+    phase: Phase = "all",
+    executor: Any = None,
+    progress: bool = True,
+    log: Any = print,
+) -> list[SweepRow]:
+    """The sweep once per seed (default: the protocol's ``seeds``, or its one ``seed``), each
+    seed a run of its own (``<out>/seed-<s>/`` and its run folder beside it when there are
+    several), all against one store; rows of every seed, each tagged with its seed."""
+    seeds = seeds or protocol.all_seeds
+    many = len(seeds) > 1
+    base_run = Path(run_dir) if run_dir is not None else Path(out) / "run"
+    rows: list[SweepRow] = []
+    for seed in seeds:
+        p = protocol.for_seed(seed) if many or seed != protocol.seed else protocol
+        here = Path(out) / f"seed-{seed}" if many else Path(out)
+        run = base_run / f"seed-{seed}" if many else base_run
+        if many:
+            log(f"seed {seed} ({seeds.index(seed) + 1}/{len(seeds)}): {here}")
+        with HeadStore(store, create=True) as st:
+            where = store if "://" in store else str(Path(store).resolve())
+            runner = ContinualRunner(
+                p,
+                st,
+                EnvironmentFamily(p, progress=progress),
+                TEMTrainer(p, progress),
+                OhTrainer(p, progress),
+                run,
+            )
+            sweep = AdaptationSweep(
+                runner,
+                here,
+                progress,
+                executor=executor,
+                context=RunContext(p, where, None, str(run.resolve())),
+            )
+            mine = sweep.run(plan, phase, log)
+            if phase in ("all", "assemble"):
+                sweep.write(mine)
+            rows += mine
+    return rows
 
 
 def describe(row: SweepRow) -> str:
@@ -209,27 +355,41 @@ def describe(row: SweepRow) -> str:
     return text
 
 
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0
+
+
 def best_per_budget(rows: list[SweepRow]) -> dict[str, dict[str, JsonObject]]:
-    """Per budget and target: the method with the lowest mean K-step error, with its ratios."""
-    best: dict[str, dict[str, JsonObject]] = {}
+    """Per budget and target: the method with the lowest mean K-step error (mean over the
+    seeds the rows hold), with its ratios; ``std`` is the sample std over ``seeds``."""
+    groups: dict[tuple[int, str, str], list[SweepRow]] = {}
     for r in rows:
-        here = best.setdefault(str(r.budget), {})
-        if r.target not in here or r.tem.mean_kstep < here[r.target]["mean_kstep"]:
-            here[r.target] = {
-                "method": r.method,
-                "mean_kstep": round(r.tem.mean_kstep, 6),
-                "to_oh_full": round(r.to_oh_full(), 3) if r.oh_full else None,
-                "to_copy_last": round(r.tem.mean_kstep / r.copy_last.mean_kstep, 3)
-                if r.copy_last
-                else None,
-                "alignment": round(r.alignment.latent, 3),
-            }
+        groups.setdefault((r.budget, r.target, r.method), []).append(r)
+    best: dict[str, dict[str, JsonObject]] = {}
+    for (budget, target, method), mine in groups.items():
+        mean, std = _mean_std([r.tem.mean_kstep for r in mine])
+        here = best.setdefault(str(budget), {})
+        if target in here and here[target]["mean_kstep"] <= mean:
+            continue
+        oh_full = [r.to_oh_full() for r in mine if r.oh_full]
+        copy = [r.tem.mean_kstep / r.copy_last.mean_kstep for r in mine if r.copy_last]
+        here[target] = {
+            "method": method,
+            "mean_kstep": round(mean, 6),
+            "std": round(std, 6),
+            "seeds": sorted(r.seed for r in mine),
+            "to_oh_full": round(statistics.fmean(oh_full), 3) if oh_full else None,
+            "to_copy_last": round(statistics.fmean(copy), 3) if copy else None,
+            "alignment": round(statistics.fmean(r.alignment.latent for r in mine), 3),
+        }
     return best
 
 
 def auto_table(rows: list[SweepRow], protocol: str, commit: str, command: str) -> JsonObject:
-    """What ``adapt.method: auto`` reads (training/auto_methods.json): per row the target, the
-    method, the budget and TEM's mean K-step error over oh_full's, with where they came from."""
+    """What ``adapt.method: auto`` reads (training/auto_methods.json): per row the seed, the
+    target, the method, the budget and TEM's mean K-step error over oh_full's, with where they
+    came from. ``auto`` averages a method's ratio over every row of its budget, so rows of
+    several seeds choose by the mean over seeds and targets."""
     kept = [r for r in rows if r.oh_full is not None]
     if not kept:
         raise TemContinualError("auto table: no row has an oh_full reference")
@@ -237,8 +397,10 @@ def auto_table(rows: list[SweepRow], protocol: str, commit: str, command: str) -
         "protocol": protocol,
         "commit": commit,
         "command": command,
+        "seeds": sorted({r.seed for r in kept}),
         "rows": [
             {
+                "seed": r.seed,
                 "target": r.target,
                 "method": r.method,
                 "budget": r.budget,

@@ -9,8 +9,10 @@ Errors are MSE per pixel, pixels in [0, 1].
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
@@ -43,46 +45,74 @@ def summarise(rows: list[SweepRow]) -> dict[str, EfficiencyCurve]:
     }
 
 
+def _by_budget(pairs: list[tuple[int, float]]) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """Budgets in order with the mean and the sample std (0 for one value) of their values."""
+    groups: dict[int, list[float]] = {}
+    for budget, value in pairs:
+        groups.setdefault(budget, []).append(value)
+    xs = sorted(groups)
+    means = np.array([np.mean(groups[x]) for x in xs])
+    stds = np.array([np.std(groups[x], ddof=1) if len(groups[x]) > 1 else 0.0 for x in xs])
+    return xs, means, stds
+
+
+def _line(ax: Any, pairs: list[tuple[int, float]], style: str, **kw: Any) -> None:
+    xs, mean, std = _by_budget(pairs)
+    (line,) = ax.plot(xs, mean, style, **kw)
+    if std.any():  # rows of several seeds: a band of one std
+        ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+
+
 def plot_curve(rows: list[SweepRow], path: Path) -> Path:
-    """One panel per target: TEM heads and Oh fine-tuned against N (log axis; N = 0 at 1)."""
+    """One panel per target: TEM heads and Oh fine-tuned against N (log axis; N = 0 at 1).
+    Rows of several seeds are drawn as their mean with a band of one sample std."""
     targets = list(dict.fromkeys(r.target for r in rows))
+    seeds = sorted({r.seed for r in rows})
     fig, axes = plt.subplots(
         1, len(targets), figsize=(5 * len(targets), 3.8), dpi=110, squeeze=False
     )
     for ax, env in zip(axes[0], targets, strict=True):
         mine = [r for r in rows if r.target == env]
         for name in sorted({r.method for r in mine if r.budget > 0}):
-            dyn = sorted((r for r in mine if r.method == name), key=lambda r: r.budget)
-            ax.plot(
-                [r.budget for r in dyn],
-                [r.tem.mean_kstep for r in dyn],
-                "o-",
-                label=f"TEM head ({name})",
-            )
-        oh = {r.budget: r.oh_finetuned for r in mine if r.oh_finetuned is not None}
+            dyn = [(r.budget, r.tem.mean_kstep) for r in mine if r.method == name]
+            _line(ax, dyn, "o-", label=f"TEM head ({name})")
+        oh = [r for r in mine if r.oh_finetuned is not None]
         if oh:
-            xs = sorted(oh)
-            ax.plot(xs, [oh[n].mean_kstep for n in xs], "s-", color="k", label="Oh fine-tuned")
-            ax.plot(
-                xs,
-                [oh[n].source_one_step_after for n in xs],
+            _line(
+                ax,
+                [(r.budget, r.oh_finetuned.mean_kstep) for r in oh],
+                "s-",
+                color="k",
+                label="Oh fine-tuned",
+            )
+            _line(
+                ax,
+                [(r.budget, r.oh_finetuned.source_one_step_after) for r in oh],
                 "s:",
                 color="k",
                 label="Oh: source 1-step error after",
             )
-        for r in mine:
-            if r.budget == 0:
-                ax.scatter([1], [r.tem.mean_kstep], marker="*", s=80, label=r.method)
-        ref = mine[0]
+        for name in sorted({r.method for r in mine if r.budget == 0}):
+            values = [r.tem.mean_kstep for r in mine if r.budget == 0 and r.method == name]
+            ax.errorbar(
+                [1],
+                [np.mean(values)],
+                yerr=[np.std(values, ddof=1)] if len(values) > 1 else None,
+                marker="*",
+                markersize=9,
+                linestyle="none",
+                label=name,
+            )
         for key, style in (("copy_last", "--"), ("oh_full", "-."), ("oh_unadapted", ":")):
-            curve = getattr(ref, key)
-            if curve is not None:
-                ax.axhline(curve.mean_kstep, linestyle=style, color="grey", linewidth=1)
-                ax.annotate(key, (1, curve.mean_kstep), fontsize=7, color="grey")
+            curves = [getattr(r, key) for r in mine if getattr(r, key) is not None]
+            if curves:
+                level = float(np.mean([c.mean_kstep for c in curves]))
+                ax.axhline(level, linestyle=style, color="grey", linewidth=1)
+                ax.annotate(key, (1, level), fontsize=7, color="grey")
         ax.set_xscale("log")
         ax.set_xlabel("target transitions N (0 plotted at 1)")
         ax.set_ylabel("mean K-step MSE per pixel")
-        ax.set_title(env)
+        ax.set_title(env if len(seeds) == 1 else f"{env} ({len(seeds)} seeds, mean ± std)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)
     fig.tight_layout()

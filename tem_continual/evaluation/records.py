@@ -234,6 +234,7 @@ class SweepRow:
     oh_unadapted: Curve | None = field(None)
     oh_full: Curve | None = field(None)
     oh_finetuned: OhCurve | None = field(None, help="budget > 0: Oh fine-tuned on the same data")
+    seed: int = field(0, min=0, help="the protocol seed of the run the row was measured in")
 
     def with_references(self, refs: dict[str, Curve], oh: OhCurve | None) -> SweepRow:
         return replace(self, oh_finetuned=oh, **refs)
