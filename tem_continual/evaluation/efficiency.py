@@ -76,22 +76,13 @@ def plot_curve(rows: list[SweepRow], path: Path) -> Path:
         for name in sorted({r.method for r in mine if r.budget > 0}):
             dyn = [(r.budget, r.tem.mean_kstep) for r in mine if r.method == name]
             _line(ax, dyn, "o-", label=f"TEM head ({name})")
-        oh = [r for r in mine if r.oh_finetuned is not None]
-        if oh:
-            _line(
-                ax,
-                [(r.budget, r.oh_finetuned.mean_kstep) for r in oh],
-                "s-",
-                color="k",
-                label="Oh fine-tuned",
-            )
-            _line(
-                ax,
-                [(r.budget, r.oh_finetuned.source_one_step_after) for r in oh],
-                "s:",
-                color="k",
-                label="Oh: source 1-step error after",
-            )
+        oh = [(r.budget, r.oh_finetuned) for r in mine if r.oh_finetuned is not None]
+        for attr, style, label in (
+            ("mean_kstep", "s-", "Oh fine-tuned"),
+            ("source_one_step_after", "s:", "Oh: source 1-step error after"),
+        ):
+            if oh:
+                _line(ax, [(n, getattr(c, attr)) for n, c in oh], style, color="k", label=label)
         for name in sorted({r.method for r in mine if r.budget == 0}):
             values = [r.tem.mean_kstep for r in mine if r.budget == 0 and r.method == name]
             ax.errorbar(
