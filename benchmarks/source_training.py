@@ -9,7 +9,8 @@ rate before and after, so the time can be compared across machines as a ratio
 machine's matmul throughput).
 
     flock /tmp/tem-cpu.lock python benchmarks/source_training.py protocols/paper.yaml \\
-        [--dynamics markov|recurrent] [--seed 0] [--threads 2] [--limit-min 45]
+        [--dynamics markov|recurrent] [--unroll 10] [--unroll-max 30] [--seed 0] [--threads 2] \\
+        [--limit-min 45]
 
 Ends with one JSON line {protocol, tem_source_s, within_limit, matmul_gflops_*, source, ...}.
 """
@@ -36,6 +37,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("protocol")
     ap.add_argument("--dynamics", choices=("markov", "recurrent"), default=None)
+    ap.add_argument("--unroll", type=int, default=None, help="training.phase2.unroll")
+    ap.add_argument("--unroll-max", type=int, default=None, help="training.phase2.unroll_max")
     ap.add_argument("--seed", type=int, default=None, help="default: the protocol's")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit-min", type=float, default=45.0, help="the time it should stay in")
@@ -48,6 +51,12 @@ def main() -> None:
         p = p.for_seed(args.seed)
     if args.dynamics is not None:
         p = dataclasses.replace(p, model=dataclasses.replace(p.model, dynamics=args.dynamics))
+    phase2 = p.training.phase2
+    if args.unroll is not None:
+        phase2 = dataclasses.replace(phase2, unroll=args.unroll)
+    if args.unroll_max is not None:
+        phase2 = dataclasses.replace(phase2, unroll_max=args.unroll_max)
+    p = dataclasses.replace(p, training=dataclasses.replace(p.training, phase2=phase2))
     family = EnvironmentFamily(p, progress=not args.quiet)
     name = p.source.name
     t = time.perf_counter()
@@ -84,6 +93,7 @@ def main() -> None:
                 "benchmark": "source_training",
                 "protocol": p.name,
                 "dynamics": p.model.dynamics,
+                "unroll": [phase2.unroll, phase2.unroll_max],
                 "seed": p.seed,
                 "threads": args.threads,
                 "transitions": len(transitions.actions),
