@@ -318,7 +318,7 @@ def sweep_seeds(
         if many:
             log(f"seed {seed} ({seeds.index(seed) + 1}/{len(seeds)}): {here}")
         with HeadStore(store, create=True) as st:
-            where = store if "://" in store else str(Path(store).resolve())
+            where = str(st.directory.resolve()) if st.directory else store  # as `run` gives it
             runner = ContinualRunner(
                 p,
                 st,

@@ -35,6 +35,12 @@ _blob_option = click.option(
 _json_option = click.option("--json", "as_json", is_flag=True, help="Print JSON, not a table.")
 
 
+def _echo(text: str, **kwargs: Any) -> None:
+    """click.echo for text read from a store: a damaged catalogue's undecodable bytes (kept as
+    surrogate escapes, store/db.py) print as backslash escapes instead of stopping the command."""
+    click.echo(text.encode("utf-8", "backslashreplace").decode("utf-8"), **kwargs)
+
+
 def _version_option(help_text: str) -> Callable[..., Any]:
     from tem_continual.store.head_store import MAX_VERSION
 
@@ -67,8 +73,8 @@ def _report_damage(lines: Sequence[str], where: str) -> None:
     if not lines:
         return
     for line in lines:
-        click.echo(f"damaged: {line}", err=True)
-    click.echo(
+        _echo(f"damaged: {line}", err=True)
+    _echo(
         f"{len(lines)} damaged catalogue row(s) in store {where}; run: tem-continual verify",
         err=True,
     )
@@ -76,7 +82,7 @@ def _report_damage(lines: Sequence[str], where: str) -> None:
 
 
 def _emit_json(value: Any) -> None:
-    click.echo(json.dumps(value, indent=2, sort_keys=True))
+    _echo(json.dumps(value, indent=2, sort_keys=True))
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
@@ -130,7 +136,7 @@ def register(main: click.Group) -> None:
             _report_damage(damage, store.location)
             return
         if not envs:
-            click.echo(f"no environments in store {store.location}")
+            _echo(f"no environments in store {store.location}")
             return
         rows = [
             [
@@ -145,7 +151,7 @@ def register(main: click.Group) -> None:
             for e in envs
         ]
         headers = ["env", "versions", "latest", "core", "head_bytes", "metrics"]
-        click.echo(table(headers + (["deleted"] if include_deleted else []), rows))
+        _echo(table(headers + (["deleted"] if include_deleted else []), rows))
         _report_damage(damage, store.location)
 
     @main.command("show")
@@ -184,7 +190,7 @@ def register(main: click.Group) -> None:
             rows.insert(2, ("deleted", info.deleted_at or "yes"))
         width = max(len(k) for k, _ in rows)
         for k, v in rows:
-            click.echo(f"{k.ljust(width)}  {v}")
+            _echo(f"{k.ljust(width)}  {v}")
         _report_damage(damage, store.location)
 
     @main.command("verify")
@@ -223,21 +229,21 @@ def register(main: click.Group) -> None:
             )
         else:
             for p in problems:
-                click.echo(str(p))
+                _echo(str(p))
             for path in orphans:
-                click.echo(f"orphan: {path} (no row refers to it; harmless)")
+                _echo(f"orphan: {path} (no row refers to it; harmless)")
             for path in temporaries:
-                click.echo(f"temporary: {path} (left by an interrupted write; harmless)")
+                _echo(f"temporary: {path} (left by an interrupted write; harmless)")
             for path in removed:
-                click.echo(f"removed: {path}")
+                _echo(f"removed: {path}")
             if not problems:
                 deleted = counts["deleted_heads"]
-                click.echo(
+                _echo(
                     f"ok: {counts['cores']} cores and {counts['heads']} head versions verified"
                     + (f" (and {deleted} deleted ones)" if deleted else "")
                 )
         if problems:
-            click.echo(f"verify: {len(problems)} problem(s) in store {store.location}", err=True)
+            _echo(f"verify: {len(problems)} problem(s) in store {store.location}", err=True)
             sys.exit(1)
 
     @main.command("rm")
@@ -265,12 +271,10 @@ def register(main: click.Group) -> None:
                         "pass --yes, or --version N for one"
                     )
                 if not click.confirm(question, default=False):
-                    click.echo("nothing deleted")
+                    _echo("nothing deleted")
                     sys.exit(1)
             gone = store.rm(env, version)
-        click.echo(
-            f"deleted {env} version {_ranges(gone)} (restore with: tem-continual restore {env})"
-        )
+        _echo(f"deleted {env} version {_ranges(gone)} (restore with: tem-continual restore {env})")
 
     @main.command("restore")
     @click.argument("env")
@@ -280,7 +284,7 @@ def register(main: click.Group) -> None:
         """Undo rm: make deleted head versions of ENV live again."""
         with _open(location, blob_dir) as store:
             back = store.restore(env, version)
-        click.echo(f"restored {env} version {_ranges(back)}")
+        _echo(f"restored {env} version {_ranges(back)}")
 
     @main.group("store")
     def store_group() -> None:
@@ -293,9 +297,9 @@ def register(main: click.Group) -> None:
         with _open(location, blob_dir, upgrade=True) as store:
             old = store.upgraded_from
         if old is None:
-            click.echo(f"store {store.location} is at schema version {store.schema_version}")
+            _echo(f"store {store.location} is at schema version {store.schema_version}")
         else:
-            click.echo(
+            _echo(
                 f"upgraded store {store.location} from schema version {old} "
                 f"to {store.schema_version}"
             )
