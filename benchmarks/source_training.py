@@ -3,16 +3,23 @@
 Trains the protocol's TEM on its source exactly as `tem-continual run` does (TEMTrainer:
 phase I, the family pass where the protocol has one, phase II) from the cached datasets, and
 scores the pixel unroll on the source's test trajectories (MSE, PSNR and SSIM at k = 1, 10,
-30, 50 where the trajectories are that long). Beside it, in the same run, the float32 matmul
+30, 50 where the trajectories are that long) beside the two trivial predictors on the same
+frames, the mean training image and copy-last, with TEM's ratio to each (the issue's yardstick:
+a model no better than the mean image has learned the palette, not the maze). Beside it, in the
+same run, the float32 matmul
 rate before and after, so the time can be compared across machines as a ratio
 (``gflop_budget``: seconds x the mean matmul rate, the training time in units of this
 machine's matmul throughput).
 
     flock /tmp/tem-cpu.lock python benchmarks/source_training.py protocols/paper.yaml \\
         [--dynamics markov|recurrent] [--unroll 10] [--unroll-max 30] [--seed 0] [--threads 2] \\
-        [--limit-min 45]
+        [--limit-min 45] [--references-only]
 
-Ends with one JSON line {protocol, tem_source_s, within_limit, matmul_gflops_*, source, ...}.
+``--references-only`` scores the two trivial predictors on that seed's test trajectories and
+trains nothing, to put beside an earlier run of the same protocol and seed.
+
+Ends with one JSON line {protocol, tem_source_s, within_limit, matmul_gflops_*, source,
+references, ratios, ...}.
 """
 
 from __future__ import annotations
@@ -26,11 +33,39 @@ import torch
 
 from tem_continual.device import matmul_gflops
 from tem_continual.evaluation.continual import score
+from tem_continual.evaluation.metrics import CopyLastFrame, MeanImage
+from tem_continual.evaluation.records import EnvScore
 from tem_continual.family import EnvironmentFamily
 from tem_continual.protocol import load_protocol
 from tem_continual.trainers import TEMTrainer
 
 STEPS = (1, 10, 30, 50)
+
+
+def at_steps(s: EnvScore) -> dict[str, object]:
+    """MSE, PSNR and SSIM at the table's steps, and the mean K-step MSE."""
+    out: dict[str, object] = {
+        f"k{k}": {
+            "mse": round(s.kstep[k - 1], 6),
+            "psnr": round(s.kstep_psnr[k - 1], 2),
+            "ssim": round(s.kstep_ssim[k - 1], 3),
+        }
+        for k in STEPS
+        if k <= len(s.kstep)
+    }
+    out["mean_kstep"] = round(s.mean_kstep, 6)
+    return out
+
+
+def ratios(mine: EnvScore, ref: EnvScore) -> dict[str, float]:
+    """MSE over the reference's, at the table's steps and on the K-step mean."""
+    out = {
+        f"k{k}": round(mine.kstep[k - 1] / ref.kstep[k - 1], 3)
+        for k in STEPS
+        if k <= len(mine.kstep)
+    }
+    out["mean_kstep"] = round(mine.mean_kstep / ref.mean_kstep, 3)
+    return out
 
 
 def main() -> None:
@@ -43,6 +78,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit-min", type=float, default=45.0, help="the time it should stay in")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument(
+        "--references-only", action="store_true", help="score mean image and copy-last only"
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -64,50 +102,59 @@ def main() -> None:
     looks = family.look_frames() if p.family is not None else None
     collect_s = time.perf_counter() - t
 
+    unroll, context = p.evaluation.unroll, p.evaluation.context
+    trivial = {
+        "mean_image": score(MeanImage(obs), test.frames, test.actions, unroll, context),
+        "copy_last": score(CopyLastFrame(), test.frames, test.actions, unroll, context),
+    }
+    references = {name: at_steps(s) for name, s in trivial.items()}
+    line: dict[str, object] = {
+        "benchmark": "source_training",
+        "protocol": p.name,
+        "seed": p.seed,
+        "transitions": len(transitions.actions),
+        "test_trajectories": len(test.frames),
+        "collect_s": round(collect_s, 1),
+        "references": references,
+    }
+    if args.references_only:
+        print(f"{p.name} seed {p.seed}: references only, nothing trained", flush=True)
+        print(json.dumps(line))
+        return
+
     before = matmul_gflops()
     t = time.perf_counter()
     model = TEMTrainer(p, progress=not args.quiet).train_source(obs, transitions, looks)
     train_s = time.perf_counter() - t
     after = matmul_gflops()
 
-    s = score(model, test.frames, test.actions, p.evaluation.unroll, p.evaluation.context)
-    source = {
-        f"k{k}": {
-            "mse": round(s.kstep[k - 1], 6),
-            "psnr": round(s.kstep_psnr[k - 1], 2),
-            "ssim": round(s.kstep_ssim[k - 1], 3),
-        }
-        for k in STEPS
-        if k <= len(s.kstep)
-    }
-    source["mean_kstep"] = round(s.mean_kstep, 6)
+    s = score(model, test.frames, test.actions, unroll, context)
+    source = at_steps(s)
+    to = {name: ratios(s, ref) for name, ref in trivial.items()}
     print(
         f"{p.name}: TEM source training {train_s:.0f} s ({train_s / 60:.1f} min; limit "
         f"{args.limit_min:g} min), matmul {before:.0f} / {after:.0f} GFLOP/s; source "
-        + ", ".join(f"{k}: {v['psnr']} dB" for k, v in source.items() if k.startswith("k")),
+        + ", ".join(f"{k}: {v['psnr']} dB" for k, v in source.items() if k.startswith("k"))
+        + f"; mean K-step MSE / mean image {to['mean_image']['mean_kstep']}, / copy-last "
+        f"{to['copy_last']['mean_kstep']}",
         flush=True,
     )
-    print(
-        json.dumps(
-            {
-                "benchmark": "source_training",
-                "protocol": p.name,
-                "dynamics": p.model.dynamics,
-                "unroll": [phase2.unroll, phase2.unroll_max],
-                "seed": p.seed,
-                "threads": args.threads,
-                "transitions": len(transitions.actions),
-                "collect_s": round(collect_s, 1),
-                "tem_source_s": round(train_s, 1),
-                "limit_s": args.limit_min * 60,
-                "within_limit": train_s <= args.limit_min * 60,
-                "matmul_gflops_before": round(before, 1),
-                "matmul_gflops_after": round(after, 1),
-                "gflop_budget": round(train_s * (before + after) / 2, 0),
-                "source": source,
-            }
-        )
+    line.update(
+        {
+            "dynamics": p.model.dynamics,
+            "unroll": [phase2.unroll, phase2.unroll_max],
+            "threads": args.threads,
+            "tem_source_s": round(train_s, 1),
+            "limit_s": args.limit_min * 60,
+            "within_limit": train_s <= args.limit_min * 60,
+            "matmul_gflops_before": round(before, 1),
+            "matmul_gflops_after": round(after, 1),
+            "gflop_budget": round(train_s * (before + after) / 2, 0),
+            "source": source,
+            "ratios": to,
+        }
     )
+    print(json.dumps(line))
 
 
 if __name__ == "__main__":

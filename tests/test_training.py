@@ -471,3 +471,29 @@ def test_the_oh_baseline_trains_with_a_history_of_four_frames() -> None:
     model = OhModel.build(cfg, 3, SIZE)
     hs = train_oh(model, episodes(), cfg, progress=False)
     assert hs[0].epochs[-1]["loss"] < hs[0].epochs[0]["loss"]
+
+
+@pytest.mark.slow
+def test_source_training_benchmark_puts_the_trivial_predictors_beside_tem() -> None:
+    """benchmarks/source_training.py ends with one JSON line whose ratios are TEM's MSE over the
+    mean image's and copy-last's on the same frames; --references-only trains nothing."""
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).parents[1]
+    cmd = [sys.executable, str(root / "benchmarks" / "source_training.py")]
+    cmd += [str(root / "tests" / "protocols" / "tiny_run.yaml"), "--quiet", "--threads", "1"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    line = json.loads(done.stdout.strip().splitlines()[-1])
+    assert line["benchmark"] == "source_training" and line["tem_source_s"] > 0
+    refs, mine = line["references"], line["source"]
+    for name in ("mean_image", "copy_last"):
+        want = mine["mean_kstep"] / refs[name]["mean_kstep"]
+        assert line["ratios"][name]["mean_kstep"] == pytest.approx(want, abs=2e-3)
+        assert set(line["ratios"][name]) == {"k1", "mean_kstep"}  # the tiny horizon is 4
+    only = subprocess.run([*cmd, "--references-only"], capture_output=True, text=True, timeout=300)
+    assert only.returncode == 0, only.stderr[-2000:]
+    again = json.loads(only.stdout.strip().splitlines()[-1])
+    assert again["references"] == refs and "source" not in again
