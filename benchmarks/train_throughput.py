@@ -23,13 +23,13 @@ import dataclasses
 import json
 import math
 import os
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from tem_continual.device import matmul_gflops
 from tem_continual.models import TEM, OhModel
 from tem_continual.protocol import load_protocol
 from tem_continual.seeds import generator, seed_torch
@@ -46,17 +46,6 @@ from tem_continual.training.windows import windows_from_transitions
 
 ROOT = Path(__file__).resolve().parents[1]
 N_ACTIONS = 3
-
-
-def matmul_gflops(size: int = 2048, seconds: float = 3.0) -> float:
-    a, b = torch.randn(size, size), torch.randn(size, size)
-    for _ in range(3):
-        a @ b
-    n, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        a @ b
-        n += 1
-    return 2 * size**3 * n / (time.perf_counter() - start) / 1e9
 
 
 def flops_per_sample(loss_fn, model, params, batch: int) -> float:
@@ -103,7 +92,7 @@ def main() -> None:
     stage = protocol.baseline.curriculum[0]
     seed_torch(0)
 
-    gflops = matmul_gflops()
+    gflops = matmul_gflops(repeats=30)  # the yardstick every benchmark shares (device.py)
     print(f"float32 {2048}x{2048} matmul: {gflops:.1f} GFLOP/s on {args.threads} threads")
 
     tem = TEM.build(protocol.model, N_ACTIONS, size)
