@@ -255,6 +255,36 @@ def test_bit_flips_in_store_db_give_a_clean_error_or_a_report_never_a_silent_cha
     assert (root / "store.db").read_bytes() == data  # the original is untouched
 
 
+def test_a_name_that_is_not_utf8_prints_as_escapes_in_a_real_process(pristine, tmp_path) -> None:
+    """A flipped byte that leaves a name undecodable (kept as a surrogate escape) is printed as
+    a backslash escape by every store command in a real process, whose stdout is strict UTF-8,
+    and verify reports the row; no UnicodeEncodeError, no traceback."""
+    import subprocess
+    import sys
+
+    root, data, _ = pristine
+    assert data.count(b"target2") > 0
+    copy = tmp_path / "store"
+    copy.mkdir()
+    (copy / "store.db").write_bytes(data.replace(b"target2", b"targe\xff2"))
+    (copy / "blobs").symlink_to(root / "blobs")
+    code = "from tem_continual.cli import main; main()"
+    env = {**os.environ, "PYTHONIOENCODING": "utf-8:strict"}
+    for cmd in (["ls", "--all"], ["ls", "--json"], ["verify"]):
+        r = subprocess.run(
+            [sys.executable, "-c", code, *cmd, "--store", str(copy)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env=env,
+        )
+        assert "Traceback" not in r.stderr, (cmd, r.stderr[-1500:])
+        assert r.returncode == 1, (cmd, r.returncode, r.stderr[-500:])  # damage is reported
+        out = r.stdout + r.stderr
+        assert "environment 'targe\\udcff2' version 2" in out, (cmd, out[-1500:])
+        assert "does not match its row_digest" in out, (cmd, out[-1500:])
+
+
 # Orphans, temporaries, clean ------------------------------------------------------------
 
 
