@@ -13,6 +13,10 @@ killed attempt already committed before it writes again (``HeadStore.find_head``
 must be plain data and module-level functions importable on every node; results should be
 small JSON-able values, and tensors go to the store (safetensors) or the run's folder, never
 back through Ray.
+
+A task has no terminal: :func:`task_log` sends a piece's progress bars to a log file of its
+own under the run's folder (``<out>/tasks/<piece>.log``), so a half-hour piece on a worker shows
+how far it is (``tail -f``) while the driver's bar counts finished tasks.
 """
 
 from __future__ import annotations
@@ -20,8 +24,11 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import re
 import socket
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
 from tem_continual.errors import TemContinualError
@@ -53,6 +60,32 @@ class Executor(Protocol):
     ) -> list[R]: ...
 
     def close(self) -> None: ...
+
+
+def task_log_path(folder: str | Path, piece: str) -> Path:
+    """Where :func:`task_log` writes ``piece``'s progress: ``<folder>/tasks/<piece>.log``, the
+    name reduced to letters, digits, ``.``, ``_`` and ``-``."""
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", piece).strip("._") or "task"
+    return Path(folder) / "tasks" / f"{safe[:120]}.log"
+
+
+@contextlib.contextmanager
+def task_log(folder: str | Path, piece: str, enabled: bool = True) -> Iterator[bool]:
+    """Inside: this process's stderr (where tqdm draws) appends to :func:`task_log_path`;
+    yields whether progress should be drawn. Each attempt of a piece (a retried task runs
+    again) starts with a line naming the host, the process and the time. Disabled: nothing is
+    redirected and it yields False."""
+    if not enabled:
+        yield False
+        return
+    path = task_log_path(folder, piece)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a", buffering=1, encoding="utf-8", errors="backslashreplace") as log:
+        now = datetime.now(UTC).isoformat(timespec="seconds")
+        log.write(f"--- {piece}: host {socket.gethostname()}, pid {os.getpid()}, {now}\n")
+        with contextlib.redirect_stderr(log):
+            yield True
+        log.write(f"\n--- {piece}: done {datetime.now(UTC).isoformat(timespec='seconds')}\n")
 
 
 def _threads(num_cpus: float) -> int:

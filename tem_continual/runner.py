@@ -49,6 +49,7 @@ from tem_continual.evaluation.records import (
     to_json,
 )
 from tem_continual.evaluation.report import build_report, save_png, write_report
+from tem_continual.executor import task_log
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM
@@ -113,45 +114,51 @@ class RunContext:
 
     ``store`` is the location as the user gave it (a folder or a database URL, secrets
     included: it travels to the workers, never into a message), made absolute for folders.
+    ``progress``: whether a piece draws its progress bars, into its own log under
+    ``<out>/tasks/`` (executor.task_log), as ``--quiet`` leaves it.
     """
 
     protocol: Protocol
     store: str
     blob_dir: str | None
     out: str
+    progress: bool = False
 
-    def runner(self) -> ContinualRunner:
+    def runner(self, progress: bool = False) -> ContinualRunner:
         from tem_continual.store import HeadStore
 
         p = self.protocol
         return ContinualRunner(
             p,
             HeadStore(self.store, blob_dir=self.blob_dir, create=True),
-            EnvironmentFamily(p, progress=False),
-            TEMTrainer(p, progress=False),
-            OhTrainer(p, progress=False),
+            EnvironmentFamily(p, progress=progress),
+            TEMTrainer(p, progress=progress),
+            OhTrainer(p, progress=progress),
             Path(self.out),
         )
 
 
 def run_piece(context: RunContext, piece: str, args: tuple[Any, ...], item: int) -> Any:
-    """One independent piece of a run (``adapt_target``, ``retest_step``) in this process."""
-    runner = context.runner()
-    try:
-        return getattr(runner, piece)(item, *args)
-    finally:
-        runner.store.close()
+    """One independent piece of a run (``adapt_target``, ``retest_step``) in this process,
+    its progress in ``<out>/tasks/<piece>-<item>.log``."""
+    with task_log(context.out, f"{piece}-{item}", context.progress) as progress:
+        runner = context.runner(progress)
+        try:
+            return getattr(runner, piece)(item, *args)
+        finally:
+            runner.store.close()
 
 
 def run_seed(context: RunContext) -> JsonObject:
     """One seed's whole run in this process, its report written into its own folder and
     returned as JSON: the piece a protocol's ``seeds:`` fan out to when the executor runs
     pieces elsewhere (each seed then runs serially inside its task)."""
-    runner = context.runner()
-    try:
-        return to_json(runner.write_report(runner.run()))
-    finally:
-        runner.store.close()
+    with task_log(context.out, "seed", context.progress) as progress:
+        runner = context.runner(progress)
+        try:
+            return to_json(runner.write_report(runner.run()))
+        finally:
+            runner.store.close()
 
 
 class ContinualRunner:

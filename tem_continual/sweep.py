@@ -44,6 +44,7 @@ from tem_continual.evaluation.records import (
     to_json,
 )
 from tem_continual.evaluation.report import save_png
+from tem_continual.executor import task_log
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import OhModel, checkpoint
 from tem_continual.runner import ContinualRunner, RunContext
@@ -273,22 +274,24 @@ def sweep_piece(context: RunContext, out: str, piece: tuple[str, str, str, int])
     ``out`` (rows and Oh models are written whole or not at all, so a retried task redoes a
     piece a killed attempt left unfinished)."""
     kind, env, method, budget = piece
-    runner = context.runner()
-    try:
-        sweep = AdaptationSweep(runner, Path(out), progress=False)
-        if kind == "references":
-            runner.train_references(sweep.order.index(env))
-        elif kind == "oh":
-            sweep.oh_model(env, runner.family.transitions(env), budget)
-        elif kind == "row":
-            record = runner.source_record()
-            source = runner.store.load(record.env, record.tem_version)
-            sweep.tem_row(source, sweep.source_score(source), env, method, budget, "all")
-        else:
-            raise TemContinualError(f"sweep piece {piece!r}: unknown kind {kind!r}")
-        return f"{kind} {env} {method} {budget}".strip()
-    finally:
-        runner.store.close()
+    name = "-".join(str(part) for part in ("sweep", kind, env, method, budget) if part != "")
+    with task_log(out, name, context.progress) as progress:
+        runner = context.runner(progress)
+        try:
+            sweep = AdaptationSweep(runner, Path(out), progress=progress)
+            if kind == "references":
+                runner.train_references(sweep.order.index(env))
+            elif kind == "oh":
+                sweep.oh_model(env, runner.family.transitions(env), budget)
+            elif kind == "row":
+                record = runner.source_record()
+                source = runner.store.load(record.env, record.tem_version)
+                sweep.tem_row(source, sweep.source_score(source), env, method, budget, "all")
+            else:
+                raise TemContinualError(f"sweep piece {piece!r}: unknown kind {kind!r}")
+            return f"{kind} {env} {method} {budget}".strip()
+        finally:
+            runner.store.close()
 
 
 def sweep_seeds(
@@ -332,7 +335,7 @@ def sweep_seeds(
                 here,
                 progress,
                 executor=executor,
-                context=RunContext(p, where, None, str(run.resolve())),
+                context=RunContext(p, where, None, str(run.resolve()), progress),
             )
             mine = sweep.run(plan, phase, log)
             if phase in ("all", "assemble"):

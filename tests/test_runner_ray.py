@@ -18,10 +18,10 @@ pytestmark = pytest.mark.slow
 TINY = Path(__file__).parent / "protocols" / "tiny_run.yaml"
 
 
-def _run(root: Path, executor) -> tuple[dict, HeadStore]:
+def _run(root: Path, executor, progress: bool = False) -> tuple[dict, HeadStore]:
     p = load_protocol(TINY)
     store = HeadStore(root / "store", create=True)
-    context = RunContext(p, str((root / "store").resolve()), None, str(root / "out"))
+    context = RunContext(p, str((root / "store").resolve()), None, str(root / "out"), progress)
     runner = ContinualRunner(
         p,
         store,
@@ -44,8 +44,14 @@ def test_a_ray_run_writes_the_report_of_a_serial_run(tmp_path: Path) -> None:
     # order with another thread count, and the claim here is bit-identity.
     serial, serial_store = _run(tmp_path / "serial", SerialExecutor(pin_threads=True))
     with RayExecutor(workers=2, progress=False) as ray_executor:
-        through_ray, ray_store = _run(tmp_path / "ray", ray_executor)
+        through_ray, ray_store = _run(tmp_path / "ray", ray_executor, progress=True)
     assert through_ray == serial
+    # each task drew its progress into a log of its own (a task has no terminal)
+    log = (tmp_path / "ray" / "out" / "tasks" / "adapt_target-1.log").read_text()
+    assert log.startswith("--- adapt_target-1: host ") and "--- adapt_target-1: done" in log
+    assert "oh 1-step" in log  # target1's oh_full, trained inside the task
+    assert (tmp_path / "ray" / "out" / "tasks" / "retest_step-0.log").exists()
+    assert not (tmp_path / "serial" / "out" / "tasks").exists()
     for env in ("source", "target1"):
         a = serial_store.load(env).head.state_dict()
         b = ray_store.load(env).head.state_dict()

@@ -164,10 +164,14 @@ def register(main: click.Group) -> None:
             from tem_continual.runner import run_seed
 
             contexts = [
-                RunContext(p.for_seed(s), where, blobs, str((out / f"seed-{s}").resolve()))
+                RunContext(
+                    p.for_seed(s), where, blobs, str((out / f"seed-{s}").resolve()), progress
+                )
                 for s in seeds
             ]
             click.echo(f"{len(seeds)} seeds as {executor.name} tasks: {out}/seed-*/", err=True)
+            if progress:
+                click.echo(f"each seed's progress: {out}/seed-*/tasks/seed.log", err=True)
             for seed, data in zip(
                 seeds, executor.map(run_seed, contexts, num_cpus=1, name="seed"), strict=True
             ):
@@ -202,8 +206,10 @@ def register(main: click.Group) -> None:
                 folder,
                 on_step=on_step,
                 executor=executor,
-                context=RunContext(ps, where, blobs, str(folder.resolve())),
+                context=RunContext(ps, where, blobs, str(folder.resolve()), progress),
             )
+            if progress and executor.name != "serial":
+                click.echo(f"each task's progress: {folder / 'tasks'}/<piece>.log", err=True)
             reports[seed] = runner.write_report(runner.run())
             for line in _summary(reports[seed]):
                 click.echo(line)
