@@ -13,7 +13,12 @@ machine's matmul throughput).
 
     flock /tmp/tem-cpu.lock python benchmarks/source_training.py protocols/paper.yaml \\
         [--dynamics markov|recurrent] [--unroll 10] [--unroll-max 30] [--seed 0] [--threads 2] \\
-        [--limit-min 45] [--references-only]
+        [--context C] [--model tem|oh] [--history H] [--limit-min 45] [--references-only]
+
+``--model oh`` trains the protocol's Oh et al. baseline on the source instead, as the runner
+does (the curriculum, the ``oh_source`` seed), with ``--history H`` stacked input frames (Oh et
+al.'s published input is 4); ``--context C`` scores every predictor after C observed frames
+(``evaluation.context``: the test trajectories grow by C - 1 steps, so compare rows of one C).
 
 ``--references-only`` scores the two trivial predictors on that seed's test trajectories and
 trains nothing, to put beside an earlier run of the same protocol and seed.
@@ -37,7 +42,8 @@ from tem_continual.evaluation.metrics import CopyLastFrame, MeanImage
 from tem_continual.evaluation.records import EnvScore
 from tem_continual.family import EnvironmentFamily
 from tem_continual.protocol import load_protocol
-from tem_continual.trainers import TEMTrainer
+from tem_continual.seeds import seed_for
+from tem_continual.trainers import OhTrainer, TEMTrainer
 
 STEPS = (1, 10, 30, 50)
 
@@ -75,6 +81,9 @@ def main() -> None:
     ap.add_argument("--unroll", type=int, default=None, help="training.phase2.unroll")
     ap.add_argument("--unroll-max", type=int, default=None, help="training.phase2.unroll_max")
     ap.add_argument("--seed", type=int, default=None, help="default: the protocol's")
+    ap.add_argument("--model", choices=("tem", "oh"), default="tem", help="which model trains")
+    ap.add_argument("--history", type=int, default=None, help="baseline.history (--model oh)")
+    ap.add_argument("--context", type=int, default=None, help="evaluation.context")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit-min", type=float, default=45.0, help="the time it should stay in")
     ap.add_argument("--quiet", action="store_true")
@@ -95,6 +104,14 @@ def main() -> None:
     if args.unroll_max is not None:
         phase2 = dataclasses.replace(phase2, unroll_max=args.unroll_max)
     p = dataclasses.replace(p, training=dataclasses.replace(p.training, phase2=phase2))
+    if args.history is not None:
+        if args.history < 1:
+            ap.error(f"--history must be >= 1, got {args.history}")
+        p = p.with_changes(baseline=dataclasses.replace(p.baseline, history=args.history))
+    if args.context is not None:
+        if args.context < 1:
+            ap.error(f"--context must be >= 1, got {args.context}")
+        p = p.with_changes(evaluation=dataclasses.replace(p.evaluation, context=args.context))
     family = EnvironmentFamily(p, progress=not args.quiet)
     name = p.source.name
     t = time.perf_counter()
@@ -124,15 +141,20 @@ def main() -> None:
 
     before = matmul_gflops()
     t = time.perf_counter()
-    model = TEMTrainer(p, progress=not args.quiet).train_source(obs, transitions, looks)
+    if args.model == "oh":
+        trainer = OhTrainer(p, progress=not args.quiet)
+        model = trainer.train(transitions, seed=seed_for("oh_source", p.seed))
+    else:
+        model = TEMTrainer(p, progress=not args.quiet).train_source(obs, transitions, looks)
     train_s = time.perf_counter() - t
     after = matmul_gflops()
 
-    s = score(model, test.frames, test.actions, unroll, context)
+    s = score(model, test.frames, test.actions, "pixel" if args.model == "oh" else unroll, context)
     source = at_steps(s)
     to = {name: ratios(s, ref) for name, ref in trivial.items()}
     print(
-        f"{p.name}: TEM source training {train_s:.0f} s ({train_s / 60:.1f} min; limit "
+        f"{p.name}: {'Oh' if args.model == 'oh' else 'TEM'} source training {train_s:.0f} s "
+        f"({train_s / 60:.1f} min; limit "
         f"{args.limit_min:g} min), matmul {before:.0f} / {after:.0f} GFLOP/s; source "
         + ", ".join(f"{k}: {v['psnr']} dB" for k, v in source.items() if k.startswith("k"))
         + f"; mean K-step MSE / mean image {to['mean_image']['mean_kstep']}, / copy-last "
@@ -141,8 +163,13 @@ def main() -> None:
     )
     line.update(
         {
-            "dynamics": p.model.dynamics,
-            "unroll": [phase2.unroll, phase2.unroll_max],
+            "model": args.model,
+            "context": context,
+            **(
+                {"history": p.baseline.history}
+                if args.model == "oh"
+                else {"dynamics": p.model.dynamics, "unroll": [phase2.unroll, phase2.unroll_max]}
+            ),
             "threads": args.threads,
             "tem_source_s": round(train_s, 1),
             "limit_s": args.limit_min * 60,

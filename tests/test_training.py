@@ -497,3 +497,15 @@ def test_source_training_benchmark_puts_the_trivial_predictors_beside_tem() -> N
     assert only.returncode == 0, only.stderr[-2000:]
     again = json.loads(only.stdout.strip().splitlines()[-1])
     assert again["references"] == refs and "source" not in again
+    oh = subprocess.run(
+        [*cmd, "--model", "oh", "--history", "2", "--context", "2"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert oh.returncode == 0, oh.stderr[-2000:]
+    line = json.loads(oh.stdout.strip().splitlines()[-1])
+    assert (line["model"], line["history"], line["context"]) == ("oh", 2, 2)
+    assert "dynamics" not in line and set(line["ratios"]) == {"mean_image", "copy_last"}
+    bad = subprocess.run([*cmd, "--history", "0"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "--history must be >= 1" in bad.stderr
