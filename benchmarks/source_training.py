@@ -13,12 +13,15 @@ machine's matmul throughput).
 
     flock /tmp/tem-cpu.lock python benchmarks/source_training.py protocols/paper.yaml \\
         [--dynamics markov|recurrent] [--unroll 10] [--unroll-max 30] [--seed 0] [--threads 2] \\
-        [--context C] [--model tem|oh] [--history H] [--limit-min 45] [--references-only]
+        [--context C] [--model tem|oh] [--history H] [--limit-min 45] [--references-only] \\
+        [--strip PNG] [--strip-steps 30]
 
 ``--model oh`` trains the protocol's Oh et al. baseline on the source instead, as the runner
 does (the curriculum, the ``oh_source`` seed), with ``--history H`` stacked input frames (Oh et
 al.'s published input is 4); ``--context C`` scores every predictor after C observed frames
 (``evaluation.context``: the test trajectories grow by C - 1 steps, so compare rows of one C).
+``--strip PNG`` draws three test trajectories, the truth over the model's prediction and the
+mean image, for k = 1..``--strip-steps``: where corridors, corners and openings stay visible.
 
 ``--references-only`` scores the two trivial predictors on that seed's test trajectories and
 trains nothing, to put beside an earlier run of the same protocol and seed.
@@ -33,12 +36,14 @@ import argparse
 import dataclasses
 import json
 import time
+from pathlib import Path
 
 import torch
 
 from tem_continual.device import matmul_gflops
 from tem_continual.evaluation.continual import score
-from tem_continual.evaluation.metrics import CopyLastFrame, MeanImage
+from tem_continual.evaluation.metrics import CopyLastFrame, MeanImage, unroll_predictions
+from tem_continual.evaluation.plots import trajectory_strip_png
 from tem_continual.evaluation.records import EnvScore
 from tem_continual.family import EnvironmentFamily
 from tem_continual.protocol import load_protocol
@@ -86,6 +91,8 @@ def main() -> None:
     ap.add_argument("--context", type=int, default=None, help="evaluation.context")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit-min", type=float, default=45.0, help="the time it should stay in")
+    ap.add_argument("--strip", type=Path, default=None, help="PNG of predicted trajectories")
+    ap.add_argument("--strip-steps", type=int, default=30, help="steps drawn in --strip")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument(
         "--references-only", action="store_true", help="score mean image and copy-last only"
@@ -151,6 +158,18 @@ def main() -> None:
 
     s = score(model, test.frames, test.actions, "pixel" if args.model == "oh" else unroll, context)
     source = at_steps(s)
+    if args.strip is not None:
+        frames, actions = test.frames[:3], test.actions[:3]
+        unroll_as = "pixel" if args.model == "oh" else unroll
+        preds = {
+            "Oh et al." if args.model == "oh" else "TEM": unroll_predictions(
+                model, frames, actions, unroll=unroll_as, context=context
+            ),
+            "mean image": unroll_predictions(MeanImage(obs), frames, actions, context=context),
+        }
+        args.strip.parent.mkdir(parents=True, exist_ok=True)
+        truth = frames[:, context - 1 :]
+        trajectory_strip_png(truth, preds, args.strip, steps=args.strip_steps, trajectories=3)
     to = {name: ratios(s, ref) for name, ref in trivial.items()}
     print(
         f"{p.name}: {'Oh' if args.model == 'oh' else 'TEM'} source training {train_s:.0f} s "

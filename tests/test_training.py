@@ -474,7 +474,7 @@ def test_the_oh_baseline_trains_with_a_history_of_four_frames() -> None:
 
 
 @pytest.mark.slow
-def test_source_training_benchmark_puts_the_trivial_predictors_beside_tem() -> None:
+def test_source_training_benchmark_puts_the_trivial_predictors_beside_tem(tmp_path: Path) -> None:
     """benchmarks/source_training.py ends with one JSON line whose ratios are TEM's MSE over the
     mean image's and copy-last's on the same frames; --references-only trains nothing."""
     import json
@@ -497,8 +497,9 @@ def test_source_training_benchmark_puts_the_trivial_predictors_beside_tem() -> N
     assert only.returncode == 0, only.stderr[-2000:]
     again = json.loads(only.stdout.strip().splitlines()[-1])
     assert again["references"] == refs and "source" not in again
+    strip = tmp_path / "strips" / "oh.png"
     oh = subprocess.run(
-        [*cmd, "--model", "oh", "--history", "2", "--context", "2"],
+        [*cmd, "--model", "oh", "--history", "2", "--context", "2", "--strip", str(strip)],
         capture_output=True,
         text=True,
         timeout=300,
@@ -507,5 +508,6 @@ def test_source_training_benchmark_puts_the_trivial_predictors_beside_tem() -> N
     line = json.loads(oh.stdout.strip().splitlines()[-1])
     assert (line["model"], line["history"], line["context"]) == ("oh", 2, 2)
     assert "dynamics" not in line and set(line["ratios"]) == {"mean_image", "copy_last"}
+    assert strip.stat().st_size > 0
     bad = subprocess.run([*cmd, "--history", "0"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "--history must be >= 1" in bad.stderr
