@@ -561,6 +561,16 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
     for i, n in enumerate(names):
         if names.index(n) != i:
             raise ProtocolError(f"{source}: sequence[{i}].name: duplicate environment name {n!r}")
+    # the looks family.py generates (family.py: family_looks, unseen_looks) own their names
+    generated = {f"unseen{i:02d}" for i in range(raw.evaluation.unseen_looks)}
+    if family is not None:
+        generated |= {f"{names[0]}.look{i:02d}" for i in range(1, family.looks)}
+    for i, n in enumerate(names):
+        if n in generated:
+            raise ProtocolError(
+                f"{source}: sequence[{i}].name: {n!r} is the name of a generated look "
+                "(family looks are <source>.lookNN, evaluation.unseen_looks are unseenNN)"
+            )
     specs = tuple(
         EnvSpec(
             name=e.name,

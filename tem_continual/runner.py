@@ -128,14 +128,19 @@ class RunContext:
         from tem_continual.store import HeadStore
 
         p = self.protocol
-        return ContinualRunner(
-            p,
-            HeadStore(self.store, blob_dir=self.blob_dir, create=True),
-            EnvironmentFamily(p, progress=progress),
-            TEMTrainer(p, progress=progress),
-            OhTrainer(p, progress=progress),
-            Path(self.out),
-        )
+        store = HeadStore(self.store, blob_dir=self.blob_dir, create=True)
+        try:
+            return ContinualRunner(
+                p,
+                store,
+                EnvironmentFamily(p, progress=progress),
+                TEMTrainer(p, progress=progress),
+                OhTrainer(p, progress=progress),
+                Path(self.out),
+            )
+        except BaseException:  # a worker is reused: it must not keep the store's engine
+            store.close()
+            raise
 
 
 def run_piece(context: RunContext, piece: str, args: tuple[Any, ...], item: int) -> Any:

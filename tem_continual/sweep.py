@@ -53,8 +53,15 @@ from tem_continual.store import HeadStore
 from tem_continual.trainers import OhTrainer, TEMTrainer
 from tem_continual.typed import JsonObject
 
-ZERO = ("paper", "colour", "adversarial")
+#: methods that use no target transitions: their rows are at budget 0 only
+ZERO = ("paper", "colour", "adversarial", "zero-shot")
 Phase = Literal["all", "tem", "oh", "assemble"]
+
+
+def has_row(method: str, budget: int) -> bool:
+    """Whether the sweep has a (method, budget) row: a zero-interaction method (``ZERO``, its
+    colour map variants ``m:...`` included) at budget 0 only, every other method above 0."""
+    return (method.split(":")[0] in ZERO) == (budget == 0)
 
 
 @dataclass(frozen=True)
@@ -114,7 +121,8 @@ class AdaptationSweep:
             d_t, test = family.transitions(env), family.test(env)
             budgets = [b for b in plan.budgets if b <= len(d_t)]
             with_oh = env in plan.oh_targets and phase != "tem"
-            if phase == "oh":
+            if phase == "oh":  # the Oh side of the sweep: its references, then the models on N
+                self.runner.train_references(self.order.index(env))
                 for n in (b for b in budgets if b > 0 and with_oh):
                     log(f"{env}: Oh fine-tuned on {n}: {self.oh_model(env, d_t, n)}")
                 continue
@@ -122,7 +130,7 @@ class AdaptationSweep:
             for budget in budgets:
                 oh = self.oh_curve(env, d_t, budget, phase) if budget and with_oh else None
                 for method in plan.methods:
-                    if (method.split(":")[0] in ZERO) != (budget == 0):
+                    if not has_row(method, budget):
                         continue
                     row = self.tem_row(source, before, env, method, budget, phase)
                     if row is not None:
@@ -151,7 +159,7 @@ class AdaptationSweep:
                 ("row", env, m, b)
                 for b in budgets
                 for m in plan.methods
-                if (m.split(":")[0] in ZERO) == (b == 0) and not self.row_path(env, m, b).exists()
+                if has_row(m, b) and not self.row_path(env, m, b).exists()
             ]
         return refs + ohs + rows
 

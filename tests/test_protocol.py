@@ -61,6 +61,22 @@ def test_duplicate_environment_names_are_refused() -> None:
         protocol_from_mapping({"name": "t", "sequence": [{"name": "a"}, {"name": "a"}]}, "f")
 
 
+def test_a_target_cannot_take_the_name_of_a_generated_look() -> None:
+    """unseenNN and <source>.lookNN name looks the family draws; a target so named would be
+    trained and scored on the drawn look's appearance instead of its own."""
+    seq = [{"name": "source"}, {"name": "unseen00"}]
+    with pytest.raises(ProtocolError, match=r"sequence\[1\]\.name: 'unseen00' is the name of"):
+        protocol_from_mapping(
+            {"name": "t", "sequence": seq, "evaluation": {"unseen_looks": 1}}, "f"
+        )
+    assert protocol_from_mapping({"name": "t", "sequence": seq}, "f").env("unseen00")
+    fam = [{"name": "source", "family": {"looks": 3}}, {"name": "source.look02"}]
+    with pytest.raises(ProtocolError, match=r"'source\.look02' is the name of a generated look"):
+        protocol_from_mapping({"name": "t", "sequence": fam}, "f")
+    fam[1]["name"] = "source.look03"  # looks 1..M-1 only
+    assert protocol_from_mapping({"name": "t", "sequence": fam}, "f").env("source.look03")
+
+
 def test_missing_file_and_broken_yaml_are_protocol_errors(tmp_path: Path) -> None:
     with pytest.raises(ProtocolError, match="no such protocol file"):
         load_protocol(tmp_path / "nope.yaml")

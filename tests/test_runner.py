@@ -191,6 +191,30 @@ def test_several_seeds_give_a_report_per_seed_and_their_mean_and_std(
     assert "±" in md and (out / "figures" / "kstep-target1.png").stat().st_size > 0
 
 
+def test_a_one_seed_list_runs_that_seed(tmp_path: Path) -> None:
+    """``seeds: [1]`` (no ``seed:``) is the run of seed 1, not of the default seed 0."""
+    reports = {}
+    for name, text in (("plain", "seed: 1"), ("listed", "seeds: [1]")):
+        f = tmp_path / f"{name}.yaml"
+        f.write_text(TINY.read_text().replace("seed: 0", text))
+        out = tmp_path / name
+        args = ["run", str(f), "--store", str(tmp_path / f"s-{name}"), "--out", str(out)]
+        result = CliRunner().invoke(main, [*args, "--quiet"])
+        assert result.exit_code == 0, result.output
+        reports[name] = _without_seconds(json.loads((out / "report.json").read_text()))
+    assert reports["listed"] == reports["plain"]
+
+
+def test_an_unusable_output_folder_fails_before_the_store_is_made(tmp_path: Path) -> None:
+    (tmp_path / "afile").write_text("not a folder")
+    store = tmp_path / "store"
+    args = ["run", str(TINY), "--store", str(store), "--out", str(tmp_path / "afile" / "run")]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2, result.output
+    assert "--out" in result.output and "is a file, not a folder" in result.output
+    assert "Traceback" not in result.output and not store.exists()
+
+
 def test_duplicate_seeds_are_refused() -> None:
     from tem_continual.errors import ProtocolError
 

@@ -142,3 +142,25 @@ def test_seeds_as_ray_tasks_give_the_serial_reports(tmp_path: Path) -> None:
     assert summary["seeds"] == [0, 1]
     with HeadStore(tmp_path / "s2") as store:
         assert store.verify() == []
+
+
+def test_a_store_named_by_url_in_the_environment_reaches_the_ray_workers(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """$TEM_CONTINUAL_STORE as a database URL (no --store): the tasks open that database, not
+    a folder named after nothing."""
+    pytest.importorskip("ray")
+    from click.testing import CliRunner
+
+    from tem_continual.cli import main
+
+    url = f"sqlite:///{tmp_path / 'meta' / 'store.db'}"
+    (tmp_path / "meta").mkdir()
+    monkeypatch.setenv("TEM_CONTINUAL_STORE", url)
+    monkeypatch.chdir(tmp_path)
+    args = ["run", str(TINY), "--blobs", str(tmp_path / "blobs"), "--out", str(tmp_path / "out")]
+    result = CliRunner().invoke(main, [*args, "--quiet", "--executor", "ray"])
+    assert result.exit_code == 0, result.output
+    assert not (tmp_path / "None").exists()
+    with HeadStore(url, blob_dir=tmp_path / "blobs") as store:
+        assert store.versions("target1") == [1] and store.verify() == []

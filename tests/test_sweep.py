@@ -14,7 +14,14 @@ from tem_continual import load_protocol
 from tem_continual.errors import TemContinualError
 from tem_continual.evaluation.records import to_json
 from tem_continual.executor import RayExecutor
-from tem_continual.sweep import AdaptationSweep, SweepPlan, auto_table, best_per_budget, sweep_seeds
+from tem_continual.sweep import (
+    AdaptationSweep,
+    SweepPlan,
+    auto_table,
+    best_per_budget,
+    has_row,
+    sweep_seeds,
+)
 from tem_continual.training.adapt import auto_choices
 
 pytestmark = pytest.mark.slow
@@ -31,7 +38,7 @@ def _rows(rows) -> list[dict]:
     return out
 
 
-def _serial(root: Path, seeds: tuple[int, ...] = (0,), executor=None):
+def _serial(root: Path, seeds: tuple[int, ...] = (0,), executor=None, phase="all"):
     """The sweep with this process at one thread, as inside a Ray task of num_cpus=1 (the
     claim is bit-identity; the source is trained here, in the driver, whatever the executor)."""
     threads = torch.get_num_threads()
@@ -39,7 +46,7 @@ def _serial(root: Path, seeds: tuple[int, ...] = (0,), executor=None):
     try:
         return sweep_seeds(
             load_protocol(TINY), PLAN, root / "out", str(root / "store"), seeds=seeds,
-            executor=executor, progress=False, log=lambda _: None,
+            executor=executor, progress=False, log=lambda _: None, phase=phase,
         )  # fmt: skip
     finally:
         torch.set_num_threads(threads)
@@ -89,6 +96,22 @@ def test_a_sweep_resumes_from_its_rows_and_trains_nothing_again(tmp_path: Path) 
     again = _serial(tmp_path)
     assert _rows(again) == _rows(first)
     assert {p: p.stat().st_mtime_ns for p in kept} == stamps
+
+
+def test_a_sweep_in_phases_gives_the_rows_of_one_go(tmp_path: Path) -> None:
+    """--phase tem, then oh (which trains the oh_full references too), then assemble."""
+    whole = _serial(tmp_path / "whole")
+    tem = _serial(tmp_path / "split", phase="tem")  # the heads, no references yet
+    assert len(tem) == 3 and all(r.oh_full is None for r in tem)
+    _serial(tmp_path / "split", phase="oh")
+    assert _rows(_serial(tmp_path / "split", phase="assemble")) == _rows(whole)
+
+
+def test_zero_interaction_methods_have_rows_at_budget_zero_only() -> None:
+    for method in ("paper", "colour", "adversarial", "zero-shot", "colour:maps"):
+        assert has_row(method, 0) and not has_row(method, 10), method
+    for method in ("dynamics", "dynamics:colour"):
+        assert has_row(method, 10) and not has_row(method, 0), method
 
 
 def test_a_sweep_through_ray_gives_the_serial_rows(tmp_path: Path) -> None:

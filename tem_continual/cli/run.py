@@ -15,6 +15,8 @@ from tem_continual.errors import TemContinualError
 if TYPE_CHECKING:
     from tem_continual.evaluation.records import Report, StepRecord
     from tem_continual.executor import Executor
+    from tem_continual.protocol import Protocol
+    from tem_continual.store import HeadStore
 
 
 def _summary(report: Report) -> list[str]:
@@ -67,6 +69,23 @@ def _checked_protocol(path: Path):
     return proto
 
 
+def _writable_folder(folder: Path) -> Path:
+    """``folder`` made (with its parents) and checked writable, or a --out usage error: run
+    before any store is created or rollout started, so a bad --out costs a second."""
+    for parent in (folder, *folder.parents):
+        if parent.exists() and not parent.is_dir():
+            raise click.BadParameter(f"{parent} is a file, not a folder", param_hint="--out")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".tem-check-"):
+            pass
+    except OSError as exc:
+        raise click.BadParameter(
+            f"cannot write into {folder} ({exc.strerror or exc})", param_hint="--out"
+        ) from None
+    return folder
+
+
 def _png_out(out: Path) -> Path:
     """The PNG ``predict`` will write, checked (and its folder made) before the rollout."""
     if out.suffix == "":
@@ -75,21 +94,92 @@ def _png_out(out: Path) -> Path:
         raise click.BadParameter(f"{out}: expected a .png file name", param_hint="--out")
     if out.is_dir():
         raise click.BadParameter(f"{out} is a folder; give a file name", param_hint="--out")
-    for parent in out.parents:
-        if parent.exists() and not parent.is_dir():
-            raise click.BadParameter(f"{parent} is a file, not a folder", param_hint="--out")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out.parent, prefix=".tem-check-"):
-            pass
-    except OSError as exc:
-        reason = exc.strerror or str(exc)
-        raise click.BadParameter(
-            f"cannot write into {out.parent} ({reason})", param_hint="--out"
-        ) from None
+    _writable_folder(out.parent)
     if out.exists() and not os.access(out, os.W_OK):
         raise click.BadParameter(f"{out} exists and is not writable", param_hint="--out")
     return out
+
+
+def _run_all(
+    p: Protocol,
+    store: HeadStore,
+    store_location: str | None,
+    blob_dir: str | None,
+    out: Path,
+    progress: bool,
+    executor: Executor,
+) -> None:
+    """``run``'s body once its store is open: every seed of ``p``, then their summary."""
+    from tem_continual.family import EnvironmentFamily
+    from tem_continual.runner import ContinualRunner, RunContext
+    from tem_continual.store import HeadStore
+    from tem_continual.trainers import OhTrainer, TEMTrainer
+
+    # what a worker opens: the folder made absolute, else the URL ($TEM_CONTINUAL_STORE's)
+    where = (
+        str(store.directory.resolve())
+        if store.directory
+        else HeadStore.location_given(store_location)
+    )
+    blobs = str(Path(blob_dir).resolve()) if blob_dir else None
+    seeds = p.all_seeds
+    reports = {}
+    if len(seeds) > 1 and executor.name != "serial":
+        # each seed is one task; inside it the run's pieces run serially
+        from tem_continual.evaluation.records import Report, from_json
+        from tem_continual.runner import run_seed
+
+        contexts = [
+            RunContext(p.for_seed(s), where, blobs, str((out / f"seed-{s}").resolve()), progress)
+            for s in seeds
+        ]
+        click.echo(f"{len(seeds)} seeds as {executor.name} tasks: {out}/seed-*/", err=True)
+        if progress:
+            click.echo(f"each seed's progress: {out}/seed-*/tasks/seed.log", err=True)
+        for seed, data in zip(
+            seeds, executor.map(run_seed, contexts, num_cpus=1, name="seed"), strict=True
+        ):
+            reports[seed] = from_json(Report, data, f"seed {seed}'s report")
+            for line in _summary(reports[seed]):
+                click.echo(line)
+        seeds_left: tuple[int, ...] = ()
+    else:
+        seeds_left = seeds
+    for seed in seeds_left:
+        ps = p.for_seed(seed) if len(seeds) > 1 or seed != p.seed else p
+        folder = out / f"seed-{seed}" if len(seeds) > 1 else out
+        if len(seeds) > 1:
+            click.echo(f"seed {seed} ({seeds.index(seed) + 1}/{len(seeds)}): {folder}", err=True)
+
+        def on_step(i: int, env: str, record: StepRecord) -> None:
+            s = record.scored.tem[env]
+            click.echo(
+                f"[{i + 1}/{len(p.sequence)}] {env}: TEM head v{record.tem_version}, "
+                f"one-step MSE {s.one_step:.5f}",
+                err=True,
+            )
+
+        runner = ContinualRunner(
+            ps,
+            store,
+            EnvironmentFamily(ps, progress=progress),
+            TEMTrainer(ps, progress),
+            OhTrainer(ps, progress),
+            folder,
+            on_step=on_step,
+            executor=executor,
+            context=RunContext(ps, where, blobs, str(folder.resolve()), progress),
+        )
+        if progress and executor.name != "serial":
+            click.echo(f"each task's progress: {folder / 'tasks'}/<piece>.log", err=True)
+        reports[seed] = runner.write_report(runner.run())
+        for line in _summary(reports[seed]):
+            click.echo(line)
+    if len(seeds) > 1:
+        from tem_continual.evaluation.multiseed import summarise, write_summary
+
+        write_summary(summarise(reports), out)
+    click.echo(f"report: {out / 'report.md'}")
 
 
 def register(main: click.Group) -> None:
@@ -142,82 +232,15 @@ def register(main: click.Group) -> None:
         targets' heads, their oh_full references and the re-tests run as Ray tasks.
         """
         from tem_continual.device import resolve_device
-        from tem_continual.family import EnvironmentFamily
-        from tem_continual.runner import ContinualRunner, RunContext
         from tem_continual.store import HeadStore
-        from tem_continual.trainers import OhTrainer, TEMTrainer
 
         p = _checked_protocol(protocol)  # fully validated before the store is created
         if device is not None:
             p = p.with_changes(device=device)
         resolve_device(p.device)
-        out = out or Path("runs") / p.name
-        store = HeadStore(store_location, blob_dir=blob_dir, create=True)
-        progress = not quiet
-        where = str(store.directory.resolve()) if store.directory else str(store_location)
-        blobs = str(Path(blob_dir).resolve()) if blob_dir else None
-        seeds = p.all_seeds
-        reports = {}
-        if len(seeds) > 1 and executor.name != "serial":
-            # each seed is one task; inside it the run's pieces run serially
-            from tem_continual.evaluation.records import Report, from_json
-            from tem_continual.runner import run_seed
-
-            contexts = [
-                RunContext(
-                    p.for_seed(s), where, blobs, str((out / f"seed-{s}").resolve()), progress
-                )
-                for s in seeds
-            ]
-            click.echo(f"{len(seeds)} seeds as {executor.name} tasks: {out}/seed-*/", err=True)
-            if progress:
-                click.echo(f"each seed's progress: {out}/seed-*/tasks/seed.log", err=True)
-            for seed, data in zip(
-                seeds, executor.map(run_seed, contexts, num_cpus=1, name="seed"), strict=True
-            ):
-                reports[seed] = from_json(Report, data, f"seed {seed}'s report")
-                for line in _summary(reports[seed]):
-                    click.echo(line)
-            seeds_left: tuple[int, ...] = ()
-        else:
-            seeds_left = seeds
-        for seed in seeds_left:
-            ps = p.for_seed(seed) if len(seeds) > 1 else p
-            folder = out / f"seed-{seed}" if len(seeds) > 1 else out
-            if len(seeds) > 1:
-                click.echo(
-                    f"seed {seed} ({seeds.index(seed) + 1}/{len(seeds)}): {folder}", err=True
-                )
-
-            def on_step(i: int, env: str, record: StepRecord) -> None:
-                s = record.scored.tem[env]
-                click.echo(
-                    f"[{i + 1}/{len(p.sequence)}] {env}: TEM head v{record.tem_version}, "
-                    f"one-step MSE {s.one_step:.5f}",
-                    err=True,
-                )
-
-            runner = ContinualRunner(
-                ps,
-                store,
-                EnvironmentFamily(ps, progress=progress),
-                TEMTrainer(ps, progress),
-                OhTrainer(ps, progress),
-                folder,
-                on_step=on_step,
-                executor=executor,
-                context=RunContext(ps, where, blobs, str(folder.resolve()), progress),
-            )
-            if progress and executor.name != "serial":
-                click.echo(f"each task's progress: {folder / 'tasks'}/<piece>.log", err=True)
-            reports[seed] = runner.write_report(runner.run())
-            for line in _summary(reports[seed]):
-                click.echo(line)
-        if len(seeds) > 1:
-            from tem_continual.evaluation.multiseed import summarise, write_summary
-
-            write_summary(summarise(reports), out)
-        click.echo(f"report: {out / 'report.md'}")
+        out = _writable_folder(out or Path("runs") / p.name)  # before the store is created
+        with HeadStore(store_location, blob_dir=blob_dir, create=True) as store:
+            _run_all(p, store, store_location, blob_dir, out, not quiet, executor)
 
     @main.command("predict")
     @click.argument("env")
@@ -266,10 +289,11 @@ def register(main: click.Group) -> None:
         from tem_continual.store import HeadStore
 
         out = _png_out(out)  # before the rollout: a bad --out fails in a second, not after it
-        store = HeadStore(store_location, blob_dir=blob_dir)
-        info = store.show(env, version)
-        spec = EnvSpec.from_dict(info["provenance"]["env_spec"], source=f"{env} v{info['version']}")
-        model = store.load(env, info["version"]).to(resolve_device(device))
+        with HeadStore(store_location, blob_dir=blob_dir) as store:
+            info = store.show(env, version)
+            where = f"{env} v{info['version']}"
+            spec = EnvSpec.from_dict(info["provenance"]["env_spec"], source=where)
+            model = store.load(env, info["version"]).to(resolve_device(device))
         traj = collect_trajectories(spec, 1, steps, seed, ExploreConfig(), progress=False)
         pred = unroll_predictions(model, traj.frames, traj.actions)
         try:

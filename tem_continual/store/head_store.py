@@ -554,6 +554,13 @@ class HeadStore:
         )
 
     @staticmethod
+    def location_given(location: str | os.PathLike[str] | None = None) -> str:
+        """The location, as text, a store opened with ``location`` uses (``None``:
+        ``$TEM_CONTINUAL_STORE``, else ``./store``): what another process (a Ray worker) needs
+        to open the same store. A URL keeps its password; it is for connecting, not printing."""
+        return HeadStore._resolve(location)
+
+    @staticmethod
     def _resolve(location: str | os.PathLike[str] | None) -> str:
         if location is None:
             location = os.environ.get(ENV_VAR) or DEFAULT_LOCATION
