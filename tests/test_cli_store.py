@@ -117,6 +117,10 @@ def test_verify_exits_1_listing_each_bad_file(filled: StoreLocation) -> None:
 def test_rm_soft_deletes_a_version(filled: StoreLocation) -> None:
     r = run("rm", "target2", "--version", "3", *filled.cli_args())
     assert r.exit_code == 0 and r.stdout.startswith("deleted target2 version 3 ")
+    # the hint restores that one version of this store, not every deleted one of the default
+    hint = r.stdout.split("restore with: ")[1].rstrip(")\n")
+    assert hint.startswith("tem-continual restore target2 --store ") and hint.endswith(" 3")
+    assert "--version 3" in hint and (filled.blob_dir is None or "--blob-dir" in hint)
     envs = {e["name"]: e for e in json.loads(run("ls", "--json", *filled.cli_args()).stdout)}
     assert envs["target2"]["versions"] == [1, 2]
     shown = json.loads(
@@ -134,6 +138,8 @@ def test_rm_of_an_environment_deletes_every_version(filled: StoreLocation) -> No
     assert json.loads(run("ls", "--json", *filled.cli_args()).stdout)[1]["versions"] == [1, 2, 3]
     r = run("rm", "target2", "--yes", *filled.cli_args())
     assert r.exit_code == 0 and "version 1-3" in r.stdout
+    assert "restore each with: tem-continual restore target2 --store " in r.stdout
+    assert "--version V, V in 1-3" in r.stdout
     assert [e["name"] for e in json.loads(run("ls", "--json", *filled.cli_args()).stdout)] == [
         "source"
     ]

@@ -688,3 +688,32 @@ def test_the_class_level_store_follows_a_replaced_database(tmp_path, monkeypatch
         s.save_core(tiny_model(1))
         s.save_head("a", tiny_model(1))
     assert same_tensors(HeadStore.load("a"), tiny_model(1))
+
+
+def test_concurrent_metric_merges_and_deletes_lose_nothing(loc: StoreLocation) -> None:
+    """Writers with stores of their own merge metrics into one version while another deletes
+    and restores it: every key arrives, and the row stays sound (under PostgreSQL's default
+    isolation a merge that read the row unlocked would drop the other's keys)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with loc.open() as s:
+        s.save_core(tiny_model(0))
+        s.save_head("a", tiny_model(0))
+
+    def merge(worker: int) -> None:
+        with loc.open() as mine:
+            for i in range(25):
+                mine.record_metrics("a", 1, {f"w{worker}-{i}": i})
+
+    def flip(_: int) -> None:
+        with loc.open() as mine:
+            for _ in range(10):
+                mine.rm("a", 1)
+                mine.restore("a", 1)
+
+    with ThreadPoolExecutor(3) as pool:
+        list(pool.map(lambda f: f[0](f[1]), [(merge, 0), (merge, 1), (flip, 0)]))
+    with loc.open() as s:
+        metrics = s.show("a", 1).metrics
+        assert {f"w{w}-{i}" for w in (0, 1) for i in range(25)} <= set(metrics)
+        assert s.verify() == [] and s.versions("a") == [1]

@@ -22,7 +22,7 @@ from tem_continual.cli import main
 from tem_continual.errors import IntegrityError, NotFoundError, TemContinualError
 from tem_continual.protocol import EnvSpec
 from tem_continual.store import HeadStore, digests
-from tem_continual.store.schema import heads
+from tem_continual.store.schema import environments, heads
 
 PROTOCOL = {"name": "p", "model": {"core_channels": [16, 32]}, "seed": 3}
 
@@ -170,6 +170,20 @@ def test_a_head_row_pointed_at_another_version_of_its_environment_is_refused(fil
     with pytest.raises(IntegrityError, match="belongs to version 1"):
         store.load("target2", 2)
     assert [(p.env, p.version) for p in store.verify()] == [("target2", 2)]
+
+
+def test_a_damaged_version_counter_hands_out_no_version(filled) -> None:
+    """An environments row changed behind the store's back (next_version 1029) is refused by
+    save_head, not used and re-signed: verify keeps reporting it, the versions stay 1-2."""
+    store, core_id, _ = filled
+    _sql(
+        store,
+        update(environments).where(environments.c.name == "target2").values(next_version=1029),
+    )
+    with pytest.raises(IntegrityError, match=r"table environments in .*row_digest"):
+        store.save_head("target2", tiny_head(5), core_id)
+    assert store.versions("target2") == [1, 2]
+    assert any(p.table == "environments" for p in store.verify())
 
 
 def test_verify_reports_every_problem_and_never_stops_at_the_first(filled) -> None:
@@ -339,6 +353,23 @@ def test_rm_of_every_version_asks_on_a_terminal(filled, monkeypatch, answer, kep
     assert "delete every version of target2 (1-2)" in r.output
     assert (store.versions("target2") == [1, 2]) == kept
     assert r.exit_code == (1 if kept else 0)
+
+
+def test_rm_deletes_only_the_versions_it_asked_about(filled, monkeypatch) -> None:
+    """A head saved by another run while the question is open is not deleted with the rest."""
+    store, core_id, loc = filled
+    monkeypatch.setattr("tem_continual.cli.store._interactive", lambda: True)
+
+    def meanwhile(question: str, **_: object) -> bool:
+        assert "(1-2)" in question
+        store.save_head("target2", tiny_head(7), core_id)  # version 3, saved elsewhere
+        return True
+
+    monkeypatch.setattr("click.confirm", meanwhile)
+    r = CliRunner().invoke(main, ["rm", "target2", *loc.cli_args()])
+    _no_traceback(r)
+    assert r.exit_code == 0 and "deleted target2 version 1-2 " in r.output
+    assert store.versions("target2") == [3]
 
 
 @pytest.mark.parametrize("version", [str(2**63), str(2**70), "9223372036854775808"])

@@ -94,6 +94,24 @@ def test_the_reading_connection_is_read_only(tmp_path: Path) -> None:
         assert s.versions("target2") == [2]
 
 
+def test_many_threads_read_one_store_at_once(tmp_path: Path) -> None:
+    """A reading store is shared by threads (a server, a thread pool of evaluators): ten at
+    once each see the same answers, and no connection is closed under another's feet."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    _fill(tmp_path / "s")
+    with HeadStore(tmp_path / "s") as s:
+
+        def read(_: int) -> tuple:
+            return tuple(
+                (tuple(s.versions("target2")), s.show("target2").version) for _ in range(40)
+            )
+
+        with ThreadPoolExecutor(10) as pool:
+            answers = set(pool.map(read, range(10)))
+    assert answers == {tuple(((2,), 2) for _ in range(40))}
+
+
 def test_reads_leave_a_closed_store_db_byte_identical(tmp_path: Path) -> None:
     _fill(tmp_path / "s")
     db = tmp_path / "s" / "store.db"

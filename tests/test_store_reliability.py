@@ -293,3 +293,60 @@ def test_any_wrong_safetensors_head_is_refused_naming_both_ids(saved, tensors, c
     assert core_id in msg and "'target2' version 2" in msg
     assert len(set(re.findall(r"[0-9a-f]{64}", msg))) == 2 or not core_meta
     assert len(store.verify()) == 1
+
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.text(max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner, max_size=3)
+    ),
+    max_leaves=12,
+)
+
+
+def _framed(header: bytes, data: bytes = b"") -> bytes:
+    import struct
+
+    return struct.pack("<Q", len(header)) + header + data
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    header=st.dictionaries(
+        st.text(max_size=6),
+        _JSON | st.fixed_dictionaries({"dtype": _JSON, "shape": _JSON, "data_offsets": _JSON}),
+        max_size=3,
+    ),
+    data=st.binary(max_size=16),
+)
+def test_any_framed_json_header_parses_or_is_a_bad_file(header, data) -> None:
+    """Whatever a safetensors header holds (an unhashable dtype, a shape of strings), the
+    parser answers with tensors or BadFile, never another exception."""
+    import json
+
+    raw = _framed(json.dumps(header).encode(), data)
+    try:
+        blobs.parse_header(raw)
+    except blobs.BadFile as exc:
+        assert str(exc)
+
+
+def test_a_deeply_nested_header_is_a_bad_file_not_a_recursion_error() -> None:
+    with pytest.raises(blobs.BadFile, match="not JSON"):
+        blobs.parse_header(_framed(b"[" * 200_000))
+    with pytest.raises(blobs.BadFile, match="unknown dtype"):
+        blobs.parse_header(_framed(b'{"w": {"dtype": [], "shape": [], "data_offsets": [0, 0]}}'))
+    assert blobs.file_info({blobs.META_KEY: "[" * 200_000}) == {}
+
+
+def test_putting_bytes_already_stored_makes_the_file_young_again(tmp_path: Path) -> None:
+    """A file put again (a seeded rerun writing the same core) is about to be named by a row;
+    `verify --clean` spares young orphans, so the put must reset the file's age."""
+    import os
+
+    d = blobs.BlobDir(tmp_path / "blobs")
+    sha, _ = d.put(b"the same bytes")
+    old = time.time() - 3600
+    os.utime(d.path(sha), (old, old))
+    assert d.put(b"the same bytes") == (sha, 14)
+    assert time.time() - d.path(sha).stat().st_mtime < 60

@@ -10,6 +10,7 @@ a damaged catalogue row is named on stderr, the rest is printed, and the exit st
 from __future__ import annotations
 
 import json
+import shlex
 import sys
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
@@ -61,6 +62,15 @@ def _open(location: str | None, blob_dir: str | None, **kwargs: Any):
     from tem_continual.store import HeadStore
 
     return HeadStore(location, blob_dir, create=False, **kwargs)
+
+
+def _store_args(location: str | None, blob_dir: str | None, store: Any) -> str:
+    """The ``--store`` / ``--blob-dir`` options that name this store again in a printed
+    command: a folder as it is, a database URL as ``URL`` (its password is never printed)."""
+    if location is None:
+        return ""
+    out = f" --store {shlex.quote(str(store.directory))}" if store.directory else " --store URL"
+    return out + (f" --blob-dir {shlex.quote(blob_dir)}" if blob_dir else "")
 
 
 def _interactive() -> bool:
@@ -273,8 +283,19 @@ def register(main: click.Group) -> None:
                 if not click.confirm(question, default=False):
                     _echo("nothing deleted")
                     sys.exit(1)
-            gone = store.rm(env, version)
-        _echo(f"deleted {env} version {_ranges(gone)} (restore with: tem-continual restore {env})")
+                # exactly what was confirmed: a head saved while the question was open stays
+                gone = []
+                for v in live:
+                    gone += store.rm(env, v)
+            else:
+                gone = store.rm(env, version)
+            where = _store_args(location, blob_dir, store)
+        restore = f"tem-continual restore {shlex.quote(env)}{where}"
+        if len(gone) == 1:
+            hint = f"restore with: {restore} --version {gone[0]}"
+        else:  # a bare restore would also bring back versions deleted before
+            hint = f"restore each with: {restore} --version V, V in {_ranges(gone)}"
+        _echo(f"deleted {env} version {_ranges(gone)} ({hint})")
 
     @main.command("restore")
     @click.argument("env")

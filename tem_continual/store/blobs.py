@@ -78,8 +78,8 @@ def parse_header(data: bytes) -> tuple[dict[str, JsonObject], dict[str, str], in
         raise BadFile(f"header length {n} does not fit in a file of {len(data)} bytes")
     try:
         header = json.loads(data[8 : 8 + n].decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise BadFile(f"header is not JSON ({exc})") from None
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise BadFile(f"header is not JSON ({type(exc).__name__}: {exc})") from None
     if not isinstance(header, dict):
         raise BadFile("header is not a JSON object")
     meta = header.pop("__metadata__", None) or {}
@@ -94,7 +94,7 @@ def parse_header(data: bytes) -> tuple[dict[str, JsonObject], dict[str, str], in
         if not isinstance(entry, dict) or set(entry) != {"dtype", "shape", "data_offsets"}:
             raise BadFile(f"tensor {name!r}: malformed entry")
         dtype, shape, offsets = entry["dtype"], entry["shape"], entry["data_offsets"]
-        if dtype not in DTYPE_SIZES:
+        if not isinstance(dtype, str) or dtype not in DTYPE_SIZES:
             raise BadFile(f"tensor {name!r}: unknown dtype {dtype!r}")
         if not isinstance(shape, list) or not all(
             isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape
@@ -187,7 +187,7 @@ def file_info(meta: Mapping[str, str]) -> JsonObject:
     """The store's JSON object in a file's metadata ({} when absent or malformed)."""
     try:
         info = json.loads(meta.get(META_KEY, "{}"))
-    except ValueError:
+    except (ValueError, RecursionError):
         return {}
     return info if isinstance(info, dict) else {}
 
@@ -225,6 +225,9 @@ class BlobDir:
         if final.exists():
             with contextlib.suppress(OSError):
                 if final.stat().st_size == len(data) and sha256_hex(final.read_bytes()) == sha:
+                    # young again: `verify --clean` spares files younger than its age guard,
+                    # and this one is about to be named by a row (an orphan until then)
+                    os.utime(final)
                     return sha, len(data)
         shard = final.parent
         if not shard.is_dir():

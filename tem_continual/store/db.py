@@ -33,7 +33,7 @@ from typing import NoReturn
 
 from sqlalchemy import Connection, Engine, create_engine, event, inspect, text
 from sqlalchemy.engine import URL, make_url
-from sqlalchemy.pool import StaticPool
+from sqlalchemy.pool import QueuePool, StaticPool
 
 from tem_continual.errors import NotFoundError, SchemaVersionError, StoreError
 from tem_continual.store.schema import SCHEMA_VERSION
@@ -166,7 +166,9 @@ def _sqlite_engine(url: URL, *, readonly: bool = False) -> Engine:
     if readonly:
         path = str(url.database)
         _readonly_connect(path).close()  # NotFoundError now, not at the first query
-        kwargs = {"creator": lambda: _readonly_connect(path)}
+        # "sqlite://" would make SQLAlchemy pick the in-memory pool (SingletonThreadPool),
+        # which closes connections other threads still use once more than five read at once
+        kwargs = {"creator": lambda: _readonly_connect(path), "poolclass": QueuePool}
         engine = create_engine("sqlite://", **kwargs)
     else:
         engine = create_engine(url, **kwargs)

@@ -878,6 +878,12 @@ class HeadStore:
             counter = conn.execute(
                 select(environments).where(environments.c.name == env).with_for_update()
             ).one()
+            problems = _row_problems("environments", counter)
+            if problems:  # a damaged counter must not hand out a version (and be re-signed)
+                raise IntegrityError(
+                    f"save_head {env!r}: table environments in {self._db_name}: {problems[0]}; "
+                    "run: tem-continual verify"
+                )
             highest = conn.execute(
                 select(func.max(heads.c.version)).where(heads.c.env == env)
             ).scalar()
@@ -977,20 +983,23 @@ class HeadStore:
         *,
         include_deleted: bool = False,
         what: str = "",
+        for_update: bool = False,
     ) -> Any:
+        """One head row; ``for_update`` locks it until the transaction ends (PostgreSQL's
+        default isolation lets another writer change a row read without it; SQLite's
+        BEGIN IMMEDIATE already serialises writers)."""
         if version is None:
-            row = conn.execute(
+            stmt = (
                 select(heads)
                 .where(heads.c.env == env, heads.c.deleted == false())
                 .order_by(heads.c.version.desc())
                 .limit(1)
-            ).first()
+            )
         else:
-            row = conn.execute(
-                select(heads).where(heads.c.env == env, heads.c.version == version)
-            ).first()
-            if row is not None and row.deleted and not include_deleted:
-                row = None
+            stmt = select(heads).where(heads.c.env == env, heads.c.version == version)
+        row = conn.execute(stmt.with_for_update() if for_update else stmt).first()
+        if version is not None and row is not None and row.deleted and not include_deleted:
+            row = None
         if row is None:
             raise self._not_found(conn, env, version, what)
         return row
@@ -1182,7 +1191,7 @@ class HeadStore:
             raise StoreError(f"metrics: expected a mapping, got {_short(repr(metrics))}")
         _dumps(dict(metrics), "metrics")
         with db.write(self._writer()) as conn:
-            row = self._head_row(conn, env, version)
+            row = self._head_row(conn, env, version, for_update=True)
             self._refuse_damaged(row, "record_metrics")
             merged = {**json.loads(row.metrics), **metrics}
             self._update_state(conn, row, metrics=_dumps(merged, "metrics"))
@@ -1481,7 +1490,7 @@ class HeadStore:
             _check_version(version)
         with db.write(self._writer()) as conn:
             if version is not None:
-                row = self._head_row(conn, env, version, include_deleted=True)
+                row = self._head_row(conn, env, version, include_deleted=True, for_update=True)
                 if bool(row.deleted) == deleted:
                     state = "was deleted already" if deleted else "is not deleted"
                     raise NotFoundError(
@@ -1490,7 +1499,9 @@ class HeadStore:
                 chosen = [row]
             else:
                 chosen = conn.execute(
-                    select(heads).where(heads.c.env == env, heads.c.deleted == (not deleted))
+                    select(heads)
+                    .where(heads.c.env == env, heads.c.deleted == (not deleted))
+                    .with_for_update()
                 ).all()
                 if not chosen:
                     if deleted:
