@@ -700,20 +700,32 @@ def test_concurrent_metric_merges_and_deletes_lose_nothing(loc: StoreLocation) -
         s.save_core(tiny_model(0))
         s.save_head("a", tiny_model(0))
 
-    def merge(worker: int) -> None:
+    from tem_continual.errors import NotFoundError
+
+    def merge(worker: int) -> set[str]:
+        """Keys merged; a merge that finds the version deleted is refused, and retried."""
+        done = set()
         with loc.open() as mine:
             for i in range(25):
-                mine.record_metrics("a", 1, {f"w{worker}-{i}": i})
+                for _ in range(200):
+                    try:
+                        mine.record_metrics("a", 1, {f"w{worker}-{i}": i})
+                    except NotFoundError:
+                        continue
+                    done.add(f"w{worker}-{i}")
+                    break
+        return done
 
-    def flip(_: int) -> None:
+    def flip(_: int) -> set[str]:
         with loc.open() as mine:
             for _ in range(10):
                 mine.rm("a", 1)
                 mine.restore("a", 1)
+        return set()
 
     with ThreadPoolExecutor(3) as pool:
-        list(pool.map(lambda f: f[0](f[1]), [(merge, 0), (merge, 1), (flip, 0)]))
+        merged = set().union(*pool.map(lambda f: f[0](f[1]), [(merge, 0), (merge, 1), (flip, 0)]))
+    assert merged == {f"w{w}-{i}" for w in (0, 1) for i in range(25)}
     with loc.open() as s:
-        metrics = s.show("a", 1).metrics
-        assert {f"w{w}-{i}" for w in (0, 1) for i in range(25)} <= set(metrics)
+        assert merged <= set(s.show("a", 1).metrics)
         assert s.verify() == [] and s.versions("a") == [1]
