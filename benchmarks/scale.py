@@ -47,7 +47,7 @@ def _digest(module: torch.nn.Module) -> str:
 
 def adapt_piece(job: dict[str, Any]) -> dict[str, Any]:
     """One head: adapt from ``job["env"]``'s first observation on the stored source model."""
-    from tem_continual.data import observations
+    from tem_continual.data import first_observations
     from tem_continual.family import EnvironmentFamily
     from tem_continual.protocol import load_protocol
     from tem_continual.store import HeadStore
@@ -61,7 +61,7 @@ def adapt_piece(job: dict[str, Any]) -> dict[str, Any]:
     result = adapt(
         source,
         family.observations(p.source.name),
-        observations(family.transitions(job["env"]), p.adapt.target_observations),
+        first_observations(family.transitions(job["env"]), p.adapt.target_observations),
         p.adapt,
         kl_weight=p.training.phase1.kl_weight,
         free_nats=p.training.phase1.free_nats,

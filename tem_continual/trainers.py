@@ -12,7 +12,7 @@ import dataclasses
 
 import torch
 
-from tem_continual.data import Transitions, observations
+from tem_continual.data import Transitions, first_observations
 from tem_continual.device import resolve_device
 from tem_continual.envs import ACTIONS
 from tem_continual.models.base import to_float
@@ -90,7 +90,7 @@ class TEMTrainer:
         return adapt(
             source,
             source_observations,
-            observations(target_transitions, p.adapt.target_observations),
+            first_observations(target_transitions, p.adapt.target_observations),
             p.adapt,
             kl_weight=p.training.phase1.kl_weight,
             free_nats=p.training.phase1.free_nats,

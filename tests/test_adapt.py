@@ -87,6 +87,22 @@ def test_unknown_method_is_refused_by_name() -> None:
         adapt(_model(), _frames(4, 1), _frames(1, 2), cfg)
 
 
+@pytest.mark.parametrize("method", ["paper", "colour", "adversarial"])
+def test_frames_the_model_cannot_take_are_refused_naming_what_is_wrong(method) -> None:
+    cfg = dataclasses.replace(AdaptConfig(), method=method, epochs=1)
+    model, x = _model(), _frames(4, 1)
+    cases = [
+        (x, _frames(1, 2)[:, :16, :16], r"target observations must be \(n, 32, 32, 3\)"),
+        (x, _frames(1, 2).float() / 255, "target observations must be uint8 frames"),
+        (x, _frames(0, 2), "needs at least one target observation"),
+        (_frames(4, 1)[..., :1], _frames(1, 2), r"source observations must be \(n, 32, 32, 3\)"),
+    ]
+    for source, target, match in cases:
+        with pytest.raises(TemContinualError, match=match):
+            adapt(model, source, target, cfg)
+    assert adapt(model, x, _frames(1, 2)[0], cfg).target_observations == 1  # one frame, no batch
+
+
 def test_alignment_of_a_model_with_itself_is_perfect_and_chance_is_worse() -> None:
     model = _model()
     x = _frames(16, 4)

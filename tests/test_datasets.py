@@ -14,6 +14,7 @@ from tem_continual.data import (
     collect_transitions,
     coverage,
     dataset_path,
+    first_observations,
     load_or_collect_trajectories,
     load_or_collect_transitions,
     load_trajectories,
@@ -26,6 +27,7 @@ from tem_continual.data import (
 from tem_continual.data.explore import ExplorePolicy
 from tem_continual.errors import DatasetError
 from tem_continual.protocol import Appearance, EnvSpec, ExploreConfig
+from tem_continual.sweep import first
 
 SOURCE = EnvSpec(name="source", frame_size=32)
 TARGET = EnvSpec(
@@ -67,6 +69,7 @@ def test_next_observation_is_the_following_observation_within_an_episode(d_t):
 def test_collection_is_bit_identical_for_any_number_of_workers(d_t):
     again = collect_transitions(SOURCE, 70, 0, EXPLORE, progress=False, workers=1)
     assert _equal(d_t, again, TFIELDS)
+    assert again.meta == d_t.meta and d_t.meta["episodes"] == "3"  # so the file's sha256 too
     other = collect_transitions(SOURCE, 70, 1, EXPLORE, progress=False, workers=1)
     assert not torch.equal(d_t.poses, other.poses)
 
@@ -106,6 +109,16 @@ def test_observations_are_an_evenly_spaced_subset_of_d_t(d_t):
     assert torch.equal(o[-1], d_t.obs[-1])
     with pytest.raises(DatasetError, match="only 70"):
         observations(d_t, 71)
+
+
+def test_a_targets_observations_are_the_first_of_its_d_t(d_t):
+    """adapt.target_observations: N means what the agent saw in its first N steps, whatever the
+    length of the D_T handed in (the runner passes all of it, the unseen looks only N)."""
+    assert torch.equal(first_observations(d_t, 3), d_t.obs[:3])
+    assert torch.equal(first_observations(d_t, 3), first_observations(first(d_t, 3), 3))
+    for bad, match in ((71, "only 70"), (0, "expected an integer >= 1")):
+        with pytest.raises(DatasetError, match=match):
+            first_observations(d_t, bad)
 
 
 def test_cache_round_trip_is_bit_identical(tmp_path, d_t):

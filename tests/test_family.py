@@ -15,11 +15,18 @@ from hypothesis import strategies as st
 
 from tem_continual import HeadStore, load_protocol
 from tem_continual.cli import main
-from tem_continual.data import collect_transitions, episode_bounds, replay_transitions
+from tem_continual.data import (
+    Transitions,
+    collect_transitions,
+    episode_bounds,
+    load_or_replay_transitions,
+    replay,
+    replay_transitions,
+)
 from tem_continual.envs import make_env
 from tem_continual.envs.looks import UNSEEN_STREAM, draw_looks, texture_slots
 from tem_continual.envs.pwad import flat_names, wall_texture_names
-from tem_continual.errors import ProtocolError, TemContinualError
+from tem_continual.errors import DatasetError, ProtocolError, TemContinualError
 from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import EnvSpec, ExploreConfig, ModelConfig, protocol_from_mapping
@@ -80,6 +87,16 @@ def test_replayed_transitions_follow_the_source_poses_in_another_look() -> None:
     assert torch.equal(replayed.actions, source.actions[:30])
     assert torch.allclose(replayed.poses, source.poses[:30], atol=1e-3)
     assert not torch.equal(replayed.obs, source.obs[:30])
+    # a source never saved has no content hash: it is replayed, never read from another's file
+    assert torch.equal(load_or_replay_transitions(look, source, 30).obs, replayed.obs)
+    other = Transitions(
+        obs=source.obs, actions=2 - source.actions, next_obs=source.next_obs, poses=source.poses,
+        meta={k: v for k, v in source.meta.items() if k != "sha256"},
+    )  # fmt: skip
+    with pytest.raises(DatasetError, match="replay of episode 0"):  # other actions, other poses
+        load_or_replay_transitions(look, other, 30)
+    with pytest.raises(DatasetError, match="no trajectories"):
+        replay(look, [], torch.zeros((0, 3), dtype=torch.int64))
 
 
 def test_a_look_head_is_a_plain_head_equal_to_the_conditioned_one() -> None:

@@ -323,6 +323,10 @@ def collect_transitions(
             f"{spec.name}: only {sum(len(e.actions) for e in episodes)} of {count} transitions "
             f"after {len(episodes)} episodes (episodes keep ending early)"
         )
+    # the shortest prefix that holds count: more workers may have finished one more episode,
+    # and the file (its metadata counts episodes, its sha256 keys the stores) must not differ
+    while len(episodes) > 1 and enough(episodes[:-1]):
+        episodes = episodes[:-1]
     obs, nxt, acts, poses = [], [], [], []
     for ep in episodes:
         n = len(ep.actions)
@@ -417,6 +421,8 @@ def replay(
     Every appearance variant of a scenario moves identically, so a replay in another variant
     gives the same poses: frames paired by pose across environments.
     """
+    if len(seeds) == 0:
+        raise DatasetError("replay: no trajectories (an empty list of start seeds)")
     acts = torch.as_tensor(actions, dtype=torch.int64)
     if acts.ndim != 2 or acts.shape[0] != len(seeds):
         raise DatasetError(
@@ -512,9 +518,14 @@ def load_or_replay_transitions(
     workers: int | None = None,
 ) -> Transitions:
     """:func:`replay_transitions` from the cache, else replayed and cached (keyed by the look
-    and the source D_T's content hash)."""
+    and the source D_T's content hash; a source without one, never saved, is replayed every
+    time)."""
     n = len(source) if count is None else min(count, len(source))
     sha = source.meta.get("sha256", "")
+    if not sha:  # a source never saved has no content hash to key a cache file by
+        data = replay_transitions(spec, source, n, progress, workers)
+        data.meta["env_name"] = spec.name
+        return data
     path = dataset_path(
         spec,
         "replayed",
@@ -546,6 +557,17 @@ def _stack_trajectories(
         seeds=list(seeds),
         meta=meta,
     )
+
+
+def first_observations(transitions: Transitions, count: int) -> torch.Tensor:
+    """A target's observations: the first ``count`` of its D_T (the paper's one is o_0), what
+    an agent has seen after ``count`` steps, not frames spread over every episode."""
+    count = _check_count("count", count)
+    if count > len(transitions):
+        raise DatasetError(
+            f"target observations: asked for {count}, D_T has only {len(transitions)}"
+        )
+    return transitions.obs[:count]
 
 
 def observations(transitions: Transitions, count: int | None = None) -> torch.Tensor:

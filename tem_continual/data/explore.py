@@ -126,7 +126,10 @@ class ExplorePolicy:
             return self._action
         clear = clear_distance(self.geometry, *pose) >= self._needed
         if self._action == FORWARD and not clear:
-            # turn away from the wall, in one direction until the way ahead is clear
+            # turn away from the wall, in the direction first drawn; a persistence switch to
+            # the other turn is kept as it is (a wall is then left the other way round). Every
+            # cached dataset and measured result was collected with this exact policy, so it
+            # is not changed silently: describe_policy() names it in each file's provenance.
             self._avoiding = self._avoiding or turn
             self._action = self._avoiding
         elif self._avoiding is not None and clear:

@@ -109,13 +109,28 @@ def _transfer_loss_fn(
     return loss_fn
 
 
-def _target_frames(target_observations: Any) -> torch.Tensor:
-    y_frames = as_tensor(target_observations)
-    if y_frames.dim() == 3:
-        y_frames = y_frames.unsqueeze(0)
-    if len(y_frames) == 0:
-        raise TemContinualError("adapt: needs at least one target observation")
-    return y_frames
+def _frames(observations: Any, model: TEM, what: str) -> torch.Tensor:
+    """Observations as the model takes them, (n, S, S, 3) uint8 with S its frame size (one
+    frame may come without the batch axis), or a TemContinualError naming what is wrong: a
+    float frame in [0, 1] would be divided by 255 again and train a head on a black image."""
+    frames = as_tensor(observations)
+    if frames.dim() == 3:
+        frames = frames.unsqueeze(0)
+    s = model.frame_size
+    if frames.dtype != torch.uint8:
+        raise TemContinualError(f"adapt: {what} must be uint8 frames, got {frames.dtype}")
+    if frames.dim() != 4 or tuple(frames.shape[1:]) != (s, s, 3):
+        raise TemContinualError(
+            f"adapt: {what} must be (n, {s}, {s}, 3) frames for this model, got "
+            f"{tuple(frames.shape)}"
+        )
+    if len(frames) == 0:
+        raise TemContinualError(f"adapt: needs at least one {what[:-1]}")
+    return frames
+
+
+def _target_frames(target_observations: Any, model: TEM) -> torch.Tensor:
+    return _frames(target_observations, model, "target observations")
 
 
 def _fit(
@@ -164,8 +179,8 @@ def adapt_paper(
     D^X_O (M, S, S, 3) uint8, ``target_observations`` D^Y_O (n, S, S, 3) uint8, n = 1 in the
     paper. Returns the new head and the training history.
     """
-    x_frames = as_tensor(source_observations)
-    y_frames = _target_frames(target_observations)
+    x_frames = _frames(source_observations, model, "source observations")
+    y_frames = _target_frames(target_observations, model)
     y = to_float(y_frames)
     head_y = init_head(model, cfg.init, seed, y_frames)
     head_y.train()
@@ -197,8 +212,8 @@ def adapt_colour(
     head. The restriction keeps one image from re-drawing the head (the paper's full head
     over-fits or collapses there; see docs/results.md).
     """
-    x_frames = as_tensor(source_observations)
-    y_frames = _target_frames(target_observations)
+    x_frames = _frames(source_observations, model, "source observations")
+    y_frames = _target_frames(target_observations, model)
     y = to_float(y_frames)
     mapped = ColourMappedHead(init_head(model, "clone", seed, y_frames))
     loss_fn = _transfer_loss_fn(model, mapped, x_frames, y, cfg, kl_weight, free_nats)
@@ -312,8 +327,8 @@ def adapt_adversarial(
 ) -> Adaptation:
     """Eq. 11 plus CycleGAN's image discriminators (``training/adversarial.py``), from the
     target observations alone; ``adapt.head`` picks a whole head or colour maps around Θ_X."""
-    x_frames = as_tensor(source_observations)
-    y_frames = _target_frames(target_observations)
+    x_frames = _frames(source_observations, model, "source observations")
+    y_frames = _target_frames(target_observations, model)
     y = to_float(y_frames)
     head_y = adversarial_head(model, cfg, seed, y_frames)
     colour = isinstance(head_y, ColourMappedHead)
@@ -341,7 +356,7 @@ def adapt_zero_shot(
 ) -> Adaptation:
     """No training: the head a family core makes from the target observations' look vector
     (models/looks.py). Needs a core trained with ``model.look_dim > 0``."""
-    y_frames = _target_frames(target_observations)
+    y_frames = _target_frames(target_observations, model)
     head = model.look_head(to_float(y_frames))
     head.eval()
     return Adaptation(head, History(desc), "zero-shot", len(y_frames), 0)
