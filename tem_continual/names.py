@@ -9,7 +9,7 @@ from tem_continual.errors import InvalidNameError
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
-def check_name(name: object, where: str = "environment name") -> str:
+def check_name(name: object, where: str = "environment name", kind: str = "environment") -> str:
     """Return ``name`` if it matches ``^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$``, else raise.
 
     The pattern admits no path separator and no leading dot, so no name can reach outside the
@@ -19,7 +19,7 @@ def check_name(name: object, where: str = "environment name") -> str:
         raise InvalidNameError(f"{where}: expected a string, got {type(name).__name__} {name!r}")
     if NAME_PATTERN.fullmatch(name) is None:
         raise InvalidNameError(
-            f"{where}: {name!r} is not a valid environment name; names match "
+            f"{where}: {name!r} is not a valid {kind} name; names match "
             f"^[A-Za-z0-9][A-Za-z0-9_.-]{{0,63}}$ (letters, digits, '_', '.', '-'; "
             "first a letter or digit; at most 64 characters)"
         )

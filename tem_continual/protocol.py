@@ -466,6 +466,13 @@ class ProtocolFile:
         "auto", help="where models train and predict: auto (cuda when there is one), cpu, cuda"
     )
 
+    def __post_init__(self) -> None:
+        # the name becomes a folder (runs/<name>, runs/train-<name>-<env>): no separators
+        try:
+            check_name(self.name, "protocol name", kind="protocol")
+        except InvalidNameError as exc:
+            raise ProtocolError(f"name: {exc}") from None
+
 
 @dataclass(frozen=True)
 class Protocol:
@@ -564,7 +571,15 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
     # the looks family.py generates (family.py: family_looks, unseen_looks) own their names
     generated = {f"unseen{i:02d}" for i in range(raw.evaluation.unseen_looks)}
     if family is not None:
-        generated |= {f"{names[0]}.look{i:02d}" for i in range(1, family.looks)}
+        looks = [f"{names[0]}.look{i:02d}" for i in range(1, family.looks)]
+        for look in looks[-1:]:  # the longest
+            try:
+                check_name(look, "a family look's name")
+            except InvalidNameError as exc:
+                raise ProtocolError(
+                    f"{source}: sequence[0].name: too long for its family's looks ({exc})"
+                ) from None
+        generated |= set(looks)
     for i, n in enumerate(names):
         if n in generated:
             raise ProtocolError(
@@ -616,6 +631,23 @@ def _check_shapes(raw: ProtocolFile, source: str) -> None:
             f"{where}baseline.channels: {m} stride-2 convs need data.frame_size divisible by "
             f"{2**m}, got frame_size {size}"
         )
+    # every training window lies inside one exploring episode of D_T
+    episode = min(raw.data.explore.episode_steps, raw.data.transitions)
+    p2 = raw.training.phase2
+    context = p2.context or raw.evaluation.context
+    windows = [("training.phase2", context - 1 + p2.longest_unroll, "context - 1 + the unroll")]
+    for key in ("curriculum", "finetune"):
+        for i, stage in enumerate(getattr(raw.baseline, key) or ()):
+            windows.append(
+                (f"baseline.{key}[{i}].steps", stage.steps + raw.baseline.history - 1, "steps")
+            )
+    for key, length, what in windows:
+        if length > episode:
+            raise ProtocolError(
+                f"{where}{key}: a training window of {length} transitions ({what}) is longer "
+                f"than an exploring episode of D_T ({episode}: data.explore.episode_steps, at "
+                "most data.transitions)"
+            )
     if os.environ.get(NO_LIMITS_VAR) == "1":
         return
     for key, count in (

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from tem_continual.atomic import write_atomic
 from tem_continual.device import resolve_device
 from tem_continual.errors import TemContinualError
 from tem_continual.evaluation.metrics import (
@@ -28,6 +29,8 @@ from tem_continual.evaluation.metrics import (
 )
 from tem_continual.evaluation.plots import error_curves_png, trajectory_strip_png
 from tem_continual.models import TEM, OhModel, checkpoint
+from tem_continual.models.oh import OhArchitecture
+from tem_continual.models.tem import TEMArchitecture
 from tem_continual.protocol import EnvSpec, Protocol
 from tem_continual.seeds import seed_for, seed_torch
 from tem_continual.training.baseline import train_oh
@@ -37,11 +40,13 @@ from tem_continual.typed import JsonObject
 N_ACTIONS = 3
 
 
-def load_trained(out: Path, name: str) -> TEM | OhModel:
-    """A model an earlier ``train`` wrote into ``out``; refuses the old sidecar-JSON layout."""
+def load_trained(out: Path, name: str, expected: Any = None) -> TEM | OhModel:
+    """A model an earlier ``train`` wrote into ``out``: the kind its name says and, given
+    ``expected`` (the protocol's architecture), built for it, so ``--reuse`` never scores a
+    model of another protocol as this one's. Refuses the old sidecar-JSON layout."""
     path = out / f"{name}.safetensors"
     try:
-        return checkpoint.load(path)
+        model = checkpoint.load(path, TEM if name == "tem" else OhModel)
     except TemContinualError as exc:
         if (out / f"{name}.json").exists():
             raise TemContinualError(
@@ -49,6 +54,26 @@ def load_trained(out: Path, name: str) -> TEM | OhModel:
                 f"run train again without --reuse to retrain it ({exc})"
             ) from None
         raise
+    if expected is not None:
+        where = _first_difference(model.arch.to_dict(), expected.to_dict())
+        if where is not None:
+            key, had, wants = where
+            raise TemContinualError(
+                f"{path}: trained for other settings ({key}: {had!r} there, {wants!r} in this "
+                "protocol); run train without --reuse, or give another --out"
+            )
+    return model
+
+
+def _first_difference(a: Any, b: Any, path: str = "") -> tuple[str, Any, Any] | None:
+    """The first key path where two JSON values differ, with both values (None if equal)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in sorted(set(a) | set(b)):
+            found = _first_difference(a.get(key), b.get(key), f"{path}.{key}" if path else key)
+            if found is not None:
+                return found
+        return None
+    return None if a == b else (path or "architecture", a, b)
 
 
 def train_and_evaluate(
@@ -78,7 +103,8 @@ def train_and_evaluate(
     if "tem" in models:
         if reuse and (out / "tem.safetensors").exists():
             log(f"reusing {out / 'tem.safetensors'}")
-            trained["tem"] = load_trained(out, "tem")
+            expected = TEMArchitecture(protocol.model, N_ACTIONS, size)
+            trained["tem"] = load_trained(out, "tem", expected)
             _carry_over(previous, "tem", timings, histories)
         else:
             seed_torch(seed_for("tem_init", seed))
@@ -113,7 +139,8 @@ def train_and_evaluate(
     if "oh" in models:
         if reuse and (out / "oh.safetensors").exists():
             log(f"reusing {out / 'oh.safetensors'}")
-            trained["oh"] = load_trained(out, "oh")
+            expected = OhArchitecture(protocol.baseline, N_ACTIONS, size)
+            trained["oh"] = load_trained(out, "oh", expected)
             _carry_over(previous, "oh", timings, histories)
         else:
             s_oh = seed_for("oh_source", seed)
@@ -160,7 +187,7 @@ def train_and_evaluate(
     metrics["device"] = str(device)
     metrics["wall_seconds"] = {k: round(v, 1) for k, v in timings.items()}
     metrics["histories"] = histories
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    write_atomic(out / "metrics.json", (json.dumps(metrics, indent=2) + "\n").encode())
     title = f"{spec.name}: {metrics['horizon']}-step error, {metrics['trajectories']} trajectories"
     error_curves_png(metrics, out / "curves.png", title=title)
     preds = {}
@@ -186,10 +213,20 @@ def _save(model: TEM | OhModel, out: Path, name: str) -> None:
 
 
 def _previous_metrics(out: Path) -> JsonObject:
-    try:
-        return json.loads((out / "metrics.json").read_text())
-    except (OSError, ValueError):
+    """The earlier metrics.json ({} when there is none), or an error naming the file."""
+    path = out / "metrics.json"
+    if not path.exists():
         return {}
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise TemContinualError(f"{path}: unreadable ({exc}); remove it or drop --reuse") from None
+    ok = isinstance(data, dict) and all(
+        isinstance(data.get(k, {}), dict) for k in ("wall_seconds", "histories")
+    )
+    if not ok:
+        raise TemContinualError(f"{path}: not the metrics train writes; remove it or drop --reuse")
+    return data
 
 
 def _carry_over(

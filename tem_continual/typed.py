@@ -136,7 +136,10 @@ def _convert(value: Any, tp: Any, source: str, path: str, meta: Mapping[str, Any
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise _fail(source, path, f"expected a number, got {excerpt(value)}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer too large for a float
+            raise _fail(source, path, f"expected a finite number, got {excerpt(value)}") from None
         if not math.isfinite(value):
             raise _fail(source, path, f"expected a finite number, got {excerpt(value)}")
         _check_bounds(value, source, path, meta)
@@ -179,7 +182,10 @@ def from_mapping(cls: type[T], data: Any, source: str = "", path: str = "") -> T
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = [k for k in data if k not in fields]
     if unknown:
-        bad = unknown[0] if isinstance(unknown[0], str) else excerpt(unknown[0], 40)
+        key = unknown[0]
+        # a key is printed as it is only when it is plain text: a newline in it would forge
+        # a second line of the one-line error
+        bad = key if isinstance(key, str) and key.isprintable() else excerpt(key, 40)
         bad = bad if len(bad) <= 60 else bad[:57] + "..."
         prefix = f"{path}." if path else ""
         raise _fail(
@@ -196,8 +202,11 @@ def from_mapping(cls: type[T], data: Any, source: str = "", path: str = "") -> T
             raise _fail(source, sub, "required key is missing")
     try:
         obj = cls(**kwargs)
-    except ProtocolError as exc:
-        raise _fail(source, path, str(exc)) from None
+    except ProtocolError as exc:  # a check across fields names its key: "<key>: <why>"
+        if path:
+            raise _fail(source, path, str(exc)) from None
+        where = f"{source}: " if source else ""
+        raise ProtocolError(f"{where}{exc}") from None
     return obj
 
 

@@ -91,6 +91,33 @@ def test_reuse_loads_the_models_and_keeps_their_training_times(tmp_path, fake_da
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["wall_seconds"]["tem_phase1_s"] == first["wall_seconds"]["tem_phase1_s"]
     assert "oh_s" in metrics["wall_seconds"] and "c1_tem_over_oh" in metrics
+    # --reuse with another protocol's sizes refuses the model, naming file and setting
+    other = json.loads(json.dumps(TINY))
+    other["model"]["latent_dim"] = 4
+    f = tmp_path / "other.yaml"
+    f.write_text(yaml.safe_dump(other))
+    refused = CliRunner().invoke(main, ["train", str(f), "--out", str(out), "--quiet", "--reuse"])
+    assert refused.exit_code == 1 and "Traceback" not in refused.output
+    assert "tem.safetensors: trained for other settings (model.latent_dim: 8 there, 4" in (
+        refused.output
+    )
+    (out / "metrics.json").write_text("[]")
+    broken = CliRunner().invoke(main, [*base, "--reuse"])
+    assert broken.exit_code == 1 and "metrics.json: not the metrics train writes" in broken.output
+
+
+def test_a_bad_out_or_texture_fails_before_any_collection(tmp_path, fake_data) -> None:
+    (tmp_path / "afile").write_text("x")
+    bad_out = ["train", str(_protocol(tmp_path)), "--out", str(tmp_path / "afile" / "o")]
+    result = CliRunner().invoke(main, bad_out)
+    assert result.exit_code == 2 and "is a file, not a folder" in result.output
+    wrong = json.loads(json.dumps(TINY))
+    wrong["sequence"][1]["appearance"] = {"textures": {"BIGBRIK1": "NOSUCHTEX"}}
+    f = tmp_path / "wrong.yaml"
+    f.write_text(yaml.safe_dump(wrong))
+    result = CliRunner().invoke(main, ["train", str(f), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 1 and "sequence[1] ('other')" in result.output
+    assert fake_data == []  # nothing collected
 
 
 @pytest.mark.slow

@@ -77,6 +77,50 @@ def test_a_target_cannot_take_the_name_of_a_generated_look() -> None:
     assert protocol_from_mapping({"name": "t", "sequence": fam}, "f").env("source.look03")
 
 
+def test_protocol_names_that_could_leave_the_runs_folder_are_refused() -> None:
+    for bad in ["/tmp/elsewhere", "", "../../..", "a\x00b", "a b"]:
+        with pytest.raises(ProtocolError, match=r"f\.yaml: name: protocol name: .* not a valid"):
+            protocol_from_mapping({**MINIMAL, "name": bad}, "f.yaml")
+
+
+def test_a_source_name_too_long_for_its_family_is_refused_up_front() -> None:
+    seq = [{"name": "s" * 60, "family": {"looks": 3}}]
+    with pytest.raises(ProtocolError, match=r"f: sequence\[0\]\.name: too long for its family"):
+        protocol_from_mapping({"name": "t", "sequence": seq}, "f")
+
+
+def test_a_huge_integer_in_a_float_field_is_a_protocol_error() -> None:
+    for raw in ({"data": {"turn_degrees": 10**400}}, {"training": {"phase1": {"lr": 10**400}}}):
+        with pytest.raises(ProtocolError, match="expected a finite number"):
+            protocol_from_mapping({**MINIMAL, **raw}, "f.yaml")
+
+
+def test_an_unknown_key_with_a_newline_stays_on_one_line() -> None:
+    with pytest.raises(ProtocolError) as err:
+        protocol_from_mapping({**MINIMAL, "bad\nerror: forged": 1}, "f.yaml")
+    assert "\n" not in str(err.value) and "unknown key" in str(err.value)
+
+
+def test_a_training_window_longer_than_an_episode_is_refused_naming_the_key() -> None:
+    short = {"explore": {"episode_steps": 8}}
+    cases = [
+        ({"training": {"phase2": {"unroll": 9}}}, r"training\.phase2: a training window of 9"),
+        (
+            {
+                "baseline": {
+                    "curriculum": [{"steps": 6, "epochs": 1, "lr": 1e-3, "batch_size": 8}],
+                    "history": 4,
+                }
+            },
+            r"baseline\.curriculum\[0\]\.steps: a training window of 9",
+        ),
+    ]
+    for extra, match in cases:
+        with pytest.raises(ProtocolError, match=match):
+            protocol_from_mapping({**MINIMAL, "data": short, **extra}, "f.yaml")
+    assert protocol_from_mapping({**MINIMAL, "data": short, "training": {"phase2": {"unroll": 8}}})
+
+
 def test_missing_file_and_broken_yaml_are_protocol_errors(tmp_path: Path) -> None:
     with pytest.raises(ProtocolError, match="no such protocol file"):
         load_protocol(tmp_path / "nope.yaml")

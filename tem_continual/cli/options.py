@@ -1,14 +1,54 @@
-"""Options shared by several commands: where the independent pieces of a run execute."""
+"""Options and checks shared by several commands: where the independent pieces of a run
+execute, the protocol checked whole and the output folder checked writable before anything is
+created or collected."""
 
 from __future__ import annotations
 
 import functools
+import tempfile
 from collections.abc import Callable
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import click
 
+from tem_continual.errors import TemContinualError
 from tem_continual.executor import EXECUTORS, make_executor
+
+if TYPE_CHECKING:
+    from tem_continual.protocol import Protocol
+
+
+def checked_protocol(path: str | Path) -> Protocol:
+    """The protocol, every environment's scenario and appearance checked before anything is
+    created (the store, the output folder): an error names the file and sequence[i]."""
+    from tem_continual.envs import check_appearance
+    from tem_continual.protocol import load_protocol
+
+    proto = load_protocol(path)
+    for i, spec in enumerate(proto.sequence):
+        try:
+            check_appearance(spec.scenario, spec.appearance)
+        except TemContinualError as exc:
+            raise type(exc)(f"{path}: sequence[{i}] ({spec.name!r}): {exc}") from None
+    return proto
+
+
+def writable_folder(folder: Path) -> Path:
+    """``folder`` made (with its parents) and checked writable, or a --out usage error: run
+    before any store is created or rollout started, so a bad --out costs a second."""
+    for parent in (folder, *folder.parents):
+        if parent.exists() and not parent.is_dir():
+            raise click.BadParameter(f"{parent} is a file, not a folder", param_hint="--out")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".tem-check-"):
+            pass
+    except OSError as exc:
+        raise click.BadParameter(
+            f"cannot write into {folder} ({exc.strerror or exc})", param_hint="--out"
+        ) from None
+    return folder
 
 
 def executor_options(command: Callable[..., Any]) -> Callable[..., Any]:

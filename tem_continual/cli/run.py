@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import click
 
-from tem_continual.cli.options import executor_options
-from tem_continual.errors import TemContinualError
+from tem_continual.cli.options import checked_protocol, executor_options, writable_folder
 
 if TYPE_CHECKING:
     from tem_continual.evaluation.records import Report, StepRecord
@@ -54,38 +52,6 @@ def _summary(report: Report) -> list[str]:
     return lines
 
 
-def _checked_protocol(path: Path):
-    """The protocol, every environment's scenario and appearance checked before anything is
-    created (the store, the output folder): an error names the file and sequence[i]."""
-    from tem_continual.envs import check_appearance
-    from tem_continual.protocol import load_protocol
-
-    proto = load_protocol(path)
-    for i, spec in enumerate(proto.sequence):
-        try:
-            check_appearance(spec.scenario, spec.appearance)
-        except TemContinualError as exc:
-            raise type(exc)(f"{path}: sequence[{i}] ({spec.name!r}): {exc}") from None
-    return proto
-
-
-def _writable_folder(folder: Path) -> Path:
-    """``folder`` made (with its parents) and checked writable, or a --out usage error: run
-    before any store is created or rollout started, so a bad --out costs a second."""
-    for parent in (folder, *folder.parents):
-        if parent.exists() and not parent.is_dir():
-            raise click.BadParameter(f"{parent} is a file, not a folder", param_hint="--out")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=".tem-check-"):
-            pass
-    except OSError as exc:
-        raise click.BadParameter(
-            f"cannot write into {folder} ({exc.strerror or exc})", param_hint="--out"
-        ) from None
-    return folder
-
-
 def _png_out(out: Path) -> Path:
     """The PNG ``predict`` will write, checked (and its folder made) before the rollout."""
     if out.suffix == "":
@@ -94,7 +60,7 @@ def _png_out(out: Path) -> Path:
         raise click.BadParameter(f"{out}: expected a .png file name", param_hint="--out")
     if out.is_dir():
         raise click.BadParameter(f"{out} is a folder; give a file name", param_hint="--out")
-    _writable_folder(out.parent)
+    writable_folder(out.parent)
     if out.exists() and not os.access(out, os.W_OK):
         raise click.BadParameter(f"{out} exists and is not writable", param_hint="--out")
     return out
@@ -234,11 +200,11 @@ def register(main: click.Group) -> None:
         from tem_continual.device import resolve_device
         from tem_continual.store import HeadStore
 
-        p = _checked_protocol(protocol)  # fully validated before the store is created
+        p = checked_protocol(protocol)  # fully validated before the store is created
         if device is not None:
             p = p.with_changes(device=device)
         resolve_device(p.device)
-        out = _writable_folder(out or Path("runs") / p.name)  # before the store is created
+        out = writable_folder(out or Path("runs") / p.name)  # before the store is created
         with HeadStore(store_location, blob_dir=blob_dir, create=True) as store:
             _run_all(p, store, store_location, blob_dir, out, not quiet, executor)
 

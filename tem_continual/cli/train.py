@@ -43,17 +43,18 @@ def register(main: click.Group) -> None:
     ) -> None:
         """Train TEM (phase I + II) and the Oh et al. baseline on one environment of a protocol,
         then write K-step error curves, a trajectory strip and metrics.json into --out."""
+        from tem_continual.cli.options import checked_protocol, writable_folder
         from tem_continual.device import resolve_device
         from tem_continual.family import EnvironmentFamily
-        from tem_continual.protocol import load_protocol
         from tem_continual.single_env import summary, train_and_evaluate
 
-        protocol = load_protocol(protocol_file)
+        protocol = checked_protocol(protocol_file)  # every look checked before collecting
         if device is not None:
             protocol = protocol.with_changes(device=device)
         resolve_device(protocol.device)
         spec = protocol.env(env_name) if env_name else protocol.source
         folder = Path(out) if out else Path("runs") / f"train-{protocol.name}-{spec.name}"
+        writable_folder(folder)  # a bad --out fails now, not after the collection
         progress = not quiet
         family = EnvironmentFamily(
             protocol, cache_dir=Path(cache_dir) if cache_dir else None, progress=progress
