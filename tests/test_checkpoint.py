@@ -142,6 +142,14 @@ def test_an_unknown_kind_is_refused(tmp_path: Path) -> None:
         checkpoint.decode(checkpoint.encode_tensors({}, info), "x")
 
 
+def test_an_architecture_that_builds_no_model_is_refused_naming_the_file() -> None:
+    arch = tiny_model(1).arch.to_dict()
+    for change in ({"frame_size": 2}, {"n_actions": -1}):
+        info = {"format": checkpoint.FORMAT, "architecture": {**arch, **change}}
+        with pytest.raises(TemContinualError, match=r"^x: architecture does not build a model"):
+            checkpoint.decode(checkpoint.encode_tensors({}, info), "x")
+
+
 def test_load_refuses_another_kind_of_model_than_expected(tmp_path: Path) -> None:
     checkpoint.save(tiny_model(1), tmp_path / "t.safetensors")
     with pytest.raises(TemContinualError, match=r"t\.safetensors: holds a tem model, expected Oh"):

@@ -234,6 +234,18 @@ def test_rewrite_touches_only_texture_names_and_light():
     assert "lightlevel = 192;" not in text
 
 
+def test_a_wad_of_several_maps_keeps_every_other_map_whole() -> None:
+    """cig.wad holds MAP01 and MAP02, a TEXTMAP each: the look rewrites the first (the map
+    read), and MAP02 keeps its own geometry (it was overwritten with MAP01's)."""
+    original = pwad.Wad.read(pwad.scenario_wad("cig").read_bytes())
+    maps = [d for n, d in original.lumps if n == "TEXTMAP"]
+    assert len(maps) == 2 and maps[0] != maps[1]
+    new = pwad.Wad.read(textmap.build_wad("cig", Appearance(light=200)))
+    rewritten = [d for n, d in new.lumps if n == "TEXTMAP"]
+    assert rewritten[0] != maps[0] and rewritten[1] == maps[1]
+    assert [n for n, _ in new.lumps] == [n for n, _ in original.lumps]
+
+
 def test_generated_wads_are_cached_by_a_hash_of_the_appearance(tmp_path):
     a = textmap.appearance_wad("my_way_home", TARGET.appearance, cache=tmp_path)
     b = textmap.appearance_wad("my_way_home", TARGET.appearance, cache=tmp_path)

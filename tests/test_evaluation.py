@@ -187,3 +187,24 @@ def test_plots_write_png_files(tmp_path) -> None:
     strip = trajectory_strip_png(frames, preds, tmp_path / "strip.png", steps=3)
     for path in (curves, strip):
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_data_efficiency_band_counts_each_oh_model_once_per_seed() -> None:
+    """Every method's row of a (seed, budget) carries the same fine-tuned Oh model: the band is
+    a std over seeds, not over copies of them; a report's curve takes one seed's rows."""
+    from tem_continual.evaluation.efficiency import oh_points, summarise
+    from tem_continual.evaluation.records import Alignment, Curve, OhCurve, SweepRow
+
+    def row(method: str, seed: int, oh: float) -> SweepRow:
+        return SweepRow(
+            target="t", method=method, budget=10, tem=Curve(0.1, 0.2, 0.3), seed=seed,
+            alignment=Alignment(0, 1, 0, 1, 0, 1, 0), seconds=0.0, tem_source_unchanged=True,
+            oh_finetuned=OhCurve(0.1, oh, 0.3),
+        )  # fmt: skip
+
+    rows = [row(m, s, 0.5 + s) for s in (0, 1) for m in ("dynamics", "dynamics:colour", "x")]
+    points = oh_points(rows)
+    assert sorted((n, c.mean_kstep) for n, c in points) == [(10, 0.5), (10, 1.5)]
+    with pytest.raises(TemContinualError, match=r"rows of seeds \[0, 1\]"):
+        summarise(rows)
+    assert summarise(rows[:3])["t"].oh_finetuned == {"10": 0.5}

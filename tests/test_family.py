@@ -23,13 +23,19 @@ from tem_continual.data import (
     replay,
     replay_transitions,
 )
-from tem_continual.envs import make_env
+from tem_continual.envs import check_appearance, make_env
 from tem_continual.envs.looks import UNSEEN_STREAM, draw_looks, texture_slots
 from tem_continual.envs.pwad import flat_names, wall_texture_names
 from tem_continual.errors import DatasetError, ProtocolError, TemContinualError
 from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM
-from tem_continual.protocol import EnvSpec, ExploreConfig, ModelConfig, protocol_from_mapping
+from tem_continual.protocol import (
+    Appearance,
+    EnvSpec,
+    ExploreConfig,
+    ModelConfig,
+    protocol_from_mapping,
+)
 from tem_continual.training.adapt import adapt
 from tem_continual.training.family import start_family, train_family_phase1
 
@@ -59,6 +65,22 @@ def test_a_family_is_reproducible_and_each_slot_gets_a_name_of_its_kind() -> Non
         assert set(look.textures) == set(slots)
         for slot, name in look.textures.items():
             assert name in (flat_names() if slots[slot] == "flat" else wall_texture_names())
+
+
+def test_no_look_uses_the_null_wall_texture() -> None:
+    """AASHITTY, TEXTURE1's first entry, is the engine's "no texture" (a wall of it renders
+    black). Family seed 2 drew it for look 50; that look now takes the next name, and looks
+    that never drew it are unchanged."""
+    from tem_continual.envs.pwad import null_wall_texture
+
+    null = null_wall_texture()
+    assert null == "AASHITTY"
+    looks = draw_looks("my_way_home", 64, seed=2)
+    assert all(null not in look.textures.values() for look in looks)
+    assert looks[50].textures["BIGBRIK1"] == "AASTINKY"  # drew AASHITTY; the next name taken
+    spec = EnvSpec(name="x", appearance=Appearance(textures={"BIGBRIK1": "aashitty"}))
+    with pytest.raises(TemContinualError, match="null texture"):
+        check_appearance(spec.scenario, spec.appearance)
 
 
 def test_a_drawn_look_renders_the_same_place_in_other_colours() -> None:

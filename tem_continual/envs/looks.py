@@ -12,7 +12,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from tem_continual.envs.pwad import flat_names, scenario_map, wall_texture_names
+from tem_continual.envs.pwad import (
+    flat_names,
+    null_wall_texture,
+    scenario_map,
+    wall_texture_names,
+)
 from tem_continual.envs.textmap import _TEXTURE_RE
 from tem_continual.errors import EnvironmentSpecError
 from tem_continual.protocol import Appearance
@@ -55,10 +60,16 @@ def draw_look(
             f"family.light: expected 0 <= low <= high <= 255, got [{lo}, {hi}]"
         )
     pools = {kind: _pool(kind) for kind in ("wall", "flat")}
-    textures = {
-        slot: pools[kind][int(rng.integers(len(pools[kind])))]
-        for slot, kind in texture_slots(scenario).items()
-    }
+    null = null_wall_texture()
+
+    def pick(kind: str) -> str:
+        pool = pools[kind]
+        i = int(rng.integers(len(pool)))
+        # the null texture renders as nothing: take the next name instead, without a further
+        # draw, so every look that never drew it stays what it was
+        return pool[(i + 1) % len(pool)] if pool[i] == null else pool[i]
+
+    textures = {slot: pick(kind) for slot, kind in texture_slots(scenario).items()}
     return Appearance(textures=textures, light=int(rng.integers(lo, hi + 1)))
 
 

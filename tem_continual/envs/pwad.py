@@ -78,9 +78,13 @@ class Wad:
         raise KeyError(name)
 
     def replace(self, name: str, data: bytes) -> Wad:
-        if name not in (n for n, _ in self.lumps):
+        """This WAD with the FIRST lump called ``name`` replaced (a WAD of several maps has a
+        TEXTMAP per map: only the first map's, the one read and rewritten, is changed)."""
+        names = [n for n, _ in self.lumps]
+        if name not in names:
             raise KeyError(name)
-        return Wad(self.ident, [(n, data if n == name else d) for n, d in self.lumps])
+        i = names.index(name)
+        return Wad(self.ident, [*self.lumps[:i], (name, data), *self.lumps[i + 1 :]])
 
 
 def _vizdoom_dir() -> Path:
@@ -199,6 +203,12 @@ def flats(path: str) -> dict[str, tuple[int, int]]:
 def wall_texture_names() -> frozenset[str]:
     """Wall texture names of the bundled freedoom2.wad (TEXTURE1/TEXTURE2), upper case."""
     return frozenset(wall_textures(str(freedoom_path())))
+
+
+def null_wall_texture() -> str:
+    """The first TEXTURE1 entry of freedoom2.wad (AASHITTY): the engine's "no texture",
+    drawn as nothing (a wall of it renders black), so no look may use it."""
+    return next(iter(wall_textures(str(freedoom_path()))))
 
 
 def flat_names() -> frozenset[str]:

@@ -27,6 +27,7 @@ from tem_continual.atomic import write_atomic
 from tem_continual.cache import cache_root
 from tem_continual.envs.pwad import (
     flat_names,
+    null_wall_texture,
     scenario_map,
     scenario_wad,
     wall_texture_names,
@@ -115,6 +116,11 @@ def normalise(scenario: str, appearance: Appearance) -> tuple[dict[str, str], in
             raise EnvironmentSpecError(
                 f"appearance.textures.{old}: unknown texture {new!r} (not a wall texture or "
                 f"flat of freedoom2.wad){_suggest(new, known)}"
+            )
+        if value == null_wall_texture() and value not in flat_names():
+            raise EnvironmentSpecError(
+                f"appearance.textures.{old}: {new!r} is the engine's null texture (the first "
+                "of TEXTURE1), drawn as nothing; choose another"
             )
         if key in out and out[key] != value:
             raise EnvironmentSpecError(

@@ -141,13 +141,25 @@ def _start_game(
             finally:
                 if old is not None:
                     os.chdir(old)
-    except vzd.ViZDoomErrorException as exc:
+    except _start_errors(vzd) as exc:
         _close_game(game, folder)
-        raise EnvironmentSpecError(f"{spec.name}: ViZDoom failed to start: {exc}") from exc
+        raise EnvironmentSpecError(
+            f"{spec.name}: ViZDoom failed to start ({type(exc).__name__}: {exc})"
+        ) from exc
     except BaseException:
         _close_game(game, folder)
         raise
     return game, folder
+
+
+def _start_errors(vzd: Any) -> tuple[type[BaseException], ...]:
+    """The engine's own exception classes (they share no base class but Exception): a missing
+    WAD, a crashed engine or no shared memory is a one-line error, not a traceback."""
+    names = (
+        "ViZDoomErrorException", "FileDoesNotExistException", "ViZDoomUnexpectedExitException",
+        "SharedMemoryException", "MessageQueueException", "ViZDoomIsNotRunningException",
+    )  # fmt: skip
+    return tuple(getattr(vzd, n) for n in names if hasattr(vzd, n))
 
 
 class VizdoomEnv(gym.Env):

@@ -17,13 +17,20 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from tem_continual.errors import TemContinualError
 from tem_continual.evaluation.plots import save_figure
-from tem_continual.evaluation.records import EfficiencyCurve, SweepRow
+from tem_continual.evaluation.records import EfficiencyCurve, OhCurve, SweepRow
 
 
 def summarise(rows: list[SweepRow]) -> dict[str, EfficiencyCurve]:
     """Per target: TEM's mean K-step error per method and budget, the Oh model fine-tuned on the
-    same budget and its source error afterwards, and the references, from sweep rows."""
+    same budget and its source error afterwards, and the references, from one seed's sweep
+    rows (a run's report is one seed's; several would overwrite each other here)."""
+    seeds = sorted({r.seed for r in rows})
+    if len(seeds) > 1:
+        raise TemContinualError(
+            f"data-efficiency curve of a report: rows of seeds {seeds}; give one seed's rows"
+        )
     tem: dict[str, dict[str, dict[str, float]]] = {}
     oh: dict[str, dict[str, float]] = {}
     after: dict[str, dict[str, float]] = {}
@@ -63,6 +70,14 @@ def _line(ax: Any, pairs: list[tuple[int, float]], style: str, **kw: Any) -> Non
         ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=0.15)
 
 
+def oh_points(rows: list[SweepRow]) -> list[tuple[int, OhCurve]]:
+    """(budget, the Oh model fine-tuned on it) once per seed and budget: every method's row of
+    a (seed, budget) carries the same model, and counting it per method would narrow the band
+    (a std over copies, not over seeds)."""
+    once = {(r.seed, r.budget): r.oh_finetuned for r in rows if r.oh_finetuned is not None}
+    return [(budget, curve) for (_, budget), curve in once.items()]
+
+
 def plot_curve(rows: list[SweepRow], path: Path) -> Path:
     """One panel per target: TEM heads and Oh fine-tuned against N (log axis; N = 0 at 1).
     Rows of several seeds are drawn as their mean with a band of one sample std."""
@@ -76,7 +91,7 @@ def plot_curve(rows: list[SweepRow], path: Path) -> Path:
         for name in sorted({r.method for r in mine if r.budget > 0}):
             dyn = [(r.budget, r.tem.mean_kstep) for r in mine if r.method == name]
             _line(ax, dyn, "o-", label=f"TEM head ({name})")
-        oh = [(r.budget, r.oh_finetuned) for r in mine if r.oh_finetuned is not None]
+        oh = oh_points(mine)
         for attr, style, label in (
             ("mean_kstep", "s-", "Oh fine-tuned"),
             ("source_one_step_after", "s:", "Oh: source 1-step error after"),
@@ -95,7 +110,8 @@ def plot_curve(rows: list[SweepRow], path: Path) -> Path:
                 label=name,
             )
         for key, style in (("copy_last", "--"), ("oh_full", "-."), ("oh_unadapted", ":")):
-            curves = [getattr(r, key) for r in mine if getattr(r, key) is not None]
+            per_seed = {r.seed: getattr(r, key) for r in mine if getattr(r, key) is not None}
+            curves = list(per_seed.values())
             if curves:
                 level = float(np.mean([c.mean_kstep for c in curves]))
                 ax.axhline(level, linestyle=style, color="grey", linewidth=1)

@@ -62,11 +62,16 @@ def build(architecture: Any, source: str) -> Model:
     if not isinstance(architecture, Mapping):
         raise TemContinualError(f"{source}: architecture: expected a mapping, got {architecture!r}")
     kind = architecture.get("kind")
-    if kind == "tem":
-        return TEM(TEMArchitecture.from_dict(dict(architecture), source=source))
-    if kind == "oh":
+    if kind not in ("tem", "oh"):
+        raise TemContinualError(f"{source}: architecture kind {kind!r} is neither 'tem' nor 'oh'")
+    try:
+        if kind == "tem":
+            return TEM(TEMArchitecture.from_dict(dict(architecture), source=source))
         return OhModel(OhArchitecture.from_dict(dict(architecture), source=source))
-    raise TemContinualError(f"{source}: architecture kind {kind!r} is neither 'tem' nor 'oh'")
+    except (ValueError, RuntimeError, OverflowError) as exc:  # sizes that build no model
+        raise TemContinualError(
+            f"{source}: architecture does not build a model ({type(exc).__name__}: {exc})"
+        ) from None
 
 
 def encode(model: Model) -> bytes:
