@@ -192,6 +192,16 @@ def run_cells(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> N
                 "align": longest,
             },
         )
+    settings = {k: getattr(args, k) for k in SETTINGS}
+    kept = rows.rows.get("settings")
+    if kept is None:  # rows kept before settings were recorded are taken as made with these
+        rows.add("settings", settings)
+    elif kept != settings:
+        diff = ", ".join(f"--{k.replace('_', '-')} {kept.get(k)}" for k in SETTINGS
+                         if kept.get(k) != settings[k])  # fmt: skip
+        raise SystemExit(
+            f"{rows.path}: kept rows were made with {diff}; use those or another --out"
+        )
     refs = rows.rows[refs_key]
     if refs.get("align") != longest or refs["trajectories"] != frames.shape[0]:
         raise SystemExit(
@@ -292,6 +302,13 @@ def run_cells(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> N
         print(f"{key}: mean MSE {scores['mean_mse']:.5f}", flush=True)
 
 
+#: the settings every kept row of an --out shares (rows are keyed by data, seed and cell only)
+SETTINGS = (
+    "horizon", "test", "unroll", "unroll_max", "noise", "updates", "batch", "phase1_images",
+    "beta",
+)  # fmt: skip
+
+
 def config_of(row: dict[str, Any]) -> str:
     return f"{row['dynamics']} C={row['context']} {row['training']} T={row['transitions']}"
 
@@ -305,15 +322,26 @@ def summarise(rows: dict[str, Any]) -> dict[str, dict[str, Any]]:
     out = {}
     for name, group in groups.items():
         entry: dict[str, Any] = {"seeds": sorted(r["seed"] for r in group), "row": group[0]}
+        many = len(group) > 1  # the sample std over seeds, as every other figure gives it
         for metric in ("mse", "psnr", "ssim", "to_copy_last", "to_mean_image"):
             values = np.array([r[metric] for r in group])
             entry[metric] = values.mean(axis=0).tolist()
-            entry[f"{metric}_std"] = values.std(axis=0).tolist()
+            spread = values.std(axis=0, ddof=1) if many else np.zeros(values.shape[1:])
+            entry[f"{metric}_std"] = spread.tolist()
         means = np.array([r["mean_mse"] for r in group])
         entry["mean_mse"] = float(means.mean())
-        entry["mean_mse_std"] = float(means.std())
+        entry["mean_mse_std"] = float(means.std(ddof=1)) if many else 0.0
         out[name] = entry
     return out
+
+
+def over_references(mean_mse: float, refs: dict[str, Any]) -> tuple[float, float]:
+    """A mean K-step MSE over the mean image's and over copy-last's (ratios of the means, as
+    the reference rows give them)."""
+    return (
+        mean_mse / float(np.mean(refs["mean_image"]["mse"])),
+        mean_mse / float(np.mean(refs["copy_last"]["mse"])),
+    )
 
 
 def table(summary: dict[str, dict[str, Any]], refs: dict[str, Any], rows: dict[str, Any]) -> str:
@@ -352,16 +380,18 @@ def table(summary: dict[str, dict[str, Any]], refs: dict[str, Any], rows: dict[s
             f"| {mean / np.mean(refs['copy_last']['mse']):.2f} |"
         )
     for r in (r for r in rows.values() if isinstance(r, dict) and r.get("kind") == "oh"):
+        to_mean, to_copy = over_references(r["mean_mse"], refs)
         lines.append(
-            f"| Oh et al., history {r['history']} (C = {r['context']}) | 0 | {cells(r, False)} | "
-            f"{r['mean_mse']:.4f} | {np.mean(r['to_mean_image']):.2f} | "
-            f"{np.mean(r['to_copy_last']):.2f} |"
+            f"| Oh et al., history {r['history']} (C = {r['context']}) | 1 | {cells(r, False)} | "
+            f"{r['mean_mse']:.4f} | {to_mean:.2f} | {to_copy:.2f} |"
         )
     for name, e in sorted(summary.items(), key=lambda kv: kv[1]["mean_mse"]):
+        many = len(e["seeds"]) > 1
+        spread = f" ± {e['mean_mse_std']:.4f}" if many else ""
+        to_mean, to_copy = over_references(e["mean_mse"], refs)
         lines.append(
-            f"| {name} | {len(e['seeds'])} | {cells(e, len(e['seeds']) > 1)} | "
-            f"{e['mean_mse']:.4f} ± {e['mean_mse_std']:.4f} | {np.mean(e['to_mean_image']):.2f} "
-            f"| {np.mean(e['to_copy_last']):.2f} |"
+            f"| {name} | {len(e['seeds'])} | {cells(e, many)} | {e['mean_mse']:.4f}{spread} | "
+            f"{to_mean:.2f} | {to_copy:.2f} |"
         )
     return "\n".join(lines)
 
@@ -481,7 +511,7 @@ def main() -> None:
         "best_seeds": len(best["seeds"]),
         "best_mse": {k: round(best["mse"][k - 1], 5) for k in ks},
         "best_psnr": {k: round(best["psnr"][k - 1], 2) for k in ks},
-        "best_mean_over_mean_image": round(float(np.mean(best["to_mean_image"])), 3),
+        "best_mean_over_mean_image": round(over_references(best["mean_mse"], refs)[0], 3),
         "best_max_step_over_copy_last": round(float(np.max(best["to_copy_last"])), 3),
         "best_max_step_over_mean_image": round(float(np.max(best["to_mean_image"])), 3),
         "best_c1": best_c1[0] if best_c1 else None,
