@@ -91,12 +91,34 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
     )
 
 
+#: what makes a core (a --cores folder must share them) and, with the head's method and the
+#: looks scored, what makes a row: cells are keyed by M and seed only, so an --out keeps one
+CORE_SETTINGS = (
+    "protocol", "per_look", "budget", "images", "light", "start", "align", "align_weight",
+    "translate_weight",
+)  # fmt: skip
+ROW_SETTINGS = (*CORE_SETTINGS, "method", "unseen", "oh_full")
+
+
 class Rows:
     """rows.json under --out: every finished cell, so a rerun resumes."""
 
     def __init__(self, out: Path) -> None:
         self.path = out / "rows.json"
         self.rows: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {}
+
+    def check(self, settings: dict[str, Any], keys: tuple[str, ...], what: str) -> None:
+        """Refuse rows kept under other settings (record them when none are)."""
+        kept = self.rows.get("settings")
+        if kept is None:
+            if what == "--out":
+                self.add("settings", settings)
+            return
+        diff = [
+            f"{k} {kept.get(k)!r} (now {settings[k]!r})" for k in keys if kept.get(k) != settings[k]
+        ]
+        if diff:
+            raise SystemExit(f"{self.path}: {what} was made with {', '.join(diff)}; use another")
 
     def add(self, key: str, row: Any) -> None:
         self.rows[key] = row
@@ -161,12 +183,10 @@ def core_for(p: Protocol, family: EnvironmentFamily, out: Path, key: str) -> tup
     path = out / "cores" / f"{key}.safetensors"
     if path.exists():
         return checkpoint.load(path, TEM), 0.0
+    source = p.source.name  # the data first (replaying M - 1 looks is not training time)
+    looks, obs, d_t = family.look_frames(), family.observations(source), family.transitions(source)
     t = time.perf_counter()
-    source = p.source.name
-    looks = family.look_frames()
-    model = TEMTrainer(p, progress=True).train_source(
-        family.observations(source), family.transitions(source), looks
-    )
+    model = TEMTrainer(p, progress=True).train_source(obs, d_t, looks)
     seconds = time.perf_counter() - t
     checkpoint.save(model, path)
     return model, seconds
@@ -237,9 +257,9 @@ def run_cell(
 @torch.no_grad()
 def latent_use(model: TEM, frames: torch.Tensor) -> dict[str, float]:
     """Does the look's head use the latent? The spread of its posterior means over the test
-    frames, its reconstruction error and that of the frames' mean image (a head that ignores
-    z can do no better than the latter)."""
-    x = to_float(torch.as_tensor(frames).flatten(0, 1))
+    frames TEM is scored on (o_1..o_K, not the observed o_0), its reconstruction error and that
+    of those frames' mean image (a head that ignores z can do no better than the latter)."""
+    x = to_float(torch.as_tensor(frames)[:, 1:].flatten(0, 1))  # the frames TEM predicts
     mean = model.encode(x)
     recon = float((model.decode(mean) - x).pow(2).mean())
     return {
@@ -380,6 +400,11 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     base = load_protocol(args.protocol)
     rows = Rows(out)
+    settings = {k: getattr(args, k) for k in ROW_SETTINGS if k != "protocol"}
+    settings["protocol"] = base.name
+    rows.check(settings, ROW_SETTINGS, "--out")
+    if args.cores:
+        Rows(Path(args.cores)).check(settings, CORE_SETTINGS, "--cores")
     started = time.perf_counter()
     gflops = matmul_gflops(1024, 8)
     for seed in seeds:
