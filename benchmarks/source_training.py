@@ -119,6 +119,11 @@ def main() -> None:
         if args.context < 1:
             ap.error(f"--context must be >= 1, got {args.context}")
         p = p.with_changes(evaluation=dataclasses.replace(p.evaluation, context=args.context))
+    if p.evaluation.context < p.baseline.history:  # as protocol files are checked
+        ap.error(
+            f"--history {p.baseline.history} needs --context of at least {p.baseline.history} "
+            "(the Oh model is trained on stacks of that many true frames)"
+        )
     family = EnvironmentFamily(p, progress=not args.quiet)
     name = p.source.name
     t = time.perf_counter()

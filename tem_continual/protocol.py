@@ -631,6 +631,13 @@ def _check_shapes(raw: ProtocolFile, source: str) -> None:
             f"{where}baseline.channels: {m} stride-2 convs need data.frame_size divisible by "
             f"{2**m}, got frame_size {size}"
         )
+    # the Oh model trains on stacks of `history` true frames; a shorter context would score it
+    # on stacks padded by repeating o_0, an input it never saw
+    if raw.evaluation.context < raw.baseline.history:
+        raise ProtocolError(
+            f"{where}evaluation.context: {raw.evaluation.context} observed frames are fewer than "
+            f"baseline.history ({raw.baseline.history}), the frames the Oh model is trained on"
+        )
     # every training window lies inside one exploring episode of D_T
     episode = min(raw.data.explore.episode_steps, raw.data.transitions)
     p2 = raw.training.phase2

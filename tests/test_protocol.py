@@ -110,7 +110,8 @@ def test_a_training_window_longer_than_an_episode_is_refused_naming_the_key() ->
                 "baseline": {
                     "curriculum": [{"steps": 6, "epochs": 1, "lr": 1e-3, "batch_size": 8}],
                     "history": 4,
-                }
+                },
+                "evaluation": {"context": 4},
             },
             r"baseline\.curriculum\[0\]\.steps: a training window of 9",
         ),
@@ -119,6 +120,13 @@ def test_a_training_window_longer_than_an_episode_is_refused_naming_the_key() ->
         with pytest.raises(ProtocolError, match=match):
             protocol_from_mapping({**MINIMAL, "data": short, **extra}, "f.yaml")
     assert protocol_from_mapping({**MINIMAL, "data": short, "training": {"phase2": {"unroll": 8}}})
+
+
+def test_a_context_shorter_than_the_oh_history_is_refused() -> None:
+    with pytest.raises(ProtocolError, match=r"evaluation\.context: 1 observed frames are fewer"):
+        protocol_from_mapping({**MINIMAL, "baseline": {"history": 4}}, "f.yaml")
+    ok = {**MINIMAL, "baseline": {"history": 4}, "evaluation": {"context": 4}}
+    assert protocol_from_mapping(ok, "f.yaml").baseline.history == 4
 
 
 def test_missing_file_and_broken_yaml_are_protocol_errors(tmp_path: Path) -> None:
