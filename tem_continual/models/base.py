@@ -19,7 +19,7 @@ from tem_continual.errors import TemContinualError
 
 def to_float(frames: torch.Tensor) -> torch.Tensor:
     """uint8 (..., H, W, 3) -> float32 (..., 3, H, W) in [0, 1]."""
-    x = frames.to(torch.float32).div_(255.0)
+    x = frames.to(torch.float32, copy=True).div_(255.0)  # never the caller's tensor, in place
     return x.movedim(-1, -3).contiguous()
 
 

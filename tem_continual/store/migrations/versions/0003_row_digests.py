@@ -14,7 +14,7 @@ from __future__ import annotations
 import datetime
 
 import sqlalchemy as sa
-from alembic import op
+from alembic import context, op
 
 from tem_continual.store import digests
 
@@ -39,6 +39,12 @@ def upgrade() -> None:
     for table in _KEYS:
         op.add_column(table, sa.Column("row_digest", sa.String(64), nullable=True))
     op.add_column("heads", sa.Column("state_digest", sa.String(64), nullable=True))
+    if context.is_offline_mode():
+        # the digests are computed from each row's values, which a SQL script cannot read
+        raise RuntimeError(
+            "migration 0003 computes every row's digest from its values: run it online "
+            "(tem-continual store upgrade), not as --sql"
+        )
     conn = op.get_bind()
     for table, key in _KEYS.items():
         names = {*digests.COLUMNS[table], *key}
