@@ -397,8 +397,9 @@ class EvaluationConfig:
         min=0,
         limit=4096,
         help="U further random looks nobody trained on (drawn like the family's, from a "
-        "disjoint stream of the family seed), each given a zero-interaction head from its "
-        "first observation and scored against copy-last and the unadapted baseline",
+        "disjoint stream of the family seed), each given a head by adapt.method from its first "
+        "observations (transitions for dynamics) and scored against copy-last and the "
+        "unadapted baseline",
     )
     strips: int = field(3, min=0, limit=100, help="test trajectories shown in the strip PNG")
     strip_steps: int = field(

@@ -202,11 +202,11 @@ def from_mapping(cls: type[T], data: Any, source: str = "", path: str = "") -> T
             raise _fail(source, sub, "required key is missing")
     try:
         obj = cls(**kwargs)
-    except ProtocolError as exc:  # a check across fields names its key: "<key>: <why>"
-        if path:
-            raise _fail(source, path, str(exc)) from None
-        where = f"{source}: " if source else ""
-        raise ProtocolError(f"{where}{exc}") from None
+    except ProtocolError as exc:  # a check in __post_init__ names its key: "<key>: <why>"
+        key, sep, why = str(exc).partition(": ")
+        if sep and key in fields:
+            raise _fail(source, f"{path}.{key}" if path else key, why) from None
+        raise _fail(source, path, str(exc)) from None
     return obj
 
 
