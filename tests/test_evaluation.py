@@ -208,3 +208,17 @@ def test_the_data_efficiency_band_counts_each_oh_model_once_per_seed() -> None:
     with pytest.raises(TemContinualError, match=r"rows of seeds \[0, 1\]"):
         summarise(rows)
     assert summarise(rows[:3])["t"].oh_finetuned == {"10": 0.5}
+
+
+def test_a_null_inside_a_free_form_mapping_survives_the_json_round_trip() -> None:
+    """Record fields that are None are left out of the JSON; a None inside a free-form
+    mapping (an appearance without a light) is kept, so from_json gives the record back."""
+    from tem_continual.evaluation.records import UnseenLook, from_json, to_json
+
+    look = UnseenLook(
+        appearance={"textures": {}, "light": None}, method="zero-shot", kstep={"tem": [0.1]},
+        mean_kstep={"tem": 0.1}, tem_to_copy_last=0.9, tem_to_oh_unadapted=0.8,
+    )  # fmt: skip
+    data = json.loads(json.dumps(to_json(look)))
+    assert data["appearance"] == {"textures": {}, "light": None}
+    assert from_json(UnseenLook, data, "look") == look

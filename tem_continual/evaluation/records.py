@@ -10,6 +10,7 @@ run folders load; one that does not is refused with a message saying how to redo
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -93,14 +94,23 @@ class StepRecord:
 
 
 def to_json(record: Any) -> JsonObject:
-    """The plain JSON form of a record; keys whose value is None are left out."""
-    return _drop_none(to_mapping(record))
+    """The plain JSON form of a record; a record's fields that are None are left out (they
+    read back as their default), while a None inside a free-form mapping stays a null."""
+    return _plain(record)
 
 
-def _drop_none(value: Any) -> Any:
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {
+            f.name: _plain(v)
+            for f in dataclasses.fields(value)
+            if (v := getattr(value, f.name)) is not None
+        }
     if isinstance(value, dict):
-        return {k: _drop_none(v) for k, v in value.items() if v is not None}
-    return value
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return to_mapping(value)
 
 
 def from_json(cls: type[T], data: Any, source: str) -> T:
