@@ -313,3 +313,15 @@ def test_any_bytes_read_as_a_wad_or_raise_a_clear_error(data):
         assert str(exc)
     else:
         assert w.pack()[:4] in (b"PWAD", b"IWAD")
+
+
+def test_a_vizdoom_start_failure_of_any_kind_is_a_one_line_error(monkeypatch) -> None:
+    """FileDoesNotExistException is no subclass of ViZDoomErrorException: a WAD gone before
+    the engine starts must still be the project's error, naming the environment."""
+    from pathlib import Path
+
+    import tem_continual.envs.vizdoom as vz
+
+    monkeypatch.setattr(vz, "appearance_wad", lambda *_: Path("/nonexistent/missing.wad"))
+    with pytest.raises(EnvironmentSpecError, match=r"^gone: ViZDoom failed to start \(FileDoes"):
+        vz._start_game(EnvSpec(name="gone", frame_size=32))
