@@ -161,11 +161,11 @@ def main() -> None:
     train_s = time.perf_counter() - t
     after = matmul_gflops()
 
-    s = score(model, test.frames, test.actions, "pixel" if args.model == "oh" else unroll, context)
+    unroll_as = "pixel" if args.model == "oh" else unroll  # the Oh model has no latent unroll
+    s = score(model, test.frames, test.actions, unroll_as, context)
     source = at_steps(s)
     if args.strip is not None:
         frames, actions = test.frames[:3], test.actions[:3]
-        unroll_as = "pixel" if args.model == "oh" else unroll
         preds = {
             "Oh et al." if args.model == "oh" else "TEM": unroll_predictions(
                 model, frames, actions, unroll=unroll_as, context=context

@@ -573,13 +573,13 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
     generated = {f"unseen{i:02d}" for i in range(raw.evaluation.unseen_looks)}
     if family is not None:
         looks = [f"{names[0]}.look{i:02d}" for i in range(1, family.looks)]
-        for look in looks[-1:]:  # the longest
-            try:
-                check_name(look, "a family look's name")
-            except InvalidNameError as exc:
-                raise ProtocolError(
-                    f"{source}: sequence[0].name: too long for its family's looks ({exc})"
-                ) from None
+        try:
+            if looks:
+                check_name(looks[-1], "a family look's name")  # the longest
+        except InvalidNameError as exc:
+            raise ProtocolError(
+                f"{source}: sequence[0].name: too long for its family's looks ({exc})"
+            ) from None
         generated |= set(looks)
     for i, n in enumerate(names):
         if n in generated:

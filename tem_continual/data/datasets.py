@@ -187,7 +187,8 @@ def _parallel_ordered(
     """Run ``job(env, j)`` for j = 0, 1, ... on ``workers`` threads, in-order prefix results.
 
     Stops issuing new jobs once ``enough(prefix)`` holds for the contiguous prefix of finished
-    jobs; returns that prefix. Results never depend on the number of workers.
+    jobs; returns the shortest prefix for which it holds (more workers may have finished a job
+    past it). Results never depend on the number of workers.
     """
     # Engines start here, one after the other, before any worker runs (DoomGame.init changes
     # the process's directory for a moment; see tem_continual.envs.vizdoom).
@@ -248,7 +249,10 @@ def _parallel_ordered(
             env.close()
     if state["error"] is not None:
         raise state["error"]  # type: ignore[misc]
-    return prefix()
+    out = prefix()
+    while len(out) > 1 and enough(out[:-1]):
+        out.pop()
+    return out
 
 
 def _check_count(name: str, value: int, low: int = 1) -> int:
@@ -323,10 +327,6 @@ def collect_transitions(
             f"{spec.name}: only {sum(len(e.actions) for e in episodes)} of {count} transitions "
             f"after {len(episodes)} episodes (episodes keep ending early)"
         )
-    # the shortest prefix that holds count: more workers may have finished one more episode,
-    # and the file (its metadata counts episodes, its sha256 keys the stores) must not differ
-    while len(episodes) > 1 and enough(episodes[:-1]):
-        episodes = episodes[:-1]
     obs, nxt, acts, poses = [], [], [], []
     for ep in episodes:
         n = len(ep.actions)
