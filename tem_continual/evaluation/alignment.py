@@ -9,7 +9,10 @@ show the same place from the same angle. Over those pairs:
 - translation error ||G_X(F_Y(y_i)) - x_i||², MSE per pixel in [0, 1], beside the error of
   taking y_i itself for x_i (how far apart the looks are);
 - nearest-latent retrieval: the share of y_i whose nearest source latent (L2) among all x_j is
-  its own pair x_i; chance is 1/N.
+  its own pair x_i, or a frame identical to x_i (a left then a right turn returns to the same
+  pose: identical frames have identical latents, and taking the lowest index of a tie would
+  count a perfect encoder's answer as a miss); chance is the mean share of the x_j identical
+  to each x_i (1/N when no two frames are the same).
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from tem_continual.models.base import to_float
+from tem_continual.models.base import quantize, to_float
 from tem_continual.models.tem import TEM
 from tem_continual.seeds import generator
 
@@ -58,25 +61,29 @@ def alignment(
             f"alignment: paired frames differ in shape: {tuple(x.shape)} vs {tuple(y.shape)}"
         )
     n = len(x)
+    source.eval()  # TEM has no dropout or batch statistics today; scoring never trains
+    target.eval()
     zx = _encode(source, x)
     zy = _encode(target, y)
     norm = zx.pow(2).sum().clamp_min(1e-12)
     latent = float((zy - zx).pow(2).sum() / norm)
     perm = torch.randperm(n, generator=generator(seed))
     chance = float((zy - zx[perm]).pow(2).sum() / norm)
-    translated = _translate(source, target, y)
+    translated = quantize(_translate(source, target, y))  # as every scored prediction
     xf = to_float(x)
     translation = float((translated - xf).pow(2).mean())
     identity = float((to_float(y) - xf).pow(2).mean())
+    ids = torch.unique(x.reshape(n, -1), dim=0, return_inverse=True)[1]
+    same = ids[:, None] == ids[None, :]  # (N, N): x_j is the same frame as x_i
     nearest = torch.cdist(zy, zx).argmin(dim=1)
-    retrieval = float((nearest == torch.arange(n)).float().mean())
+    retrieval = float(same[torch.arange(n), nearest].float().mean())
     return {
         "latent": latent,
         "latent_chance": chance,
         "translation": translation,
         "translation_identity": identity,
         "retrieval": retrieval,
-        "retrieval_chance": 1.0 / n,
+        "retrieval_chance": float(same.float().mean()),
         "pairs": float(n),
     }
 
