@@ -16,6 +16,8 @@ DEVICES = ("auto", "cpu", "cuda")
 def resolve_device(name: str | torch.device | None) -> torch.device:
     """The torch device for ``name``; asking for CUDA where there is none is an error."""
     if isinstance(name, torch.device):
+        if name.type == "cuda":
+            resolve_device("cuda")  # the same check as for the name
         return name
     name = name or "auto"
     if name not in DEVICES:

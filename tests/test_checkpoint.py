@@ -184,3 +184,14 @@ def test_any_bytes_decode_to_a_model_or_raise_the_projects_error(data: bytes) ->
         assert str(exc).startswith("fuzz")
     else:
         assert isinstance(model, TEM | OhModel)
+
+
+def test_a_checkpoint_of_another_precision_is_refused_not_cast(tmp_path: Path) -> None:
+    model = tiny_oh()
+    half = {k: v.half() for k, v in model.state_dict().items()}
+    meta = {"format": checkpoint.FORMAT, "architecture": model.arch.to_dict()}
+    data = checkpoint.encode_tensors(half, meta)
+    with pytest.raises(
+        TemContinualError, match=r"is torch\.float16, the model's is torch\.float32"
+    ):
+        checkpoint.decode(data, "half.safetensors")

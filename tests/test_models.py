@@ -230,3 +230,37 @@ def test_any_predict_call_predicts_or_raises_the_projects_error(
 
 
 _RECURRENT = recurrent_tem()
+
+
+def test_a_frame_size_the_convs_do_not_halve_evenly_builds_no_tem() -> None:
+    """36 px through a head and two shared stride-2 convs decoded to 32 px frames."""
+    with pytest.raises(ValueError, match="frame size 36 must be a positive multiple of 8"):
+        TEM.build(TINY_TEM, 3, 36)
+    assert TEM.build(TINY_TEM, 3, 40).frame_size == 40
+
+
+@pytest.mark.parametrize("make", [tiny_tem, tiny_oh])
+def test_a_context_without_the_actions_between_its_frames_is_refused(make) -> None:
+    model = make()
+    with pytest.raises(TemContinualError, match="4 context frames need the 3 actions"):
+        model.rollout(torch.rand(1, 4, 3, 32, 32), torch.tensor([[0, 1]]))
+    assert model.rollout(torch.rand(1, 1, 3, 32, 32), torch.tensor([[0, 1]])).shape[1] == 2
+
+
+@pytest.mark.parametrize("make", [tiny_tem, tiny_oh])
+def test_a_diverged_model_is_refused_not_scored_as_black_frames(make) -> None:
+    model = make()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.fill_(float("nan"))
+    with pytest.raises(TemContinualError, match="non-finite values"):
+        model.predict(np.zeros((32, 32, 3), np.uint8), [0, 1])
+
+
+def test_a_cuda_device_object_is_checked_like_the_name() -> None:
+    from tem_continual.device import resolve_device
+
+    assert resolve_device(torch.device("cpu")) == torch.device("cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(TemContinualError, match="'cuda' was asked for"):
+            resolve_device(torch.device("cuda"))

@@ -52,6 +52,18 @@ class IndividualDecoder(nn.Module):
         return torch.sigmoid(self.net(h))
 
 
+def _side(frame_size: int, shared_convs: int) -> int:
+    """The side of the innermost feature map: the head halves the frame once, every shared conv
+    once more; a size that does not halve evenly would decode to frames of another size."""
+    halvings = shared_convs + 1
+    if frame_size % 2**halvings or frame_size < 2**halvings:
+        raise ValueError(
+            f"frame size {frame_size} must be a positive multiple of {2**halvings} (the head and "
+            f"{shared_convs} shared convs each halve it)"
+        )
+    return frame_size // 2**halvings
+
+
 class SharedEncoder(nn.Module):
     """f_S: h -> the Gaussian posterior over z, as (mean, log-variance)."""
 
@@ -63,9 +75,7 @@ class SharedEncoder(nn.Module):
             layers += [nn.Conv2d(c_in, c, 4, stride=2, padding=1), _act()]
             c_in = c
         self.convs = nn.Sequential(*layers)
-        self.side = frame_size // 2 ** (len(channels) + 1)
-        if self.side < 1:
-            raise ValueError(f"frame size {frame_size} too small for {len(channels)} shared convs")
+        self.side = _side(frame_size, len(channels))
         self.fc = nn.Linear(c_in * self.side * self.side, 2 * latent_dim)
 
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -80,7 +90,7 @@ class SharedDecoder(nn.Module):
     def __init__(self, head_channels: int, channels: list[int], latent_dim: int, frame_size: int):
         super().__init__()
         rev = list(reversed(channels))
-        self.side = frame_size // 2 ** (len(channels) + 1)
+        self.side = _side(frame_size, len(channels))
         self.first = rev[0]
         self.fc = nn.Linear(latent_dim, rev[0] * self.side * self.side)
         layers: list[nn.Module] = []

@@ -40,6 +40,11 @@ def context_form(x: torch.Tensor, past: torch.Tensor | None) -> tuple[torch.Tens
     """Frames x (B, 3, H, W) or context (B, C, 3, H, W) and the C - 1 actions between the context
     frames (B, C - 1) -> (context (B, C, 3, H, W), past actions (B, C - 1))."""
     ctx = x.unsqueeze(1) if x.dim() == 4 else x
+    if past is None and ctx.shape[1] > 1:
+        raise TemContinualError(
+            f"rollout: {ctx.shape[1]} context frames need the {ctx.shape[1] - 1} actions taken "
+            "between them (past), got none"
+        )
     if past is None:
         past = torch.zeros((ctx.shape[0], ctx.shape[1] - 1), dtype=torch.int64, device=x.device)
     if past.shape != (ctx.shape[0], ctx.shape[1] - 1):
@@ -135,7 +140,13 @@ class EnvironmentModel(nn.Module):
         try:
             x = to_float(o.to(device))
             moved = past.to(device) if past is not None else None
-            out = to_uint8(self.rollout(x, a.to(device), unroll=unroll, past=moved))
+            y = self.rollout(x, a.to(device), unroll=unroll, past=moved)
+            if not bool(torch.isfinite(y).all()):  # a NaN would become a black frame, and scored
+                raise TemContinualError(
+                    f"predict: {type(self).__name__}'s rollout gave non-finite values (NaN or "
+                    "inf): its weights or inputs have diverged"
+                )
+            out = to_uint8(y)
         finally:
             self.train(was_training)
         result = out.cpu().numpy()

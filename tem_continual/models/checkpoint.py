@@ -86,6 +86,12 @@ def decode(data: bytes, source: str = "checkpoint") -> Model:
     tensors, meta = decode_tensors(data, source)
     architecture = _architecture(meta, source)
     model = build(architecture, source)
+    want = model.state_dict()
+    for name, t in tensors.items():  # load_state_dict would cast float16 to float32 silently
+        if name in want and t.dtype != want[name].dtype:
+            raise TemContinualError(
+                f"{source}: tensor {name!r} is {t.dtype}, the model's is {want[name].dtype}"
+            )
     try:
         model.load_state_dict(tensors)
     except RuntimeError as exc:

@@ -253,6 +253,14 @@ def train_phase2(
             f"phase II: {latents.shape[0]} cached latents for a pool of {windows.pool.shape[0]} "
             "frames"
         )
+    elif latents.dim() != 2 or latents.shape[1] != (d := model.arch.model.latent_dim):
+        raise DatasetError(
+            f"phase II: cached latents must be (N, {d}) for this core, got {tuple(latents.shape)}"
+        )
+    elif latents.device != model_device(model):
+        raise DatasetError(
+            f"phase II: cached latents are on {latents.device}, the model on {model_device(model)}"
+        )
     n = len(windows)
     per_epoch = max(n, samples_per_epoch)
     total = cfg.epochs * math.ceil(per_epoch / cfg.batch_size)
