@@ -237,6 +237,13 @@ class Phase2Config:
         "prediction before it is fed back, as the pixel unroll does at test time",
     )
 
+    def __post_init__(self) -> None:
+        if self.unroll_max is not None and self.unroll_max < self.unroll:
+            raise ProtocolError(
+                f"unroll_max: {self.unroll_max} is below unroll {self.unroll} (the unroll grows "
+                "from unroll to unroll_max; null keeps it at unroll)"
+            )
+
     @property
     def longest_unroll(self) -> int:
         return max(self.unroll, self.unroll_max or self.unroll)
@@ -349,10 +356,20 @@ class AdaptConfig:
     )
     batch_size: int = field(32, min=1, limit=65_536, help="source observations per step")
     lr: float = field(1e-3, min=0.0, help="peak learning rate (Adam, one-cycle)")
-    lambda_x: float = field(1.0, min=0.0, help="weight of L^Y_recons in eq. 11")
-    lambda_y: float = field(1.0, min=0.0, help="weight of L^X_recons in eq. 11")
+    lambda_x: float = field(
+        1.0, min=0.0, help="weight of L^Y_recons in eq. 11 (not used by dynamics or zero-shot)"
+    )
+    lambda_y: float = field(
+        1.0,
+        min=0.0,
+        help="weight of L^X_recons in eq. 11; that term does not depend on Θ_Y, so it only "
+        "scales the logged loss, never the head",
+    )
     source_cycle: float = field(
-        0.0, min=0.0, help="weight of the X->Y->X cycle over source batches (not in the paper)"
+        0.0,
+        min=0.0,
+        help="weight of the X->Y->X cycle over source batches (not in the paper; not used by "
+        "dynamics or zero-shot)",
     )
 
     head: Literal["full", "colour"] = field(
@@ -376,6 +393,11 @@ class AdaptConfig:
             )
         if self.method == "dynamics" and not self.transitions:
             raise ProtocolError("transitions: method 'dynamics' needs at least 1 transition")
+        if self.init == "random" and (self.method == "colour" or self.head == "colour"):
+            raise ProtocolError(
+                "init: 'random' with colour maps (method 'colour' or head 'colour'): colour maps "
+                "always wrap a copy of the source head, so a random start cannot be honoured"
+            )
 
 
 @dataclass(frozen=True)
@@ -639,6 +661,17 @@ def _check_shapes(raw: ProtocolFile, source: str) -> None:
             f"{where}evaluation.context: {raw.evaluation.context} observed frames are fewer than "
             f"baseline.history ({raw.baseline.history}), the frames the Oh model is trained on"
         )
+    # adaptation draws on a target's D_T (data.transitions of them); refused before the source
+    # trains, not after it
+    for key, count in (
+        ("adapt.transitions", raw.adapt.transitions),
+        ("adapt.target_observations", raw.adapt.target_observations),
+    ):
+        if count > raw.data.transitions:
+            raise ProtocolError(
+                f"{where}{key}: {count} is more than a target's D_T holds "
+                f"(data.transitions: {raw.data.transitions})"
+            )
     # every training window lies inside one exploring episode of D_T
     episode = min(raw.data.explore.episode_steps, raw.data.transitions)
     p2 = raw.training.phase2

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
@@ -115,6 +116,27 @@ def test_alignment_of_a_model_with_itself_is_perfect_and_chance_is_worse() -> No
     assert strip.shape == (3 * 32, 4 * 32, 3) and strip.dtype.name == "uint8"
 
 
+def test_retrieval_counts_an_identical_frame_as_the_pair_and_chance_counts_twins() -> None:
+    """A pose visited twice gives two identical frames, so identical latents: the lowest index of
+    the tie is as right as the pair itself (a perfect encoder must score 1, not the share of
+    unique frames)."""
+    model = _model()
+    x = _frames(8, 4)
+    x[5] = x[1]  # a left then a right turn: the same pose, the same frame
+    x[6] = x[1]
+    a = alignment(model, model, x, x)
+    assert a["retrieval"] == 1.0
+    assert a["retrieval_chance"] == pytest.approx((3 * 3 + 5) / 64)
+
+
+def test_non_finite_predictions_are_refused_not_scored_as_black_frames() -> None:
+    model = _model()
+    with torch.no_grad():
+        next(model.parameters()).fill_(float("nan"))
+    with pytest.raises(TemContinualError, match="non-finite"):
+        model.predict(_frames(1, 2)[0], [0, 1])
+
+
 def test_colour_head_folds_into_a_plain_head_that_predicts_the_same() -> None:
     from tem_continual.training.heads import ColourMappedHead
 
@@ -161,6 +183,39 @@ def test_dynamics_method_needs_transitions_and_trains_only_the_head() -> None:
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
     with pytest.raises(TemContinualError, match="needs target transitions"):
         adapt(model, _frames(8, 1), frames[:1], cfg, progress=False)
+
+
+def test_dynamics_refuses_target_data_it_cannot_use_as_asked() -> None:
+    """A budget larger than D_T was cut silently while the summary recorded the budget; float
+    frames were divided by 255 twice; bad actions gave raw torch errors."""
+    from types import SimpleNamespace
+
+    model = _model()
+    frames = _frames(9, 3)
+    good = torch.tensor([0, 1, 2, 0, 1, 2, 0, 1])
+    cfg = AdaptConfig(method="dynamics", transitions=5, epochs=1, batch_size=4)
+    cases = [
+        ((frames[:-1], frames[1:], good), AdaptConfig(method="dynamics", transitions=50),
+         "asked for 50, the target's D_T holds 8"),
+        ((frames[:-1].float() / 255, frames[1:], good), cfg, "must be uint8 frames"),
+        ((frames[:-1, :16, :16], frames[1:, :16, :16], good), cfg, r"must be \(n, 32, 32, 3\)"),
+        ((frames[:-1], frames[1:], good[:3]), cfg, "disagree in length"),
+        ((frames[:-1], frames[1:], good + 5), cfg, r"actions must be in \[0, 3\)"),
+        ((frames[:-1], frames[1:], good.float()), cfg, "1-d integer array"),
+    ]  # fmt: skip
+    for (obs, nxt, act), c, match in cases:
+        data = SimpleNamespace(obs=obs, next_obs=nxt, actions=act)
+        with pytest.raises(TemContinualError, match=match):
+            adapt(model, _frames(8, 1), frames[:1], c, progress=False, target_transitions=data)
+
+
+def test_non_frame_inputs_to_adapt_are_project_errors() -> None:
+    model = _model()
+    cfg = AdaptConfig(method="paper", epochs=1, batch_size=4)
+    for bad, match in [(None, "needs target observations"), ([], "at least one"),
+                       (np.array([object()]), "array of uint8 frames")]:  # fmt: skip
+        with pytest.raises(TemContinualError, match=match):
+            adapt(model, _frames(8, 1), bad, cfg, progress=False)
 
 
 def test_dynamics_with_a_colour_head_changes_only_the_colour_foldable_layers() -> None:

@@ -122,6 +122,31 @@ def test_a_training_window_longer_than_an_episode_is_refused_naming_the_key() ->
     assert protocol_from_mapping({**MINIMAL, "data": short, "training": {"phase2": {"unroll": 8}}})
 
 
+def test_adaptation_asking_for_more_target_data_than_d_t_holds_is_refused_up_front() -> None:
+    data = {"transitions": 64}
+    cases = [
+        ({"method": "dynamics", "transitions": 65}, r"adapt\.transitions: 65 is more than"),
+        ({"method": "paper", "target_observations": 100}, r"adapt\.target_observations: 100"),
+    ]
+    for adapt_cfg, match in cases:
+        with pytest.raises(ProtocolError, match=match):
+            protocol_from_mapping({**MINIMAL, "data": data, "adapt": adapt_cfg}, "f.yaml")
+    ok = {**MINIMAL, "data": data, "adapt": {"method": "dynamics", "transitions": 64}}
+    assert protocol_from_mapping(ok, "f.yaml").adapt.transitions == 64
+
+
+def test_options_a_method_cannot_honour_are_refused() -> None:
+    cases = [
+        ({"adapt": {"method": "colour", "init": "random"}}, "init: 'random' with colour maps"),
+        ({"adapt": {"method": "dynamics", "transitions": 4, "head": "colour", "init": "random"}},
+         "init: 'random' with colour maps"),
+        ({"training": {"phase2": {"unroll": 5, "unroll_max": 2}}}, "unroll_max: 2 is below"),
+    ]  # fmt: skip
+    for extra, match in cases:
+        with pytest.raises(ProtocolError, match=match):
+            protocol_from_mapping({**MINIMAL, **extra}, "f.yaml")
+
+
 def test_a_context_shorter_than_the_oh_history_is_refused() -> None:
     with pytest.raises(ProtocolError, match=r"evaluation\.context: 1 observed frames are fewer"):
         protocol_from_mapping({**MINIMAL, "baseline": {"history": 4}}, "f.yaml")

@@ -113,7 +113,17 @@ def _frames(observations: Any, model: TEM, what: str) -> torch.Tensor:
     """Observations as the model takes them, (n, S, S, 3) uint8 with S its frame size (one
     frame may come without the batch axis), or a TemContinualError naming what is wrong: a
     float frame in [0, 1] would be divided by 255 again and train a head on a black image."""
-    frames = as_tensor(observations)
+    if observations is None:
+        raise TemContinualError(f"adapt: needs {what}, got none")
+    try:
+        frames = as_tensor(observations)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise TemContinualError(
+            f"adapt: {what} must be an array of uint8 frames, got {type(observations).__name__} "
+            f"({exc})"
+        ) from None
+    if frames.numel() == 0:
+        raise TemContinualError(f"adapt: needs at least one {what[:-1]}")
     if frames.dim() == 3:
         frames = frames.unsqueeze(0)
     s = model.frame_size
@@ -277,18 +287,39 @@ def adapt_dynamics(
     """
     if target_transitions is None:
         raise TemContinualError("adapt.method 'dynamics' needs target transitions")
-    obs = as_tensor(target_transitions.obs)[: cfg.transitions]
-    act = as_tensor(target_transitions.actions)[: cfg.transitions]
-    nxt = as_tensor(target_transitions.next_obs)[: cfg.transitions]
-    n = len(act)
-    if n == 0:
+    obs_all = _frames(target_transitions.obs, model, "target transitions' observations")
+    nxt_all = _frames(target_transitions.next_obs, model, "target transitions' next observations")
+    act_all = as_tensor(target_transitions.actions)
+    if not len(obs_all) == len(nxt_all) == len(act_all):
+        raise TemContinualError(
+            f"adapt: target transitions disagree in length: {len(obs_all)} observations, "
+            f"{len(act_all)} actions, {len(nxt_all)} next observations"
+        )
+    if cfg.transitions < 1:
         raise TemContinualError("adapt.transitions: 'dynamics' needs at least one transition")
+    if len(act_all) < cfg.transitions:  # the summary and the sweep rows record cfg.transitions
+        raise TemContinualError(
+            f"adapt.transitions: asked for {cfg.transitions}, the target's D_T holds {len(act_all)}"
+        )
+    if act_all.dtype.is_floating_point or act_all.dim() != 1:
+        raise TemContinualError(
+            f"adapt: target actions must be a 1-d integer array, got {act_all.dtype} "
+            f"{tuple(act_all.shape)}"
+        )
+    if int(act_all.min()) < 0 or int(act_all.max()) >= model.n_actions:
+        raise TemContinualError(
+            f"adapt: target actions must be in [0, {model.n_actions}), got "
+            f"{int(act_all.min())}..{int(act_all.max())}"
+        )
+    obs, act, nxt = (t[: cfg.transitions] for t in (obs_all, act_all, nxt_all))
+    n = len(act)
+    start = obs[: cfg.target_observations]  # a look-conditioned core's look, as other methods
     head_y: nn.Module
     if cfg.head == "colour":
-        head_y = ColourMappedHead(init_head(model, "clone", seed, obs[:1]))
+        head_y = ColourMappedHead(init_head(model, "clone", seed, start))
         params = head_y.trainable()
     else:
-        head_y = init_head(model, cfg.init, seed, obs[:1])
+        head_y = init_head(model, cfg.init, seed, start)
         head_y.train()
         params = list(head_y.parameters())
 

@@ -2,8 +2,9 @@
 
 The family's frames are pose-paired: transition i of every look is the source's transition i
 rendered in that look (data.replay_transitions). A sample is one pose p seen in two looks m and
-m'; each look's head comes from the look vector of *another* frame of the same look (so the
-vector cannot carry the pose, and one frame is what a new look will give at test time):
+m'; each look's head comes from the look vector of a frame q drawn uniformly from the same look
+(q = p only one time in N, so the vector can hardly carry the pose, and one frame is what a new
+look will give at test time; drawing q != p always would change every published family core):
 
     s_m = E(x_m(q)),  z_m ~ F_m(x_m(p)),  z_m' ~ F_m'(x_m'(p))
     L = Σ_{m, m'} [ ||G_m(z_m) - x_m(p)||² + w_KL KL_m ]                       (eq. 4, per look)
