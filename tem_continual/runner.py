@@ -70,6 +70,16 @@ RUN_SECTIONS = (
     "evaluation",
     "family",
 )
+
+
+def run_key(protocol: Protocol) -> str:
+    """What finds this run's stored heads and steps: a hash of every section that decides them,
+    with ``adapt.method: auto`` hashed as what it resolves to (a table measured again between an
+    interrupted run and its resume must not mix heads of two methods under one key)."""
+    resolved = protocol.with_changes(adapt=resolve(protocol.adapt))
+    return resolved.settings_hash(*RUN_SECTIONS)
+
+
 SOURCE_SECTIONS = ("scenario", "data", "model", "training", "family")
 
 
@@ -193,7 +203,7 @@ class ContinualRunner:
         self.tem_trainer = tem_trainer
         self.oh_trainer = oh_trainer
         self.out = Path(out)
-        self.run_key = protocol.settings_hash(*RUN_SECTIONS)
+        self.run_key = run_key(protocol)
         self.state = RunState(self.out, self.run_key, protocol.name)
         self.baselines = BaselineChain(self.out, protocol, oh_trainer)
         self.on_step = on_step

@@ -318,3 +318,18 @@ def test_run_with_any_protocol_text_starts_or_fails_with_a_message(tmp_path_fact
     assert result.exit_code == 1, result.output
     assert result.output.startswith("error: ") and str(f) in result.output
     assert not (folder / "s").exists() or not any((folder / "s").rglob("*.safetensors"))
+
+
+def test_an_auto_run_is_keyed_by_the_method_auto_resolves_to() -> None:
+    """A head stored under `auto` must not be found again once the table picks another method."""
+    import dataclasses
+
+    from tem_continual.runner import run_key
+    from tem_continual.training.adapt import resolve
+
+    p = load_protocol(Path(__file__).parent / "protocols" / "tiny_run.yaml")
+    auto = p.with_changes(adapt=dataclasses.replace(p.adapt, method="auto"))
+    chosen = resolve(auto.adapt)
+    assert run_key(auto) == run_key(p.with_changes(adapt=chosen))
+    other = "paper" if chosen.method != "paper" else "colour"
+    assert run_key(auto) != run_key(p.with_changes(adapt=dataclasses.replace(chosen, method=other)))
