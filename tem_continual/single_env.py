@@ -35,7 +35,7 @@ from tem_continual.protocol import EnvSpec, Protocol
 from tem_continual.seeds import seed_for, seed_torch
 from tem_continual.training.baseline import train_oh
 from tem_continual.training.phases import train_phase1, train_phase2
-from tem_continual.typed import JsonObject
+from tem_continual.typed import JsonObject, to_mapping
 
 N_ACTIONS = 3
 
@@ -63,6 +63,34 @@ def load_trained(out: Path, name: str, expected: Any = None) -> TEM | OhModel:
                 "protocol); run train without --reuse, or give another --out"
             )
     return model
+
+
+def trained_with(protocol: Protocol, spec: EnvSpec, name: str) -> JsonObject:
+    """What decides a trained model beyond its architecture: the environment, the seed, the data
+    and its training settings (phase I/II for TEM, the curriculum for Oh). Recorded in
+    metrics.json so ``--reuse`` can refuse a model trained otherwise."""
+    d = protocol.to_dict()
+    section = "training" if name == "tem" else "baseline"
+    record = {"environment": to_mapping(spec), "seed": protocol.seed, "data": d["data"]}
+    return json.loads(json.dumps({**record, section: d[section]}))  # as metrics.json reads back
+
+
+def _check_reused(previous: JsonObject, out: Path, name: str, wants: JsonObject) -> None:
+    """Refuse to reuse ``name`` unless metrics.json says it was trained with ``wants``."""
+    had = previous.get("trained_with", {})
+    had = had.get(name) if isinstance(had, dict) else None
+    if not isinstance(had, dict):
+        raise TemContinualError(
+            f"{out / 'metrics.json'}: no record of the settings {name}.safetensors was trained "
+            "with (missing, or written by an older train); run train without --reuse"
+        )
+    where = _first_difference(had, wants)
+    if where is not None:
+        key, was, now = where
+        raise TemContinualError(
+            f"{out / f'{name}.safetensors'}: trained for other settings ({key}: {was!r} there, "
+            f"{now!r} in this protocol); run train without --reuse, or give another --out"
+        )
 
 
 def _first_difference(a: Any, b: Any, path: str = "") -> tuple[str, Any, Any] | None:
@@ -105,6 +133,7 @@ def train_and_evaluate(
             log(f"reusing {out / 'tem.safetensors'}")
             expected = TEMArchitecture(protocol.model, N_ACTIONS, size)
             trained["tem"] = load_trained(out, "tem", expected)
+            _check_reused(previous, out, "tem", trained_with(protocol, spec, "tem"))
             _carry_over(previous, "tem", timings, histories)
         else:
             seed_torch(seed_for("tem_init", seed))
@@ -141,6 +170,7 @@ def train_and_evaluate(
             log(f"reusing {out / 'oh.safetensors'}")
             expected = OhArchitecture(protocol.baseline, N_ACTIONS, size)
             trained["oh"] = load_trained(out, "oh", expected)
+            _check_reused(previous, out, "oh", trained_with(protocol, spec, "oh"))
             _carry_over(previous, "oh", timings, histories)
         else:
             s_oh = seed_for("oh_source", seed)
@@ -187,6 +217,7 @@ def train_and_evaluate(
     metrics["device"] = str(device)
     metrics["wall_seconds"] = {k: round(v, 1) for k, v in timings.items()}
     metrics["histories"] = histories
+    metrics["trained_with"] = {name: trained_with(protocol, spec, name) for name in trained}
     write_atomic(out / "metrics.json", (json.dumps(metrics, indent=2) + "\n").encode())
     title = f"{spec.name}: {metrics['horizon']}-step error, {metrics['trajectories']} trajectories"
     error_curves_png(metrics, out / "curves.png", title=title)

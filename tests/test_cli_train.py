@@ -101,6 +101,19 @@ def test_reuse_loads_the_models_and_keeps_their_training_times(tmp_path, fake_da
     assert "tem.safetensors: trained for other settings (model.latent_dim: 8 there, 4" in (
         refused.output
     )
+    # ... and with the same sizes but other training settings (it used to score it as this one's)
+    longer = json.loads(json.dumps(TINY))
+    longer["training"]["phase1"]["epochs"] = 7
+    g = tmp_path / "longer.yaml"
+    g.write_text(yaml.safe_dump(longer))
+    refused = CliRunner().invoke(main, ["train", str(g), "--out", str(out), "--quiet", "--reuse"])
+    assert refused.exit_code == 1 and "Traceback" not in refused.output
+    assert "tem.safetensors: trained for other settings (training.phase1.epochs: " in (
+        refused.output
+    )
+    (out / "metrics.json").write_text("{}")
+    unknown = CliRunner().invoke(main, [*base, "--reuse"])
+    assert unknown.exit_code == 1 and "no record of the settings" in unknown.output
     (out / "metrics.json").write_text("[]")
     broken = CliRunner().invoke(main, [*base, "--reuse"])
     assert broken.exit_code == 1 and "metrics.json: not the metrics train writes" in broken.output
