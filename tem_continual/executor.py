@@ -82,7 +82,8 @@ def task_log(folder: str | Path, piece: str, enabled: bool = True) -> Iterator[b
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a", buffering=1, encoding="utf-8", errors="backslashreplace") as log:
         now = datetime.now(UTC).isoformat(timespec="seconds")
-        log.write(f"--- {piece}: host {socket.gethostname()}, pid {os.getpid()}, {now}\n")
+        # on its own line even after a killed attempt's unterminated progress line
+        log.write(f"\n--- {piece}: host {socket.gethostname()}, pid {os.getpid()}, {now}\n")
         with contextlib.redirect_stderr(log):
             yield True
         log.write(f"\n--- {piece}: done {datetime.now(UTC).isoformat(timespec='seconds')}\n")

@@ -22,7 +22,7 @@ from __future__ import annotations
 import functools
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -87,12 +87,51 @@ def _write_json(path: Path, data: Any) -> None:
     write_atomic(path, json.dumps(data, indent=1, sort_keys=True).encode())
 
 
+SEEDS_MARKER = "seeds.json"
+
+
+def claim_seeds_folder(out: Path, protocol: Protocol, seeds: Sequence[int]) -> None:
+    """Mark ``out`` as one run of several seeds (``seed-<s>/`` inside, each a run of its own),
+    or refuse it when it holds a single run, another seed list or other settings: reusing a
+    folder must never overwrite one summary with another's."""
+    marker = out / SEEDS_MARKER
+    wants = {
+        "protocol": protocol.name,
+        "seeds": list(seeds),
+        "run_keys": {str(s): run_key(protocol.for_seed(s)) for s in seeds},
+    }
+    if (out / "run.json").exists():
+        raise TemContinualError(
+            f"{out}: holds a single run (run.json); a run of seeds {list(seeds)} needs another "
+            "--out, or remove that folder"
+        )
+    if marker.exists():
+        try:
+            had = json.loads(marker.read_text())
+        except (OSError, ValueError) as exc:
+            raise TemContinualError(f"{marker}: unreadable seeds marker ({exc})") from None
+        if had != wants:
+            what = f"seeds {had.get('seeds')}" if isinstance(had, dict) else "another seed list"
+            raise TemContinualError(
+                f"{out}: holds a run of {what} with other settings or seeds than this "
+                f"protocol's (seeds {list(seeds)}); choose another --out or remove that folder"
+            )
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(marker, wants)
+
+
 class RunState:
     """The finished steps of one run in its output folder."""
 
     def __init__(self, out: Path, run_key: str, protocol_name: str) -> None:
         self.out = out
         self.run_key = run_key
+        if (out / SEEDS_MARKER).exists():
+            raise TemContinualError(
+                f"{out}: holds a run of several seeds ({SEEDS_MARKER}); a single run needs "
+                "another --out, or remove that folder"
+            )
         marker = out / "run.json"
         if marker.exists():
             try:
@@ -219,7 +258,9 @@ class ContinualRunner:
     def run(self) -> list[StepRecord]:
         """Run (or resume) every step; returns the step records, in sequence order."""
         envs = self.family.names
-        done = {i: r for i in range(len(envs)) if (r := self.state.load(i)) is not None}
+        done = {
+            i: self._checked(r) for i in range(len(envs)) if (r := self.state.load(i)) is not None
+        }
         todo = [i for i in range(len(envs)) if i not in done]
         if todo:
             source = done[0] if 0 in done else self.prepare_source()
@@ -229,19 +270,41 @@ class ContinualRunner:
                 steps[i] = record
             for i in targets:
                 steps[i] = steps[i].with_seconds(**self.train_baselines(i))
-            if self._local:  # each step's record is kept as soon as it is re-tested
-                retested = (self.retest_step(i, steps) for i in todo)
-            else:
-                retested = iter(self._each(self.retest_step, todo, steps))
-            for i, record in zip(todo, retested, strict=True):
-                self.record_in_store(record)
-                self.state.save(record)
+            # each piece keeps its step's record as soon as it is re-tested (in a Ray worker
+            # too), so a failure or an interruption loses only the steps not yet finished
+            for i, record in zip(todo, self._each(self.retest_step, todo, steps), strict=True):
                 done[i] = record
         records = [done[i] for i in range(len(envs))]
         if self.on_step is not None:
             for i, record in enumerate(records):
                 self.on_step(i, record.env, record)
         return records
+
+    def _checked(self, record: StepRecord) -> StepRecord:
+        """A step record read back from the run folder, refused unless the store open now holds
+        the head it names, on its core and (a target's) stored by this run's step: a folder
+        reused with another --store would report one store's scores beside another's models."""
+        where = self.state.step_path(record.step)
+        try:
+            info = self.store.show(record.env, record.tem_version)
+        except TemContinualError as exc:
+            raise TemContinualError(
+                f"{where}: names {record.env} v{record.tem_version}, which this store cannot give "
+                f"({exc}); run with the store this folder was made with, or another --out"
+            ) from None
+        prov = info.provenance
+        mine = record.step == 0 or (prov.get("run_key"), prov.get("step")) == (
+            self.run_key,
+            record.step,
+        )
+        if info.deleted or info.core_id != record.core_id or not mine:
+            what = "deleted" if info.deleted else "another run's head"
+            raise TemContinualError(
+                f"{where}: names {record.env} v{record.tem_version}, which in this store is "
+                f"{what} (core {info.core_id[:12]}, the record's {record.core_id[:12]}); run with "
+                "the store this folder was made with, or another --out"
+            )
+        return record
 
     @property
     def _local(self) -> bool:
@@ -404,7 +467,13 @@ class ContinualRunner:
         seconds: dict[str, float] = {}
         transitions = self.family.transitions(env)
         source_obs = self.family.observations(self.protocol.source.name)
-        version = self.store.find_head(env, run_key=self.run_key, step=i)
+        version = self.store.find_head(  # on this source's core, cloned from this source head
+            env,
+            core_id=source.core_id,
+            run_key=self.run_key,
+            step=i,
+            cloned_from=f"{source.env}@{source.tem_version}",
+        )
         if version is None:
             t = time.perf_counter()
             source_model = self.store.load(source.env, source.tem_version)
@@ -523,6 +592,14 @@ class ContinualRunner:
 
     # Re-testing ---------------------------------------------------------------------------
     def retest_step(self, i: int, steps: dict[int, StepRecord]) -> StepRecord:
+        """Step i re-tested (:meth:`score_step`), its scores recorded in the store and its record
+        saved in the run folder: one piece, so a finished step is kept wherever it ran."""
+        record = self.score_step(i, steps)
+        self.record_in_store(record)
+        self.state.save(record)
+        return record
+
+    def score_step(self, i: int, steps: dict[int, StepRecord]) -> StepRecord:
         """Step i's scores: every environment so far, TEM loaded back from the store and the
         baseline chain's model after step i; the references and alignment on step i's env."""
         started = time.perf_counter()

@@ -23,7 +23,7 @@ from tem_continual.evaluation.continual import score
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM
 from tem_continual.protocol import protocol_from_mapping
-from tem_continual.trainers import OhTrainer
+from tem_continual.trainers import OhTrainer, TEMTrainer
 
 pytestmark = pytest.mark.slow  # every test here runs Algorithm 2 for real, most in a subprocess
 
@@ -333,3 +333,84 @@ def test_an_auto_run_is_keyed_by_the_method_auto_resolves_to() -> None:
     assert run_key(auto) == run_key(p.with_changes(adapt=chosen))
     other = "paper" if chosen.method != "paper" else "colour"
     assert run_key(auto) != run_key(p.with_changes(adapt=dataclasses.replace(chosen, method=other)))
+
+
+def test_a_run_folder_resumed_with_another_store_is_refused(finished_run, tmp_path: Path) -> None:
+    """Its step records name heads of the store it was made with: with another store the
+    report would give one store's scores beside the other's models."""
+    import shutil
+
+    _, out, _ = finished_run
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    other = tmp_path / "other-store"
+    args = ["run", str(TINY), "--store", str(other), "--out", str(copy), "--quiet"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "step-0.json: names source v1, which this store cannot give" in result.output
+    assert (copy / "report.json").read_text() == (out / "report.json").read_text()
+
+
+def test_a_several_seeds_folder_and_a_single_run_folder_are_not_mixed(
+    finished_run, tmp_path: Path
+) -> None:
+    import dataclasses
+
+    from tem_continual.errors import TemContinualError
+    from tem_continual.runner import RunState, claim_seeds_folder, run_key
+
+    _, single, _ = finished_run
+    p = load_protocol(TINY)
+    with pytest.raises(TemContinualError, match=r"holds a single run \(run\.json\)"):
+        claim_seeds_folder(single, p, (0, 1))
+    multi = tmp_path / "multi"
+    claim_seeds_folder(multi, p, (0, 1))
+    claim_seeds_folder(multi, p, (0, 1))  # the same run again: resumed
+    with pytest.raises(TemContinualError, match=r"holds a run of seeds \[0, 1\]"):
+        claim_seeds_folder(multi, p, (0, 2))
+    changed = p.with_changes(evaluation=dataclasses.replace(p.evaluation, unroll="latent"))
+    with pytest.raises(TemContinualError, match="other settings or seeds"):
+        claim_seeds_folder(multi, changed, (0, 1))
+    with pytest.raises(TemContinualError, match=r"holds a run of several seeds \(seeds\.json\)"):
+        RunState(multi, run_key(p), p.name)
+
+
+def test_each_retest_keeps_its_record_and_runs_pinned_like_a_task(tmp_path: Path) -> None:
+    """A failing re-test loses only its own step; pinned serial pieces (the executor's bit-
+    identity with Ray) include the re-tests, which ran at the process's thread count."""
+    import torch
+
+    from tem_continual.errors import TemContinualError
+    from tem_continual.executor import SerialExecutor
+    from tem_continual.runner import ContinualRunner
+
+    p = load_protocol(TINY)
+    threads: dict[int, int] = {}
+    original = ContinualRunner.score_step
+
+    def retest(self, i, steps):
+        threads[i] = torch.get_num_threads()
+        if i == 1:
+            raise TemContinualError("injected: step 1's re-test fails")
+        return original(self, i, steps)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        runner = ContinualRunner(
+            p,
+            HeadStore(tmp_path / "store", create=True),
+            EnvironmentFamily(p, progress=False),
+            TEMTrainer(p, progress=False),
+            OhTrainer(p, progress=False),
+            tmp_path / "out",
+            executor=SerialExecutor(pin_threads=True, progress=False),
+        )
+        runner.score_step = retest.__get__(runner)
+        with pytest.raises(TemContinualError, match="injected"):
+            runner.run()
+    finally:
+        torch.set_num_threads(before)
+    assert threads == {0: 1, 1: 1}
+    assert (tmp_path / "out" / "steps" / "step-0.json").exists()
+    assert not (tmp_path / "out" / "steps" / "step-1.json").exists()

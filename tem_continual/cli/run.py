@@ -90,6 +90,10 @@ def _run_all(
     blobs = str(Path(blob_dir).resolve()) if blob_dir else None
     seeds = p.all_seeds
     reports = {}
+    if len(seeds) > 1:
+        from tem_continual.runner import claim_seeds_folder
+
+        claim_seeds_folder(out, p, seeds)
     if len(seeds) > 1 and executor.name != "serial":
         # each seed is one task; inside it the run's pieces run serially
         from tem_continual.evaluation.records import Report, from_json

@@ -20,6 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from tem_continual.atomic import write_atomic
 from tem_continual.evaluation.plots import save_figure
 from tem_continual.evaluation.records import Report, to_json
 from tem_continual.evaluation.report import METRIC
@@ -130,12 +131,15 @@ def write_summary(summary: SeedSummary, out: Path) -> tuple[Path, Path]:
     """report.json (every number per seed and as mean ± std) and report.md with bands."""
     out.mkdir(parents=True, exist_ok=True)
     json_path = out / "report.json"
-    json_path.write_text(json.dumps(to_json(summary), indent=1, sort_keys=True) + "\n")
+    write_atomic(
+        json_path, (json.dumps(to_json(summary), indent=1, sort_keys=True) + "\n").encode()
+    )
     seeds = ", ".join(str(s) for s in summary.seeds)
     lines = [
         f"# Continual prediction: protocol `{summary.protocol}`, seeds {seeds}",
         "",
-        f"Errors are {summary.metric}; every cell is mean ± std over the seeds (sample std). "
+        f"Errors are {summary.metric}; every cell is mean ± std over the n = "
+        f"{len(summary.seeds)} seeds (sample std, n - 1). "
         "Each seed's own report is in `seed-<s>/report.md`.",
         "",
         "## Forgetting (one-step; positive = worse)",
@@ -167,5 +171,5 @@ def write_summary(summary: SeedSummary, out: Path) -> tuple[Path, Path]:
         _plot_bands(summary, e, out / "figures" / name)
         lines += [f"### {e}", "", f"![{e}](figures/{name})", ""]
     md_path = out / "report.md"
-    md_path.write_text("\n".join(lines) + "\n")
+    write_atomic(md_path, ("\n".join(lines) + "\n").encode())
     return json_path, md_path

@@ -16,6 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from tem_continual.atomic import write_atomic
 from tem_continual.evaluation.continual import bit_identical, forgetting, one_step_matrix
 from tem_continual.evaluation.plots import save_figure
 from tem_continual.evaluation.records import (
@@ -234,7 +235,7 @@ def write_report(report: Report, out: Path) -> tuple[Path, Path]:
 
     out.mkdir(parents=True, exist_ok=True)
     json_path = out / "report.json"
-    json_path.write_text(json.dumps(to_json(report), indent=1, sort_keys=True) + "\n")
+    write_atomic(json_path, (json.dumps(to_json(report), indent=1, sort_keys=True) + "\n").encode())
     figs = out / "figures"
     envs = report.envs
     through = "pixels (the paper's)" if report.unroll == "pixel" else "latent space"
@@ -333,7 +334,7 @@ def write_report(report: Report, out: Path) -> tuple[Path, Path]:
     lines += ["", "| phase | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in sorted(report.seconds.items())]
     md_path = out / "report.md"
-    md_path.write_text("\n".join(lines) + "\n")
+    write_atomic(md_path, ("\n".join(lines) + "\n").encode())
     return json_path, md_path
 
 
