@@ -80,10 +80,11 @@ def task_log(folder: str | Path, piece: str, enabled: bool = True) -> Iterator[b
         return
     path = task_log_path(folder, piece)
     path.parent.mkdir(parents=True, exist_ok=True)
+    earlier = path.exists() and path.stat().st_size > 0  # a killed attempt's last line may be
     with path.open("a", buffering=1, encoding="utf-8", errors="backslashreplace") as log:
         now = datetime.now(UTC).isoformat(timespec="seconds")
-        # on its own line even after a killed attempt's unterminated progress line
-        log.write(f"\n--- {piece}: host {socket.gethostname()}, pid {os.getpid()}, {now}\n")
+        start = "\n" if earlier else ""  # a progress line ended by \r, not \n: start a new one
+        log.write(f"{start}--- {piece}: host {socket.gethostname()}, pid {os.getpid()}, {now}\n")
         with contextlib.redirect_stderr(log):
             yield True
         log.write(f"\n--- {piece}: done {datetime.now(UTC).isoformat(timespec='seconds')}\n")

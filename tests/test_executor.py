@@ -205,3 +205,21 @@ def test_a_worker_dying_past_its_retries_is_one_line_error(ray_executor: RayExec
             ex.map(die, [0])
     finally:
         ex.close()
+
+
+def test_a_retried_attempts_log_header_starts_its_own_line(tmp_path) -> None:
+    """A killed attempt leaves tqdm's last line ended by a carriage return, not a newline."""
+    import sys
+
+    from tem_continual.executor import task_log, task_log_path
+
+    with task_log(tmp_path, "piece-1") as on:
+        assert on
+        sys.stderr.write("progress:  50%|#####     | 1/2\r")
+    path = task_log_path(tmp_path, "piece-1")
+    path.write_text(path.read_text().split("\n--- piece-1: done")[0])  # as if killed there
+    with task_log(tmp_path, "piece-1"):
+        pass
+    lines = path.read_text().splitlines()
+    headers = [line for line in lines if line.startswith("--- piece-1: host ")]
+    assert len(headers) == 2 and lines[0].startswith("--- piece-1: host ")
