@@ -91,26 +91,20 @@ def test_reuse_loads_the_models_and_keeps_their_training_times(tmp_path, fake_da
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["wall_seconds"]["tem_phase1_s"] == first["wall_seconds"]["tem_phase1_s"]
     assert "oh_s" in metrics["wall_seconds"] and "c1_tem_over_oh" in metrics
-    # --reuse with another protocol's sizes refuses the model, naming file and setting
-    other = json.loads(json.dumps(TINY))
-    other["model"]["latent_dim"] = 4
-    f = tmp_path / "other.yaml"
-    f.write_text(yaml.safe_dump(other))
-    refused = CliRunner().invoke(main, ["train", str(f), "--out", str(out), "--quiet", "--reuse"])
-    assert refused.exit_code == 1 and "Traceback" not in refused.output
-    assert "tem.safetensors: trained for other settings (model.latent_dim: 8 there, 4" in (
-        refused.output
-    )
-    # ... and with the same sizes but other training settings (it used to score it as this one's)
-    longer = json.loads(json.dumps(TINY))
-    longer["training"]["phase1"]["epochs"] = 7
-    g = tmp_path / "longer.yaml"
-    g.write_text(yaml.safe_dump(longer))
-    refused = CliRunner().invoke(main, ["train", str(g), "--out", str(out), "--quiet", "--reuse"])
-    assert refused.exit_code == 1 and "Traceback" not in refused.output
-    assert "tem.safetensors: trained for other settings (training.phase1.epochs: " in (
-        refused.output
-    )
+    # --reuse with another protocol's sizes, or the same sizes but other training settings (it
+    # used to score such a TEM as this one's), refuses the model, naming file and setting
+    for section, key, value, says in (
+        ("model", "latent_dim", 4, "model.latent_dim: 8 there, 4"),
+        ("training", "phase1", {"epochs": 7, "batch_size": 16}, "training.phase1.epochs: "),
+    ):
+        other = json.loads(json.dumps(TINY))
+        other[section][key] = value
+        f = tmp_path / f"other-{section}.yaml"
+        f.write_text(yaml.safe_dump(other))
+        args = ["train", str(f), "--out", str(out), "--quiet", "--reuse"]
+        refused = CliRunner().invoke(main, args)
+        assert refused.exit_code == 1 and "Traceback" not in refused.output
+        assert f"tem.safetensors: trained for other settings ({says}" in refused.output
     (out / "metrics.json").write_text("{}")
     unknown = CliRunner().invoke(main, [*base, "--reuse"])
     assert unknown.exit_code == 1 and "no record of the settings" in unknown.output
