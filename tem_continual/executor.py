@@ -59,6 +59,10 @@ class Executor(Protocol):
         name: str | None = None,
     ) -> list[R]: ...
 
+    def gpus_per_task(self, device: str) -> float:
+        """The GPU share each task reserves for work on ``device`` (auto, cpu or cuda)."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -132,6 +136,10 @@ class SerialExecutor(_Closing):
     def __init__(self, *, pin_threads: bool = False, progress: bool = True) -> None:
         self.pin_threads = pin_threads
         self.progress = progress
+
+    def gpus_per_task(self, device: str) -> float:
+        """0: every item runs in this process, which uses whatever GPU it sees."""
+        return 0
 
     def map(
         self,
@@ -220,10 +228,10 @@ class RayExecutor(_Closing):
     """Runs every item as a Ray Core task.
 
     ``address``: a running cluster to join (``"HOST:6379"``, ``"ray://HOST:10001"`` or
-    ``"auto"``); None starts a private local cluster with ``workers`` CPUs (default: all of
-    this machine's), which ``close`` shuts down again. Joining an existing cluster leaves it
-    running on close. If this process already has Ray initialised, that connection is used
-    and left open. Ray is started on the first ``map``, not on construction.
+    ``"auto"``); None starts a private local cluster with ``workers`` CPUs and ``gpus`` GPUs
+    (default: all of this machine's), which ``close`` shuts down again. Joining an existing
+    cluster leaves it running on close. If this process already has Ray initialised, that
+    connection is used and left open. Ray is started on the first ``map``, not on construction.
 
     ``env_vars`` are set in every task's worker (Ray starts workers with them): what a node
     started elsewhere does not have, e.g. ``TEM_CONTINUAL_CACHE`` pointing at a shared dataset
@@ -240,6 +248,7 @@ class RayExecutor(_Closing):
         max_retries: int = DEFAULT_MAX_RETRIES,
         env_vars: Mapping[str, str] | None = None,
         progress: bool = True,
+        gpus: int | None = None,
     ) -> None:
         if env_vars is not None and not all(
             isinstance(k, str) and isinstance(v, str) for k, v in env_vars.items()
@@ -252,11 +261,16 @@ class RayExecutor(_Closing):
                 f"ray executor: workers={workers} sizes a local cluster; the cluster at "
                 f"{address} brings its own CPUs"
             )
+        if gpus is not None and (not isinstance(gpus, int) or gpus < 0 or address is not None):
+            raise TemContinualError(
+                f"ray executor: gpus={gpus!r} must be an int >= 0 and sizes a local cluster only"
+            )
         if not isinstance(max_retries, int) or max_retries < 0:
             raise TemContinualError(f"ray executor: max_retries must be >= 0, got {max_retries!r}")
         self.ray = import_ray()
         self.address = address
         self.workers = workers
+        self.gpus = gpus
         self.max_retries = max_retries
         self.env_vars = dict(env_vars or {})
         self.progress = progress
@@ -275,6 +289,7 @@ class RayExecutor(_Closing):
                     ray.init(
                         address="local",
                         num_cpus=self.workers,
+                        num_gpus=self.gpus,
                         include_dashboard=False,
                         log_to_driver=False,
                     )
@@ -292,6 +307,22 @@ class RayExecutor(_Closing):
         """CPUs of the cluster this executor runs on (starts Ray if needed)."""
         self._start()
         return float(self.ray.cluster_resources().get("CPU", 0))
+
+    def gpus_per_task(self, device: str) -> float:
+        """The GPU share a one-CPU task reserves for work on ``device``.
+
+        Ray shows a task only the GPUs it reserved (it sets ``CUDA_VISIBLE_DEVICES``), and a
+        task that reserved none may be shown every GPU or none, depending on the Ray version.
+        So work meant for a GPU reserves a share: the cluster's GPUs over its CPUs, so that
+        every CPU slot gets an equal share and Ray packs the tasks onto the GPUs. ``cpu``
+        reserves nothing; ``auto`` reserves a share where the cluster has GPUs; ``cuda`` on a
+        cluster without GPUs is an error, as it is in one process.
+        """
+        if device == "cpu":
+            return 0
+        self._start()
+        have = self.ray.cluster_resources()
+        return gpu_share(device, float(have.get("GPU", 0)), float(have.get("CPU", 0)))
 
     def map(
         self,
@@ -367,6 +398,22 @@ class RayExecutor(_Closing):
 
     def __repr__(self) -> str:
         return f"RayExecutor(address={self.address!r}, workers={self.workers!r})"
+
+
+def gpu_share(device: str, gpus: float, cpus: float) -> float:
+    """The GPU share of one one-CPU task on a cluster of ``gpus`` GPUs and ``cpus`` CPUs."""
+    if device not in ("auto", "cpu", "cuda"):
+        raise TemContinualError(f"device: expected auto, cpu or cuda, got {device!r}")
+    if device == "cpu" or (device == "auto" and gpus <= 0):
+        return 0
+    if gpus <= 0:
+        raise TemContinualError(
+            "device: 'cuda' was asked for, but the Ray cluster has no GPU "
+            f"({cpus:g} CPUs); use device: cpu or auto, or join a cluster with GPUs"
+        )
+    # Ray counts resources in steps of 1e-4: round down, so the shares of all the CPU slots
+    # never add up to more GPUs than the cluster has.
+    return max(1e-4, min(1.0, math.floor(gpus / max(cpus, 1.0) * 1e4) / 1e4))
 
 
 def make_executor(

@@ -320,7 +320,8 @@ class ContinualRunner:
             return self.executor.map(lambda i: piece(i, *args), items, name=piece.__name__)
         assert self.context is not None  # checked in __init__
         fn = functools.partial(run_piece, self.context, piece.__name__, args)
-        return self.executor.map(fn, items, num_cpus=1, name=piece.__name__)
+        gpus = self.executor.gpus_per_task(self.protocol.device)
+        return self.executor.map(fn, items, num_cpus=1, num_gpus=gpus, name=piece.__name__)
 
     def write_report(self, steps: list[StepRecord]) -> Report:
         """Draw the predicted trajectories (Fig. 10) and write report.json and report.md."""

@@ -174,7 +174,8 @@ class AdaptationSweep:
                 self.runner.train_references(self.order.index(env))
             todo = [p for p in todo if p[0] != "references"]
         fn = functools.partial(sweep_piece, self.context, str(self.out))
-        self.executor.map(fn, todo, num_cpus=1, name="sweep piece")
+        gpus = self.executor.gpus_per_task(self.p.device)
+        self.executor.map(fn, todo, num_cpus=1, num_gpus=gpus, name="sweep piece")
 
     def source_score(self, source: Any) -> EnvScore:
         """TEM's source predictions, which no row may change (checked per row)."""

@@ -42,6 +42,13 @@ def env(name: str) -> str | None:
     return os.environ.get(name)
 
 
+def gpus_seen(_: Any) -> dict[str, Any]:
+    """The GPUs Ray gave this task and what it left visible to torch."""
+    import ray
+
+    return {"ids": ray.get_gpu_ids(), "visible": os.environ.get("CUDA_VISIBLE_DEVICES")}
+
+
 def die(_: Any) -> None:
     """Kill this worker process, as the OOM killer or a lost node would."""
     os.kill(os.getpid(), signal.SIGKILL)

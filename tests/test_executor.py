@@ -11,13 +11,19 @@ from pathlib import Path
 import click
 import pytest
 from click.testing import CliRunner
-from executor_tasks import die, env, refuse, threads, train_tiny
+from executor_tasks import die, env, gpus_seen, refuse, threads, train_tiny
 from hypothesis import given
 from hypothesis import strategies as st
 
 from tem_continual.cli.options import executor_options
 from tem_continual.errors import StoreError, TemContinualError
-from tem_continual.executor import Executor, RayExecutor, SerialExecutor, make_executor
+from tem_continual.executor import (
+    Executor,
+    RayExecutor,
+    SerialExecutor,
+    gpu_share,
+    make_executor,
+)
 
 TESTS = str(Path(__file__).parent)
 
@@ -148,7 +154,8 @@ def ray_executor():
     old = os.environ.get("PYTHONPATH")
     # The workers import the pieces from this folder; a local cluster inherits this env.
     os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (TESTS, old) if p)
-    ex = RayExecutor(workers=2, progress=False)
+    # One GPU declared, none present: Ray hands it out like a real one, torch never sees it.
+    ex = RayExecutor(workers=2, gpus=1, progress=False)
     try:
         assert ex.cpus() == 2
         yield ex
@@ -174,6 +181,37 @@ def test_ray_and_serial_train_bit_identical_models(ray_executor: RayExecutor) ->
 def test_ray_tasks_pin_their_thread_count(ray_executor: RayExecutor) -> None:
     assert ray_executor.map(threads, [0, 1], num_cpus=1) == [{"torch": 1, "omp": "1"}] * 2
     assert ray_executor.map(threads, [0], num_cpus=2) == [{"torch": 2, "omp": "2"}]
+
+
+@pytest.mark.slow
+def test_gpu_work_reserves_a_share_of_the_clusters_gpus(ray_executor: RayExecutor) -> None:
+    assert ray_executor.gpus_per_task("cpu") == 0
+    share = ray_executor.gpus_per_task("auto")
+    assert share == ray_executor.gpus_per_task("cuda") == 0.5  # 1 GPU over 2 CPU slots
+    seen = ray_executor.map(gpus_seen, [0, 1], num_cpus=1, num_gpus=share)
+    assert seen == [{"ids": [0], "visible": "0"}] * 2  # both tasks got the GPU, together
+    with pytest.raises(TemContinualError, match="each task needs 2 GPU, the Ray cluster has 1"):
+        ray_executor.map(gpus_seen, [0], num_gpus=2)
+
+
+def test_serial_reserves_no_gpu_and_gpu_shares_never_overbook() -> None:
+    assert SerialExecutor().gpus_per_task("cuda") == 0
+    with pytest.raises(TemContinualError, match="'cuda' was asked for, but the Ray cluster has no"):
+        gpu_share("cuda", 0, 16)
+    with pytest.raises(TemContinualError, match="expected auto, cpu or cuda, got 'gpu'"):
+        gpu_share("gpu", 1, 16)
+    assert gpu_share("auto", 0, 16) == gpu_share("cpu", 8, 16) == 0
+    assert gpu_share("cuda", 1, 16) == 0.0625
+    assert gpu_share("auto", 8, 4) == 1.0  # one task never reserves more than one GPU
+    with pytest.raises(TemContinualError, match="gpus=-1 must be an int >= 0"):
+        RayExecutor(gpus=-1)
+
+
+@given(st.integers(1, 64), st.integers(1, 512))
+def test_gpu_shares_of_every_cpu_slot_fit_the_cluster(gpus: int, cpus: int) -> None:
+    share = gpu_share("auto", gpus, cpus)
+    assert 0 < share <= 1
+    assert share * cpus <= gpus + 1e-9
 
 
 @pytest.mark.slow

@@ -106,9 +106,9 @@ def _run_all(
         click.echo(f"{len(seeds)} seeds as {executor.name} tasks: {out}/seed-*/", err=True)
         if progress:
             click.echo(f"each seed's progress: {out}/seed-*/tasks/seed.log", err=True)
-        for seed, data in zip(
-            seeds, executor.map(run_seed, contexts, num_cpus=1, name="seed"), strict=True
-        ):
+        gpus = executor.gpus_per_task(p.device)
+        results = executor.map(run_seed, contexts, num_cpus=1, num_gpus=gpus, name="seed")
+        for seed, data in zip(seeds, results, strict=True):
             reports[seed] = from_json(Report, data, f"seed {seed}'s report")
             for line in _summary(reports[seed]):
                 click.echo(line)
