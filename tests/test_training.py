@@ -33,7 +33,7 @@ from tem_continual.training import (
     windows_from_transitions,
 )
 from tem_continual.training.baseline import multistep_loss
-from tem_continual.training.loop import only_trainable
+from tem_continual.training.loop import SYNC_EVERY, only_trainable
 from tem_continual.training.phases import abstractor_loss, predictor_loss
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,7 +91,7 @@ def test_abstractor_loss_is_summed_squared_error_plus_weighted_kl() -> None:
     logvar = torch.zeros(1, 2)  # KL = 0.5 * (1 + 1 - 1 - 0) + 0.5 * (0 + 1 - 1 - 0) = 0.5
     loss, terms = abstractor_loss(o, recon, mean, logvar, kl_weight=0.1)
     assert float(loss) == pytest.approx(0.5 + 0.1 * 0.5)
-    assert terms == pytest.approx({"recon_mse": 0.25, "kl": 0.5})
+    assert {k: float(v) for k, v in terms.items()} == pytest.approx({"recon_mse": 0.25, "kl": 0.5})
     assert float(abstractor_loss(o, recon, mean, logvar)[0]) == pytest.approx(1.0)  # eq. 4
 
 
@@ -107,7 +107,7 @@ def test_predictor_loss_is_latent_error_plus_beta_raw_error() -> None:
     o_hat, o = torch.ones(1, 3), torch.zeros(1, 3)  # 3
     loss, terms = predictor_loss(z_hat, z, o_hat, o, beta=0.1)
     assert float(loss) == pytest.approx(5.0 + 0.1 * 3.0)
-    assert terms == pytest.approx({"latent": 5.0, "raw_mse": 1.0})
+    assert {k: float(v) for k, v in terms.items()} == pytest.approx({"latent": 5.0, "raw_mse": 1.0})
 
 
 def test_multistep_loss_averages_summed_errors_over_batch_and_steps() -> None:
@@ -135,6 +135,41 @@ def test_loop_minimises_a_quadratic_and_logs_every_step_and_epoch() -> None:
     )  # fmt: skip
     assert len(h.steps) == 40 and len(h.epochs) == 20 and h.samples == 200
     assert abs(float(p.detach())) < 1.0 and h.epochs[-1]["loss"] < h.epochs[0]["loss"]
+
+
+def test_loop_reads_tensor_terms_back_in_batches_exactly_as_one_by_one() -> None:
+    """Terms may stay on the device as 0-d tensors; the loop reads them SYNC_EVERY updates at a
+    time (and at each epoch's end) and logs exactly the values a per-update read would give."""
+    p = torch.nn.Parameter(torch.tensor([3.0, -1.0]))
+    seen: list[tuple[float, float]] = []
+
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        loss = (p**2).sum() * len(idx)
+        seen.append((float(loss.detach()), float(p[0].detach())))
+        return loss, {"p0": p[0].detach().clone(), "const": 2}
+
+    updates = 2 * SYNC_EVERY + 3  # two full reads and a partial one per epoch
+    h = train(loss_fn, [p], updates, epochs=2, batch_size=1, lr=0.01, progress=False)
+    assert h.steps == [loss for loss, _ in seen]
+    first = seen[:updates]
+    assert h.epochs[0]["loss"] == pytest.approx(sum(x for x, _ in first) / updates, rel=1e-12)
+    assert h.epochs[0]["p0"] == pytest.approx(sum(x for _, x in first) / updates, rel=1e-12)
+    assert h.epochs[1]["const"] == 2.0 and h.samples == 2 * updates
+
+
+def test_a_loss_that_becomes_nan_is_refused_with_its_update() -> None:
+    p = torch.nn.Parameter(torch.tensor([1.0]))
+    calls = [0]
+
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        calls[0] += 1
+        bad = calls[0] == SYNC_EVERY + 4
+        return (p**2).sum() * (float("nan") if bad else 1.0), {}
+
+    with pytest.raises(
+        TemContinualError, match=rf"^probe: loss became nan at update {SYNC_EVERY + 4};"
+    ):
+        train(loss_fn, [p], 100, epochs=1, batch_size=1, lr=0.1, desc="probe", progress=False)
 
 
 def test_only_trainable_freezes_the_rest_and_restores_the_flags() -> None:

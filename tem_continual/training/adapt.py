@@ -40,7 +40,7 @@ from tem_continual.models.tem import TEM, Head
 from tem_continual.protocol import AdaptConfig
 from tem_continual.training.adversarial import adversarial_head, adversarial_loss_fn
 from tem_continual.training.heads import ColourMappedHead, init_head
-from tem_continual.training.loop import History, train
+from tem_continual.training.loop import History, Terms, train
 from tem_continual.training.phases import abstractor_loss
 from tem_continual.training.windows import as_tensor
 
@@ -85,7 +85,7 @@ def _transfer_loss_fn(
 ) -> Any:
     """Eq. 11's L_transfer on a batch of source indices (plus the optional source cycle)."""
 
-    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
         x = to_float(x_frames[idx])
         l_cycle = cycle_loss(model, head_y, y)
         mean, logvar = model.posterior(y, head_y)
@@ -96,14 +96,14 @@ def _transfer_loss_fn(
             l_x, _ = abstractor_loss(x, model.decode(mx), mx, lvx, kl_weight, free_nats)
         loss = l_cycle + cfg.lambda_y * l_x + cfg.lambda_x * l_y
         terms = {
-            "cycle": float(l_cycle.detach()),
-            "recons_y": float(l_y.detach()),
-            "recons_x": float(l_x),
+            "cycle": l_cycle.detach(),
+            "recons_y": l_y.detach(),
+            "recons_x": l_x,
         }
         if cfg.source_cycle > 0:
             l_sc = source_cycle_loss(model, head_y, x)
             loss = loss + cfg.source_cycle * l_sc
-            terms["source_cycle"] = float(l_sc.detach())
+            terms["source_cycle"] = l_sc.detach()
         return loss, terms
 
     return loss_fn
@@ -244,7 +244,7 @@ def dynamics_loss(
     kl_weight: float,
     free_nats: float,
     latent_weight: float,
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, Terms]:
     """A head taught through the frozen predictor by target transitions (o, a, o').
 
     L = L_abs(o) + L_abs(o') through the target stream (eq. 9 on both frames)
@@ -261,9 +261,9 @@ def dynamics_loss(
     l_lat = (z_hat - z_next).pow(2).sum(dim=1).mean()
     loss = 2 * l_rec + l_raw + latent_weight * l_lat
     return loss, {
-        "recons": float(l_rec.detach()),
-        "raw": float(l_raw.detach()),
-        "latent": float(l_lat.detach()),
+        "recons": l_rec.detach(),
+        "raw": l_raw.detach(),
+        "latent": l_lat.detach(),
     }
 
 
@@ -323,7 +323,7 @@ def adapt_dynamics(
         head_y.train()
         params = list(head_y.parameters())
 
-    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
         i = idx % n
         return dynamics_loss(
             model,

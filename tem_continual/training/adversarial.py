@@ -28,6 +28,7 @@ from tem_continual.protocol import AdaptConfig
 from tem_continual.seeds import generator as seeded_generator
 from tem_continual.seeds import seed_for, seed_torch
 from tem_continual.training.heads import ColourMappedHead, init_head
+from tem_continual.training.loop import Terms
 
 
 class PatchDiscriminator(nn.Module):
@@ -86,7 +87,7 @@ def adversarial_loss_fn(
     d_opt = torch.optim.Adam(d_params, lr=2e-4, betas=(0.5, 0.999))
     generator = seeded_generator(seed_for("adversarial_batches", seed))
 
-    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
         # Images are float (n, 3, S, S) in [0, 1] throughout.
         x = to_float(x_frames[idx])
         y_aug = augment(y, len(idx), generator)
@@ -110,7 +111,7 @@ def adversarial_loss_fn(
         l_transfer, terms = transfer(idx)
         l_adv = _lsgan(d_x(t_yx), 1.0) + _lsgan(d_y(t_xy), 1.0)
         loss = l_transfer + cfg.adversarial_weight * l_adv
-        return loss, {**terms, "adv": float(l_adv.detach()), "disc": float(l_d.detach())}
+        return loss, {**terms, "adv": l_adv.detach(), "disc": l_d.detach()}
 
     return loss_fn
 

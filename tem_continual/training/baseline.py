@@ -24,7 +24,7 @@ from tem_continual.models.base import to_float
 from tem_continual.models.oh import OhModel
 from tem_continual.protocol import BaselineConfig, CurriculumStage
 from tem_continual.seeds import seed_for
-from tem_continual.training.loop import History, LossFn, train
+from tem_continual.training.loop import History, LossFn, Terms, train
 from tem_continual.training.windows import (
     Windows,
     as_windows,
@@ -57,13 +57,13 @@ def multistep_loss_fn(model: OhModel, windows: Windows) -> LossFn:
     h = model.history
     device = model_device(model)
 
-    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
         frames = to_float(windows.pool[windows.index[idx]].to(device))
         x0 = model.stack(frames[:, :h]).contiguous()
         target = frames[:, h:].contiguous()
         pred = model.multistep(x0, windows.actions[idx, h - 1 :].to(device))
         loss = multistep_loss(pred, target)
-        return loss, {"mse": float(loss.detach()) / target[0, 0].numel()}
+        return loss, {"mse": loss.detach() / target[0, 0].numel()}
 
     return loss_fn
 

@@ -28,7 +28,7 @@ from tem_continual.models.abstractor import kl_to_standard_normal, reconstructio
 from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Phase1Config
-from tem_continual.training.loop import History, LossFn, train
+from tem_continual.training.loop import History, LossFn, Terms, train
 
 __all__ = [
     "contrastive_alignment",
@@ -89,7 +89,7 @@ def family_loss_fn(model: TEM, looks: torch.Tensor, cfg: Phase1Config) -> LossFn
     def frames(look: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         return to_float(flat[look * n + pose].to(device))
 
-    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
         b = idx.shape[0]
         pose, look = idx % n, idx // n
         # the partner: another look when there is one (a family of one is plain phase I)
@@ -109,23 +109,23 @@ def family_loss_fn(model: TEM, looks: torch.Tensor, cfg: Phase1Config) -> LossFn
         kl2 = kl_to_standard_normal(mean2, logvar2).clamp(min=cfg.free_nats)
         vae = 0.5 * (rec + rec2 + cfg.kl_weight * (kl + kl2))
         loss = vae.mean()
-        terms: dict[str, float] = {}
+        terms: Terms = {}
         if m_looks > 1 and cfg.translate_weight > 0:
             cross = reconstruction_error(conditioner.decode(h, s2), x2)
             cross2 = reconstruction_error(conditioner.decode(h2, s), x)
             translate = 0.5 * (cross + cross2).mean()
             loss = loss + cfg.translate_weight * translate
-            terms["translate_mse"] = float(translate.detach()) / x[0].numel()
+            terms["translate_mse"] = translate.detach() / x[0].numel()
         if m_looks > 1 and cfg.align_weight > 0:
             if cfg.align == "contrastive":
                 align = contrastive_alignment(mean, mean2)
             else:
                 align = (mean - mean2).pow(2).sum(dim=1).mean()
             loss = loss + cfg.align_weight * align
-            terms["align"] = float(align.detach())
+            terms["align"] = align.detach()
         pixels = x[0].numel()
-        terms["recon_mse"] = float(0.5 * (rec + rec2).detach().mean()) / pixels
-        terms["kl"] = float(0.5 * (kl + kl2).detach().mean())
+        terms["recon_mse"] = 0.5 * (rec + rec2).detach().mean() / pixels
+        terms["kl"] = 0.5 * (kl + kl2).detach().mean()
         return loss, terms
 
     return loss_fn

@@ -5,7 +5,8 @@ parameters, the number of samples, and the optimiser settings. The loop owns eve
 seeding (seeds.py: the global generator for the model's own sampling, a private one for
 the shuffle, so a run is bit-for-bit repeatable on CPU for a seed and thread count), freezing
 every other parameter of the model for the run, Adam with a one-cycle or constant learning rate,
-a tqdm progress bar and the loss history.
+a tqdm progress bar and the loss history. The loop reads losses back from the device in
+batches (``SYNC_EVERY``), so a GPU is never made to wait once per update.
 """
 
 from __future__ import annotations
@@ -25,8 +26,14 @@ from tem_continual.seeds import generator as seeded_generator
 from tem_continual.seeds import seed_torch
 from tem_continual.typed import JsonObject
 
-LossFn = Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, float]]]
-"""Maps a minibatch of sample indices (B,) to (scalar loss, named terms as floats for logging)."""
+Terms = dict[str, float | torch.Tensor]
+"""Named terms of a loss for logging: floats, or detached 0-d tensors on the model's device."""
+LossFn = Callable[[torch.Tensor], tuple[torch.Tensor, Terms]]
+"""Maps a minibatch of sample indices (B,) to (scalar loss, named terms for logging)."""
+
+#: Losses and terms are read back from the device once per this many updates, not every update:
+#: on a GPU each read waits for the queued kernels, which would starve it of work.
+SYNC_EVERY = 25
 
 
 @dataclass
@@ -142,14 +149,14 @@ def train(
         raise TemContinualError(f"{desc}: unknown schedule {schedule!r}")
     bar = tqdm(total=total, desc=desc, disable=not progress, leave=False, dynamic_ncols=True)
     start = time.perf_counter()
+    updates = 0
     with only_trainable(model, params), channels_last(model):
         for _ in range(epochs):
             sums: dict[str, float] = {}
             count = 0
+            pending: list[tuple[torch.Tensor, Terms, int]] = []
             for idx in shuffled_batches(n_samples, batch_size, generator):
                 loss, terms = loss_fn(idx)
-                if not torch.isfinite(loss):
-                    raise TemContinualError(f"{desc}: loss became {float(loss)}")
                 optimiser.zero_grad(set_to_none=True)
                 loss.backward()
                 if grad_clip is not None:
@@ -157,16 +164,50 @@ def train(
                 optimiser.step()
                 if scheduler is not None:
                     scheduler.step()
-                value = float(loss.detach())
-                history.steps.append(value)
-                b = len(idx)
-                count += b
-                for k, v in {"loss": value, **terms}.items():
-                    sums[k] = sums.get(k, 0.0) + v * b
+                pending.append((loss.detach(), terms, len(idx)))
                 bar.update(1)
-                bar.set_postfix(loss=f"{value:.4g}")
+                if len(pending) == SYNC_EVERY:
+                    count += _log(pending, history, sums, updates, desc, bar)
+                    updates += len(pending)
+                    pending = []
+            if pending:
+                count += _log(pending, history, sums, updates, desc, bar)
+                updates += len(pending)
             history.epochs.append({k: v / count for k, v in sums.items()})
             history.samples += count
     history.seconds = time.perf_counter() - start
     bar.close()
     return history
+
+
+def _log(
+    pending: list[tuple[torch.Tensor, Terms, int]],
+    history: History,
+    sums: dict[str, float],
+    done: int,
+    desc: str,
+    bar: tqdm,
+) -> int:
+    """Read back a run of updates' losses and terms in one transfer, refuse a non-finite loss,
+    and add them to ``history`` and the epoch's ``sums``; returns the samples they covered."""
+    tensors = [
+        t.reshape(()).float()
+        for loss, terms, _ in pending
+        for t in (loss, *terms.values())
+        if isinstance(t, torch.Tensor)
+    ]
+    values = iter(torch.stack(tensors).tolist() if tensors else [])
+    samples = 0
+    for i, (_, terms, b) in enumerate(pending):
+        value = next(values)
+        if not math.isfinite(value):
+            raise TemContinualError(
+                f"{desc}: loss became {value} at update {done + i + 1}; try a lower learning rate"
+            )
+        read = {k: next(values) if torch.is_tensor(v) else float(v) for k, v in terms.items()}
+        history.steps.append(value)
+        samples += b
+        for k, v in {"loss": value, **read}.items():
+            sums[k] = sums.get(k, 0.0) + v * b
+    bar.set_postfix(loss=f"{history.steps[-1]:.4g}")
+    return samples

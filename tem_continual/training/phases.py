@@ -36,7 +36,7 @@ from tem_continual.models.abstractor import kl_to_standard_normal, reconstructio
 from tem_continual.models.base import quantize, to_float
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Phase1Config, Phase2Config
-from tem_continual.training.loop import History, LossFn, train
+from tem_continual.training.loop import History, LossFn, Terms, train
 from tem_continual.training.windows import Windows, as_tensor, as_windows
 
 
@@ -47,13 +47,13 @@ def abstractor_loss(
     logvar: torch.Tensor,
     kl_weight: float = 1.0,
     free_nats: float = 0.0,
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, Terms]:
     """L_abs of eq. 4 on a batch: mean over samples of ||ô - o||² + w · max(KL, free_nats)."""
     rec = reconstruction_error(recon, o)
     kl = kl_to_standard_normal(mean, logvar)
     loss = (rec + kl_weight * kl.clamp(min=free_nats)).mean()
     pixels = o[0].numel()
-    return loss, {"recon_mse": float(rec.detach().mean()) / pixels, "kl": float(kl.detach().mean())}
+    return loss, {"recon_mse": rec.detach().mean() / pixels, "kl": kl.detach().mean()}
 
 
 def predictor_loss(
@@ -62,14 +62,14 @@ def predictor_loss(
     o_hat: torch.Tensor,
     o_next: torch.Tensor,
     beta: float,
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, Terms]:
     """L_pred of eq. 7 on a batch: mean ||ẑ - z||² (eq. 5) + β mean ||ô - o||² (eq. 6)."""
     latent = (z_hat - z_next).pow(2).sum(dim=1).mean()
     raw = reconstruction_error(o_hat, o_next).mean()
     loss = latent + beta * raw
     return loss, {
-        "latent": float(latent.detach()),
-        "raw_mse": float(raw.detach()) / o_next[0].numel(),
+        "latent": latent.detach(),
+        "raw_mse": raw.detach() / o_next[0].numel(),
     }
 
 
@@ -88,7 +88,7 @@ def phase1_loss_fn(model: TEM, frames: torch.Tensor, cfg: Phase1Config) -> LossF
 
     device = model_device(model)
 
-    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
         o = to_float(frames[idx].to(device))
         mean, logvar = model.posterior(o)
         z = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
@@ -182,7 +182,7 @@ def phase2_loss_fn(
     length = unroll_schedule(cfg, total_updates)
     updates = [0]
 
-    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
         k = length(updates[0])
         updates[0] += 1
         raw_steps = sorted({1, k})
@@ -195,7 +195,7 @@ def phase2_loss_fn(
         z, state = model.warm(ctx, a[:, : c - 1])
         latent = zs.new_zeros(())
         raw = zs.new_zeros(())
-        raw_mse = 0.0
+        raw_mse = zs.new_zeros(())
         for j in range(1, k + 1):
             if cfg.feed == "teacher" and j > 1:
                 z = zs[:, c + j - 2]
@@ -207,14 +207,14 @@ def phase2_loss_fn(
                 frame = model.decode(z)
                 err = reconstruction_error(frame, o_next).mean()
                 raw = raw + err
-                raw_mse += float(err.detach()) / o_next[0].numel()
+                raw_mse = raw_mse + err.detach() / o_next[0].numel()
             if cfg.pixel_feedback and cfg.feed == "own" and j < k:
                 frame = model.decode(z) if frame is None else frame
                 z = model.encode(straight_through_quantize(frame))
         latent = latent / k
         raw = raw / len(raw_steps)
         loss = latent + cfg.beta * raw if cfg.beta > 0 else latent
-        return loss, {"latent": float(latent.detach()), "raw_mse": raw_mse / len(raw_steps)}
+        return loss, {"latent": latent.detach(), "raw_mse": raw_mse / len(raw_steps)}
 
     return loss_fn
 
