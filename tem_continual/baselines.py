@@ -43,6 +43,10 @@ class BaselineChain:
             return self.finetuned_path(i)
         return self.path("oh_full", env)
 
+    def scratch_path(self, env: str) -> Path:
+        """Oh trained from scratch on ``env``'s own D_T, whatever ``baseline.oh_full`` says."""
+        return self.path("oh_full", env)
+
     def finetuned(self, i: int) -> OhModel:
         return checkpoint.load(self.finetuned_path(i), OhModel)
 
@@ -70,6 +74,13 @@ class BaselineChain:
         return self._ensure(
             self.oh_full_path(i, env), lambda: self.trainer.train(transitions, seed)
         )
+
+    def ensure_scratch(self, env: str, transitions: Transitions, seed: int) -> float:
+        """Oh from scratch on ``env`` (an unseen look's reference, evaluation.unseen_oh_full)."""
+        return self._ensure(self.scratch_path(env), lambda: self.trainer.train(transitions, seed))
+
+    def scratch(self, env: str) -> OhModel:
+        return checkpoint.load(self.scratch_path(env), OhModel)
 
     @staticmethod
     def _ensure(path: Path, train: Callable[[], OhModel]) -> float:

@@ -423,6 +423,11 @@ class EvaluationConfig:
         "observations (transitions for dynamics) and scored against copy-last and the "
         "unadapted baseline",
     )
+    unseen_oh_full: bool = field(
+        False,
+        help="also train Oh from scratch on each unseen look's own data.transitions (as "
+        "baseline.oh_full: scratch) and give TEM's error against it",
+    )
     strips: int = field(3, min=0, limit=100, help="test trajectories shown in the strip PNG")
     strip_steps: int = field(
         10, min=1, limit=1000, help="steps shown per trajectory in the strip PNG"

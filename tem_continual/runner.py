@@ -19,6 +19,7 @@ adapted again, so an interrupted run ends with the same report as an uninterrupt
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import time
@@ -75,8 +76,11 @@ RUN_SECTIONS = (
 def run_key(protocol: Protocol) -> str:
     """What finds this run's stored heads and steps: a hash of every section that decides them,
     with ``adapt.method: auto`` hashed as what it resolves to (a table measured again between an
-    interrupted run and its resume must not mix heads of two methods under one key)."""
-    resolved = protocol.with_changes(adapt=resolve(protocol.adapt))
+    interrupted run and its resume must not mix heads of two methods under one key).
+    ``evaluation.unseen_oh_full`` decides no head and no step (only an extra reference on the
+    unseen looks, which ``unseen`` adds when it is missing), so it is hashed at its default."""
+    evaluation = dataclasses.replace(protocol.evaluation, unseen_oh_full=False)
+    resolved = protocol.with_changes(adapt=resolve(protocol.adapt), evaluation=evaluation)
     return resolved.settings_hash(*RUN_SECTIONS)
 
 
@@ -545,25 +549,29 @@ class ContinualRunner:
     # Looks nobody trained on -----------------------------------------------------------------
     def unseen(self) -> dict[str, UnseenLook]:
         """``evaluation.unseen_looks``: each look's head adapted from its first observation(s)
-        with the protocol's method (core frozen, nothing stored), scored against copy-last and
-        the source Oh model; kept in ``<out>/unseen.json``, so a rerun scores them once."""
+        with the protocol's method (core frozen, nothing stored), scored against copy-last, the
+        source Oh model and (``evaluation.unseen_oh_full``) Oh trained from scratch on the
+        look's own D_T; kept in ``<out>/unseen.json``, so a rerun scores them once (and the
+        from-scratch Oh models under ``<out>/baseline/``, so an interrupted pass keeps them)."""
         names = self.family.unseen_names
         if not names:
             return {}
         path = self.out / "unseen.json"
+        ev, cfg = self.protocol.evaluation, self.protocol.adapt
         if path.exists():
             try:
                 raw = json.loads(path.read_text())
-                return {k: from_json(UnseenLook, v, f"{path}: {k}") for k, v in raw.items()}
+                kept = {k: from_json(UnseenLook, v, f"{path}: {k}") for k, v in raw.items()}
             except (OSError, ValueError, AttributeError) as exc:
                 raise TemContinualError(
                     f"{path}: unreadable scores of the unseen looks ({exc}); remove it to redo"
                 ) from None
+            if not ev.unseen_oh_full or all(u.tem_to_oh_full is not None for u in kept.values()):
+                return kept
         source = self.source_record()
         source_model: TEM = self.store.load(source.env, source.tem_version)
         source_obs = self.family.observations(self.protocol.source.name)
         oh = self.baselines.source()
-        ev, cfg = self.protocol.evaluation, self.protocol.adapt
         out: dict[str, UnseenLook] = {}
         for k, env in enumerate(names):
             need = max(cfg.target_observations, cfg.transitions)
@@ -579,6 +587,13 @@ class ContinualRunner:
                 "copy_last": refs.copy_last.kstep,
                 "oh_unadapted": refs.oh_unadapted.kstep,
             }
+            if ev.unseen_oh_full:
+                seed = self._seed("oh_full", step=len(self.family.names) + k)
+                self.baselines.ensure_scratch(env, self.family.transitions(env), seed)
+                scratch = self.baselines.scratch(env)
+                curves["oh_full"] = score(
+                    scratch, test.frames, test.actions, context=ev.context
+                ).kstep
             mean = {name: float(np.mean(c)) for name, c in curves.items()}
             out[env] = UnseenLook(
                 appearance=to_mapping(self.family.spec(env).appearance),
@@ -587,6 +602,9 @@ class ContinualRunner:
                 mean_kstep=mean,
                 tem_to_copy_last=mean["tem"] / max(mean["copy_last"], 1e-12),
                 tem_to_oh_unadapted=mean["tem"] / max(mean["oh_unadapted"], 1e-12),
+                tem_to_oh_full=(
+                    mean["tem"] / max(mean["oh_full"], 1e-12) if "oh_full" in mean else None
+                ),
             )
         _write_json(path, {k: to_json(v) for k, v in out.items()})
         return out

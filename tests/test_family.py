@@ -36,6 +36,7 @@ from tem_continual.protocol import (
     ModelConfig,
     protocol_from_mapping,
 )
+from tem_continual.runner import run_key
 from tem_continual.training.adapt import adapt
 from tem_continual.training.family import start_family, train_family_phase1
 
@@ -225,10 +226,22 @@ def test_a_family_run_stores_the_family_heads_and_scores_unseen_looks(tmp_path: 
     assert all(report["bit_identical"]["tem"].values())
     assert report["adaptation"]["method"] == "zero-shot"
     assert sorted(report["unseen"]) == ["unseen00", "unseen01"]
-    for look in report["unseen"].values():
+    for name, look in report["unseen"].items():
         assert len(look["kstep"]["tem"]) == 3 and look["method"] == "zero-shot"
         assert look["tem_to_copy_last"] > 0
-    assert "Looks nobody trained on" in (out / "report.md").read_text()
+        assert len(look["kstep"]["oh_full"]) == 3  # evaluation.unseen_oh_full
+        mean = look["mean_kstep"]
+        assert look["tem_to_oh_full"] == pytest.approx(mean["tem"] / mean["oh_full"])
+        assert (out / "baseline" / f"oh_full-{name}.safetensors").exists()
+    md = (out / "report.md").read_text()
+    assert "Looks nobody trained on" in md and "TEM / Oh from scratch" in md
+    # scores kept from before unseen_oh_full was asked for are completed, not trusted
+    kept = json.loads((out / "unseen.json").read_text())
+    for look in kept.values():
+        look["tem_to_oh_full"] = None
+        del look["kstep"]["oh_full"], look["mean_kstep"]["oh_full"]
+    (out / "unseen.json").write_text(json.dumps(kept))
+    trained = {p: p.stat().st_mtime_ns for p in (out / "baseline").glob("oh_full-unseen*")}
     with HeadStore(store) as s:
         names = {e.name for e in s.list()}
         assert {"source", "target1", "source.look01", "source.look02"} <= names
@@ -242,6 +255,10 @@ def test_a_family_run_stores_the_family_heads_and_scores_unseen_looks(tmp_path: 
     )
     assert again.exit_code == 0, again.output
     assert json.loads((out / "report.json").read_text())["unseen"] == report["unseen"]
+    assert {p: p.stat().st_mtime_ns for p in trained} == trained  # the Oh models were kept
+    p = load_protocol(TINY)
+    off = p.with_changes(evaluation=replace(p.evaluation, unseen_oh_full=False))
+    assert run_key(off) == run_key(p)  # it decides no head, so it leaves the run key alone
     with HeadStore(store) as s:  # as if killed after the source, before its family's heads
         s.rm("source.look02")
     fresh = tmp_path / "out2"

@@ -150,10 +150,15 @@ class UnseenLook:
 
     appearance: JsonObject = field(help="the drawn textures and light")
     method: str = field(help="the adaptation method that made the head")
-    kstep: dict[str, list[float]] = field(help="tem, copy_last, oh_unadapted -> K-step curve")
+    kstep: dict[str, list[float]] = field(
+        help="tem, copy_last, oh_unadapted (and oh_full) -> K-step curve"
+    )
     mean_kstep: dict[str, float] = field()
     tem_to_copy_last: float = field()
     tem_to_oh_unadapted: float = field()
+    tem_to_oh_full: float | None = field(
+        None, help="against Oh from scratch on the look (evaluation.unseen_oh_full), else None"
+    )
 
 
 @dataclass(frozen=True)

@@ -208,23 +208,34 @@ def _unseen_lines(report: Report) -> list[str]:
     rows = report.unseen.values()
     below_copy = sum(u.tem_to_copy_last < 1 for u in rows)
     below_oh = sum(u.tem_to_oh_unadapted < 1 for u in rows)
+    full = all(u.tem_to_oh_full is not None for u in rows)
+    within = sum(u.tem_to_oh_full is not None and u.tem_to_oh_full <= 1.25 for u in rows)
     lines = [
         "## Looks nobody trained on (evaluation.unseen_looks)",
         "",
         f"Each look's head comes from its first observation alone. TEM is below copy-last on "
         f"{below_copy} of {len(rows)} and below the unadapted baseline on {below_oh} of "
-        f"{len(rows)}.",
+        f"{len(rows)}"
+        + (
+            f"; within 1.25x of Oh trained from scratch on the look on {within} of {len(rows)}."
+            if full
+            else "."
+        ),
         "",
-        "| look | light | method | TEM | copy last | Oh unadapted | TEM / copy last | "
-        "TEM / Oh unadapted |",
-        "|---|---|---|---|---|---|---|---|",
+        "| look | light | method | TEM | copy last | Oh unadapted | "
+        + ("Oh from scratch | " if full else "")
+        + "TEM / copy last | TEM / Oh unadapted |"
+        + (" TEM / Oh from scratch |" if full else ""),
+        "|---|---|---|---|---|---|---|---|" + ("---|---|" if full else ""),
     ]
     for env, u in report.unseen.items():
         m = u.mean_kstep
         lines.append(
             f"| {env} | {u.appearance.get('light')} | {u.method} | {m['tem']:.5f} | "
-            f"{m['copy_last']:.5f} | {m['oh_unadapted']:.5f} | {u.tem_to_copy_last:.2f} | "
-            f"{u.tem_to_oh_unadapted:.2f} |"
+            f"{m['copy_last']:.5f} | {m['oh_unadapted']:.5f} | "
+            + (f"{m['oh_full']:.5f} | " if full else "")
+            + f"{u.tem_to_copy_last:.2f} | {u.tem_to_oh_unadapted:.2f} |"
+            + (f" {u.tem_to_oh_full:.2f} |" if full else "")
         )
     return [*lines, ""]
 

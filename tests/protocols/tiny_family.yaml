@@ -28,4 +28,4 @@ baseline:
     - {steps: 1, epochs: 1, lr: 0.001, batch_size: 16}
     - {steps: 3, epochs: 1, lr: 0.001, batch_size: 8}
 adapt: {method: zero-shot}
-evaluation: {strips: 1, strip_steps: 3, unseen_looks: 2}
+evaluation: {strips: 1, strip_steps: 3, unseen_looks: 2, unseen_oh_full: true}
