@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -24,6 +25,16 @@ def test_shipped_protocols_load_with_the_four_named_environments(name: str) -> N
     assert [s.name for s in p.sequence] == ["source", "target1", "target2", "target3"]
     assert p.source.name == "source"
     assert p.env("target2").appearance.textures
+
+
+@pytest.mark.parametrize("name", ["paper", "quick"])
+def test_three_seed_protocols_are_their_one_seed_protocol_over_seeds_0_1_2(name: str) -> None:
+    """So a three-seed table measures the same settings as the one-seed rows beside it."""
+    one = load_protocol(ROOT / "protocols" / f"{name}.yaml")
+    three = load_protocol(ROOT / "protocols" / f"{name}-3seeds.yaml")
+    assert three.all_seeds == (0, 1, 2) and three.name == f"{name}-3seeds"
+    same = dataclasses.replace(three, name=one.name, seeds=one.seeds, source_file=one.source_file)
+    assert same == one
 
 
 def test_paper_protocol_has_the_papers_data_sizes() -> None:
