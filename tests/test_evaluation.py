@@ -222,3 +222,42 @@ def test_a_null_inside_a_free_form_mapping_survives_the_json_round_trip() -> Non
     data = json.loads(json.dumps(to_json(look)))
     assert data["appearance"] == {"textures": {}, "light": None}
     assert from_json(UnseenLook, data, "look") == look
+
+
+def _look(copy: float, unadapted: float, full: float | None):
+    from tem_continual.evaluation.records import UnseenLook
+
+    return UnseenLook(
+        appearance={"light": 128},
+        method="zero-shot",
+        kstep={"tem": [0.01]},
+        mean_kstep={"tem": 0.01},
+        tem_to_copy_last=copy,
+        tem_to_oh_unadapted=unadapted,
+        tem_to_oh_full=full,
+    )
+
+
+def test_unseen_looks_over_seeds_are_per_seed_means_and_shares() -> None:
+    from tem_continual.evaluation.multiseed import SeedSummary, unseen_over_looks
+    from tem_continual.evaluation.records import from_json, to_json
+
+    seed0 = {"unseen00": _look(0.5, 0.9, 1.0), "unseen01": _look(1.5, 1.1, 2.0)}
+    seed1 = {"unseen00": _look(0.7, 0.8, 1.2), "unseen01": _look(0.9, 0.6, 1.3)}
+    got = unseen_over_looks([seed0, seed1])
+    assert got["tem_to_copy_last"].per_seed == pytest.approx([1.0, 0.8])
+    assert got["below_copy_last"].per_seed == [0.5, 1.0]
+    assert got["below_oh_unadapted"].per_seed == [0.5, 1.0]
+    assert got["tem_to_oh_full"].per_seed == pytest.approx([1.5, 1.25])
+    assert got["within_1.25_oh_full"].per_seed == [0.5, 0.5]
+    assert got["below_copy_last"].mean == 0.75
+    # a look of one seed without the from-scratch reference: no oh_full figures at all
+    seed1["unseen01"] = _look(0.9, 0.6, None)
+    assert "tem_to_oh_full" not in unseen_over_looks([seed0, seed1])
+    assert unseen_over_looks([seed0, {}]) == {} and unseen_over_looks([]) == {}
+    # a summary written before the unseen figures existed still loads
+    empty: dict = {}
+    old = SeedSummary("p", "m", [0], [], empty, empty, empty, empty, empty)
+    data = to_json(old)
+    del data["unseen"]
+    assert from_json(SeedSummary, data, "report.json") == old

@@ -22,7 +22,7 @@ import numpy as np
 
 from tem_continual.atomic import write_atomic
 from tem_continual.evaluation.plots import save_figure
-from tem_continual.evaluation.records import Report, to_json
+from tem_continual.evaluation.records import Report, UnseenLook, to_json
 from tem_continual.evaluation.report import METRIC
 from tem_continual.typed import field
 
@@ -60,6 +60,35 @@ class SeedSummary:
     one_step_last: dict[str, dict[str, Spread]] = field(help="model -> env -> after the last step")
     transfer: dict[str, dict[str, Spread]] = field(help="target -> mean K-step per model, ratios")
     kstep: dict[str, dict[str, list[Spread]]] = field(help="model -> env -> curve over k")
+    unseen: dict[str, Spread] = field(
+        {}, help="evaluation.unseen_looks: per seed over its looks (unseen_over_looks)"
+    )
+
+
+def unseen_over_looks(per_seed: list[dict[str, UnseenLook]]) -> dict[str, Spread]:
+    """Claim C2 over unseen looks, as a spread over seeds of per-seed figures: the mean over the
+    seed's looks of each TEM ratio and the share of its looks that pass each bar (below
+    copy-last, below the unadapted Oh model, within 1.25x of Oh from scratch where every look
+    of every seed has it). Empty when a seed has no unseen looks."""
+    if not per_seed or not all(per_seed):
+        return {}
+    figures: dict[str, list[float]] = {}
+
+    def add(name: str, values: list[float]) -> None:
+        figures.setdefault(name, []).append(float(np.mean(values)))
+
+    full = all(u.tem_to_oh_full is not None for looks in per_seed for u in looks.values())
+    for looks in per_seed:
+        rows = list(looks.values())
+        add("tem_to_copy_last", [u.tem_to_copy_last for u in rows])
+        add("below_copy_last", [u.tem_to_copy_last < 1 for u in rows])
+        add("tem_to_oh_unadapted", [u.tem_to_oh_unadapted for u in rows])
+        add("below_oh_unadapted", [u.tem_to_oh_unadapted < 1 for u in rows])
+        if full:
+            ratios = [float(u.tem_to_oh_full or 0.0) for u in rows]
+            add("tem_to_oh_full", ratios)
+            add("within_1.25_oh_full", [r <= 1.25 for r in ratios])
+    return {name: Spread.of(values) for name, values in figures.items()}
 
 
 def summarise(reports: dict[int, Report]) -> SeedSummary:
@@ -106,6 +135,7 @@ def summarise(reports: dict[int, Report]) -> SeedSummary:
         one_step_last=last,
         transfer=transfer,
         kstep=kstep,
+        unseen=unseen_over_looks([r.unseen for r in rs]),
     )
 
 
@@ -166,6 +196,20 @@ def write_summary(summary: SeedSummary, out: Path) -> tuple[Path, Path]:
             f"{row['tem_to_oh_full'].text('.2f')} | {row['tem_to_copy_last'].text('.2f')} |"
         )
     lines.append("")
+    if summary.unseen:
+        lines += [
+            "## Looks nobody trained on (evaluation.unseen_looks)",
+            "",
+            "Per seed: the mean over its looks of each ratio, or the share of its looks that "
+            "pass; then mean ± std over the seeds.",
+            "",
+            "| figure | mean ± std | per seed |",
+            "|---|---|---|",
+        ]
+        for name, spread in summary.unseen.items():
+            per = ", ".join(f"{v:.2f}" for v in spread.per_seed)
+            lines.append(f"| {name} | {spread.text('.2f')} | {per} |")
+        lines.append("")
     for e in summary.envs:
         name = f"kstep-{e}.png"
         _plot_bands(summary, e, out / "figures" / name)
