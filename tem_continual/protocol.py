@@ -565,9 +565,14 @@ class Protocol:
         d.pop("source_file")
         return d
 
-    def settings_hash(self, *sections: str) -> str:
-        """sha256 over the named sections (and the seed): what decides a trained component."""
+    def settings_hash(self, *sections: str, omit: dict[str, tuple[str, ...]] | None = None) -> str:
+        """sha256 over the named sections (and the seed): what decides a trained component.
+        ``omit`` leaves keys out of a section (a key added later that decides nothing stored,
+        so the hashes of runs made before it stay what they were)."""
         d = self.to_dict()
+        for section, keys in (omit or {}).items():
+            for key in keys:
+                d[section].pop(key, None)
         chosen = {k: d[k] for k in ("seed", *sections)}
         return hashlib.sha256(json.dumps(chosen, sort_keys=True).encode()).hexdigest()
 

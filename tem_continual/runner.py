@@ -34,7 +34,7 @@ from tem_continual.atomic import write_atomic
 from tem_continual.baselines import BaselineChain
 from tem_continual.errors import TemContinualError
 from tem_continual.evaluation.alignment import alignment, translation_strip
-from tem_continual.evaluation.continual import references, score
+from tem_continual.evaluation.continual import references, score, score_copy_last
 from tem_continual.evaluation.metrics import unroll_predictions
 from tem_continual.evaluation.plots import trajectory_strip_png
 from tem_continual.evaluation.records import (
@@ -78,10 +78,10 @@ def run_key(protocol: Protocol) -> str:
     with ``adapt.method: auto`` hashed as what it resolves to (a table measured again between an
     interrupted run and its resume must not mix heads of two methods under one key).
     ``evaluation.unseen_oh_full`` decides no head and no step (only an extra reference on the
-    unseen looks, which ``unseen`` adds when it is missing), so it is hashed at its default."""
-    evaluation = dataclasses.replace(protocol.evaluation, unseen_oh_full=False)
-    resolved = protocol.with_changes(adapt=resolve(protocol.adapt), evaluation=evaluation)
-    return resolved.settings_hash(*RUN_SECTIONS)
+    unseen looks, which ``unseen`` adds to kept scores), so it is left out: a run made before
+    the key existed keeps its key and can be resumed or extended."""
+    resolved = protocol.with_changes(adapt=resolve(protocol.adapt))
+    return resolved.settings_hash(*RUN_SECTIONS, omit={"evaluation": ("unseen_oh_full",)})
 
 
 SOURCE_SECTIONS = ("scenario", "data", "model", "training", "family")
@@ -551,13 +551,17 @@ class ContinualRunner:
         """``evaluation.unseen_looks``: each look's head adapted from its first observation(s)
         with the protocol's method (core frozen, nothing stored), scored against copy-last, the
         source Oh model and (``evaluation.unseen_oh_full``) Oh trained from scratch on the
-        look's own D_T; kept in ``<out>/unseen.json``, so a rerun scores them once (and the
-        from-scratch Oh models under ``<out>/baseline/``, so an interrupted pass keeps them)."""
+        look's own D_T. Each look's scores are kept in ``<out>/unseen.json`` as soon as they
+        exist (the from-scratch Oh models under ``<out>/baseline/``), so a rerun scores only what
+        is missing: a look not scored yet, or the from-scratch reference of a kept look.
+
+        The looks run here in sequence whatever the executor (with ``unseen_oh_full`` at paper
+        scale that is one Oh training per look: about an hour each on one core)."""
         names = self.family.unseen_names
         if not names:
             return {}
         path = self.out / "unseen.json"
-        ev, cfg = self.protocol.evaluation, self.protocol.adapt
+        kept: dict[str, UnseenLook] = {}
         if path.exists():
             try:
                 raw = json.loads(path.read_text())
@@ -566,48 +570,66 @@ class ContinualRunner:
                 raise TemContinualError(
                     f"{path}: unreadable scores of the unseen looks ({exc}); remove it to redo"
                 ) from None
-            if not ev.unseen_oh_full or all(u.tem_to_oh_full is not None for u in kept.values()):
-                return kept
+        full = self.protocol.evaluation.unseen_oh_full
+        out: dict[str, UnseenLook] = {}
+        for k, env in enumerate(names):
+            look = kept.get(env)
+            if look is None:
+                look = self._unseen_look(k, env)
+            if full and look.tem_to_oh_full is None:
+                look = self._with_scratch_reference(k, env, look)
+            out[env] = look
+            if out[env] is not kept.get(env):
+                _write_json(path, {n: to_json(v) for n, v in {**kept, **out}.items()})
+        return out
+
+    def _unseen_look(self, k: int, env: str) -> UnseenLook:
+        """Unseen look k's head (zero interaction) scored against copy-last and the source Oh."""
+        ev, cfg = self.protocol.evaluation, self.protocol.adapt
         source = self.source_record()
         source_model: TEM = self.store.load(source.env, source.tem_version)
         source_obs = self.family.observations(self.protocol.source.name)
-        oh = self.baselines.source()
-        out: dict[str, UnseenLook] = {}
-        for k, env in enumerate(names):
-            need = max(cfg.target_observations, cfg.transitions)
-            transitions = self.family.transitions(env, count=need)
-            adaptation = self.tem_trainer.adapt(
-                source_model, source_obs, transitions, step=len(self.family.names) + k
-            )
-            test = self.family.test(env)
-            model = source_model.with_head(adaptation.head)
-            refs = references(test.frames, test.actions, oh, oh, ev.context)
-            curves = {
-                "tem": score(model, test.frames, test.actions, ev.unroll, ev.context).kstep,
-                "copy_last": refs.copy_last.kstep,
-                "oh_unadapted": refs.oh_unadapted.kstep,
-            }
-            if ev.unseen_oh_full:
-                seed = self._seed("oh_full", step=len(self.family.names) + k)
-                self.baselines.ensure_scratch(env, self.family.transitions(env), seed)
-                scratch = self.baselines.scratch(env)
-                curves["oh_full"] = score(
-                    scratch, test.frames, test.actions, context=ev.context
-                ).kstep
-            mean = {name: float(np.mean(c)) for name, c in curves.items()}
-            out[env] = UnseenLook(
-                appearance=to_mapping(self.family.spec(env).appearance),
-                method=adaptation.method,
-                kstep=curves,
-                mean_kstep=mean,
-                tem_to_copy_last=mean["tem"] / max(mean["copy_last"], 1e-12),
-                tem_to_oh_unadapted=mean["tem"] / max(mean["oh_unadapted"], 1e-12),
-                tem_to_oh_full=(
-                    mean["tem"] / max(mean["oh_full"], 1e-12) if "oh_full" in mean else None
-                ),
-            )
-        _write_json(path, {k: to_json(v) for k, v in out.items()})
-        return out
+        need = max(cfg.target_observations, cfg.transitions)
+        transitions = self.family.transitions(env, count=need)
+        adaptation = self.tem_trainer.adapt(
+            source_model, source_obs, transitions, step=len(self.family.names) + k
+        )
+        test = self.family.test(env)
+        model = source_model.with_head(adaptation.head)
+        curves = {
+            "tem": score(model, test.frames, test.actions, ev.unroll, ev.context).kstep,
+            "copy_last": score_copy_last(test.frames, test.actions, ev.context).kstep,
+            "oh_unadapted": score(
+                self.baselines.source(), test.frames, test.actions, context=ev.context
+            ).kstep,
+        }
+        mean = {name: float(np.mean(c)) for name, c in curves.items()}
+        return UnseenLook(
+            appearance=to_mapping(self.family.spec(env).appearance),
+            method=adaptation.method,
+            kstep=curves,
+            mean_kstep=mean,
+            tem_to_copy_last=mean["tem"] / max(mean["copy_last"], 1e-12),
+            tem_to_oh_unadapted=mean["tem"] / max(mean["oh_unadapted"], 1e-12),
+        )
+
+    def _with_scratch_reference(self, k: int, env: str, look: UnseenLook) -> UnseenLook:
+        """``look`` with Oh trained from scratch on the look's own D_T beside it; TEM's and the
+        other references' scores are kept as they are."""
+        ev = self.protocol.evaluation
+        seed = self._seed("oh_full", step=len(self.family.names) + k)
+        self.baselines.ensure_scratch(env, self.family.transitions(env), seed)
+        test = self.family.test(env)
+        curve = score(
+            self.baselines.scratch(env), test.frames, test.actions, context=ev.context
+        ).kstep
+        mean = float(np.mean(curve))
+        return dataclasses.replace(
+            look,
+            kstep={**look.kstep, "oh_full": curve},
+            mean_kstep={**look.mean_kstep, "oh_full": mean},
+            tem_to_oh_full=look.mean_kstep["tem"] / max(mean, 1e-12),
+        )
 
     # Re-testing ---------------------------------------------------------------------------
     def retest_step(self, i: int, steps: dict[int, StepRecord]) -> StepRecord:

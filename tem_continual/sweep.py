@@ -173,6 +173,8 @@ class AdaptationSweep:
             for _, env, _, _ in (p for p in todo if p[0] == "references"):
                 self.runner.train_references(self.order.index(env))
             todo = [p for p in todo if p[0] != "references"]
+        if not todo:  # a finished sweep resumed: nothing to start Ray for
+            return
         fn = functools.partial(sweep_piece, self.context, str(self.out))
         gpus = self.executor.gpus_per_task(self.p.device)
         self.executor.map(fn, todo, num_cpus=1, num_gpus=gpus, name="sweep piece")

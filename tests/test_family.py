@@ -240,6 +240,7 @@ def test_a_family_run_stores_the_family_heads_and_scores_unseen_looks(tmp_path: 
     for look in kept.values():
         look["tem_to_oh_full"] = None
         del look["kstep"]["oh_full"], look["mean_kstep"]["oh_full"]
+        look["tem_to_copy_last"] = 123.0  # a kept score is kept, not measured again
     (out / "unseen.json").write_text(json.dumps(kept))
     trained = {p: p.stat().st_mtime_ns for p in (out / "baseline").glob("oh_full-unseen*")}
     with HeadStore(store) as s:
@@ -254,7 +255,11 @@ def test_a_family_run_stores_the_family_heads_and_scores_unseen_looks(tmp_path: 
         main, ["run", str(TINY), "--store", str(store), "--out", str(out), "--quiet"]
     )
     assert again.exit_code == 0, again.output
-    assert json.loads((out / "report.json").read_text())["unseen"] == report["unseen"]
+    completed = json.loads((out / "report.json").read_text())["unseen"]
+    assert {k: v["tem_to_copy_last"] for k, v in completed.items()} == dict.fromkeys(kept, 123.0)
+    for k, look in completed.items():
+        look["tem_to_copy_last"] = report["unseen"][k]["tem_to_copy_last"]
+    assert completed == report["unseen"]  # the from-scratch references are filled in again
     assert {p: p.stat().st_mtime_ns for p in trained} == trained  # the Oh models were kept
     p = load_protocol(TINY)
     off = p.with_changes(evaluation=replace(p.evaluation, unseen_oh_full=False))

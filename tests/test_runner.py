@@ -414,3 +414,14 @@ def test_each_retest_keeps_its_record_and_runs_pinned_like_a_task(tmp_path: Path
     assert threads == {0: 1, 1: 1}
     assert (tmp_path / "out" / "steps" / "step-0.json").exists()
     assert not (tmp_path / "out" / "steps" / "step-1.json").exists()
+
+
+def test_the_run_key_of_a_recorded_run_stays_the_same() -> None:
+    """A run key changes only when what decides the stored heads and steps does: this is the
+    key the paper-scale family run recorded (docs/results.md section 12). A new protocol key
+    that decides nothing stored must leave it alone (settings_hash's ``omit``)."""
+    from tem_continual import load_protocol
+    from tem_continual.runner import run_key
+
+    p = load_protocol(Path(__file__).resolve().parents[1] / "protocols" / "family.yaml")
+    assert run_key(p) == "f4e34fd2093ebe8fc5f871d126d56344d342d5d87ae8a45c03c84c1c0c55ce9f"

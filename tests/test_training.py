@@ -137,10 +137,11 @@ def test_loop_minimises_a_quadratic_and_logs_every_step_and_epoch() -> None:
     assert abs(float(p.detach())) < 1.0 and h.epochs[-1]["loss"] < h.epochs[0]["loss"]
 
 
-def test_loop_reads_tensor_terms_back_in_batches_exactly_as_one_by_one() -> None:
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_loop_reads_tensor_terms_back_in_batches_exactly_as_one_by_one(dtype) -> None:
     """Terms may stay on the device as 0-d tensors; the loop reads them SYNC_EVERY updates at a
     time (and at each epoch's end) and logs exactly the values a per-update read would give."""
-    p = torch.nn.Parameter(torch.tensor([3.0, -1.0]))
+    p = torch.nn.Parameter(torch.tensor([3.0, -1.0], dtype=dtype))
     seen: list[tuple[float, float]] = []
 
     def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, dict]:
@@ -167,7 +168,8 @@ def test_a_loss_that_becomes_nan_is_refused_with_its_update() -> None:
         return (p**2).sum() * (float("nan") if bad else 1.0), {}
 
     with pytest.raises(
-        TemContinualError, match=rf"^probe: loss became nan at update {SYNC_EVERY + 4};"
+        TemContinualError,
+        match=rf"^probe: loss became nan at update {SYNC_EVERY + 4} \(a diverging",
     ):
         train(loss_fn, [p], 100, epochs=1, batch_size=1, lr=0.1, desc="probe", progress=False)
 

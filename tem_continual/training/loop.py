@@ -164,7 +164,9 @@ def train(
                 optimiser.step()
                 if scheduler is not None:
                     scheduler.step()
-                pending.append((loss.detach(), terms, len(idx)))
+                # detached: a term that kept its graph would hold SYNC_EVERY graphs alive
+                kept = {k: v.detach() if torch.is_tensor(v) else v for k, v in terms.items()}
+                pending.append((loss.detach(), kept, len(idx)))
                 bar.update(1)
                 if len(pending) == SYNC_EVERY:
                     count += _log(pending, history, sums, updates, desc, bar)
@@ -190,8 +192,10 @@ def _log(
 ) -> int:
     """Read back a run of updates' losses and terms in one transfer, refuse a non-finite loss,
     and add them to ``history`` and the epoch's ``sums``; returns the samples they covered."""
+    device = pending[0][0].device
+    # float64 on the loss's device: one transfer, and each value exactly what float() would give
     tensors = [
-        t.reshape(()).float()
+        t.reshape(()).to(device=device, dtype=torch.float64)
         for loss, terms, _ in pending
         for t in (loss, *terms.values())
         if isinstance(t, torch.Tensor)
@@ -202,7 +206,8 @@ def _log(
         value = next(values)
         if not math.isfinite(value):
             raise TemContinualError(
-                f"{desc}: loss became {value} at update {done + i + 1}; try a lower learning rate"
+                f"{desc}: loss became {value} at update {done + i + 1} (a diverging run, or "
+                "non-finite inputs)"
             )
         read = {k: next(values) if torch.is_tensor(v) else float(v) for k, v in terms.items()}
         history.steps.append(value)
