@@ -65,3 +65,6 @@ adapt:
   method: zero-shot
 evaluation:
   unseen_looks: 8
+  # Oh from scratch on each unseen look's own 5000 transitions too (about an hour of one core
+  # each), so issue 12's 1.25x test covers the unseen looks and not only the three targets
+  unseen_oh_full: true
