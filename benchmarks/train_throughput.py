@@ -4,8 +4,9 @@ Each phase runs through the project's own training loop (``tem_continual.trainin
 synthetic uint8 frames of the protocol's size (throughput does not depend on pixel values), at
 the protocol's model widths and batch sizes. FLOPs per image are counted with
 ``torch.utils.flop_counter`` over one minibatch's forward and backward pass (the optimiser step
-is not counted). In the same run, the float32 2048x2048 matmul rate is measured;
-utilisation = achieved training FLOP/s over that rate (the three timed runs together).
+is not counted). In the same run, the float32 2048x2048 matmul rate is measured before and after
+the phases; utilisation = achieved training FLOP/s (the three timed runs together) over the
+better of the two.
 
     python benchmarks/train_throughput.py [--protocol protocols/paper.yaml] [--seconds 20]
 
@@ -92,8 +93,8 @@ def main() -> None:
     stage = protocol.baseline.curriculum[0]
     seed_torch(0)
 
-    gflops = matmul_gflops(repeats=30)  # the yardstick every benchmark shares (device.py)
-    print(f"float32 {2048}x{2048} matmul: {gflops:.1f} GFLOP/s on {args.threads} threads")
+    before = matmul_gflops(repeats=30)  # the yardstick every benchmark shares (device.py)
+    print(f"float32 {2048}x{2048} matmul: {before:.1f} GFLOP/s on {args.threads} threads")
 
     tem = TEM.build(protocol.model, N_ACTIONS, size)
     oh = OhModel.build(protocol.baseline, N_ACTIONS, size)
@@ -105,10 +106,7 @@ def main() -> None:
         history = timed(loss_fn, params, model, available, n // per_sample, batch, lr, name)
         rate = history.samples_per_second * per_sample
         results[name] = (rate, fl, history.seconds)
-        print(
-            f"{name}: {rate:.1f} img/s, {fl / 1e9:.3f} GFLOP/img, "
-            f"{rate * fl / 1e9:.1f} GFLOP/s, utilisation {rate * fl / 1e9 / gflops:.2f}"
-        )
+        print(f"{name}: {rate:.1f} img/s, {fl / 1e9:.3f} GFLOP/img, {rate * fl / 1e9:.1f} GFLOP/s")
 
     data = synthetic(4096, size)
     run(
@@ -158,6 +156,12 @@ def main() -> None:
         stage.steps,
         50,
     )
+    after = matmul_gflops(repeats=30)
+    # The machine's attainable rate: the better of the two samples. One low sample (a core
+    # still busy, a clock not yet up) would otherwise pass for high utilisation: an idle run
+    # measured 119.8 GFLOP/s before and read 0.81; the next, 176.6 and 0.61.
+    gflops = max(before, after)
+    print(f"matmul after the phases: {after:.1f} GFLOP/s; yardstick {gflops:.1f}")
     # all three timed runs together: FLOPs done over the time taken
     seconds = sum(t for _, _, t in results.values())
     flops = sum(r * f * t for r, f, t in results.values())
@@ -182,6 +186,8 @@ def main() -> None:
                 "phase2_gflop_per_img": round(results["phase2"][1] / 1e9, 4),
                 "oh_gflop_per_img": round(results["oh"][1] / 1e9, 4),
                 "matmul_gflops": round(gflops, 1),
+                "matmul_gflops_before": round(before, 1),
+                "matmul_gflops_after": round(after, 1),
                 "utilisation": round(utilisation, 3),
                 "utilisation_per_phase": {
                     name: round(r * f / 1e9 / gflops, 3) for name, (r, f, _) in results.items()
