@@ -41,7 +41,7 @@ class BaselineChain:
         """Step ``i``'s oh_full reference (``baseline.oh_full`` decides which model it is)."""
         if self.protocol.baseline.oh_full == "finetuned":
             return self.finetuned_path(i)
-        return self.path("oh_full", env)
+        return self.scratch_path(env)
 
     def scratch_path(self, env: str) -> Path:
         """Oh trained from scratch on ``env``'s own D_T, whatever ``baseline.oh_full`` says."""
@@ -71,9 +71,7 @@ class BaselineChain:
         """Train oh_full from scratch (with ``oh_full: finetuned`` the chain provides it)."""
         if self.protocol.baseline.oh_full == "finetuned":
             return 0.0
-        return self._ensure(
-            self.oh_full_path(i, env), lambda: self.trainer.train(transitions, seed)
-        )
+        return self.ensure_scratch(env, transitions, seed)
 
     def ensure_scratch(self, env: str, transitions: Transitions, seed: int) -> float:
         """Oh from scratch on ``env`` (an unseen look's reference, evaluation.unseen_oh_full)."""

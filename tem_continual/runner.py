@@ -571,11 +571,18 @@ class ContinualRunner:
                     f"{path}: unreadable scores of the unseen looks ({exc}); remove it to redo"
                 ) from None
         full = self.protocol.evaluation.unseen_oh_full
+
+        @functools.cache
+        def source() -> tuple[TEM, Any]:  # loaded once, and only if a look needs a head
+            record = self.source_record()
+            model: TEM = self.store.load(record.env, record.tem_version)
+            return model, self.family.observations(self.protocol.source.name)
+
         out: dict[str, UnseenLook] = {}
         for k, env in enumerate(names):
             look = kept.get(env)
             if look is None:
-                look = self._unseen_look(k, env)
+                look = self._unseen_look(k, env, *source())
             if full and look.tem_to_oh_full is None:
                 look = self._with_scratch_reference(k, env, look)
             out[env] = look
@@ -583,12 +590,9 @@ class ContinualRunner:
                 _write_json(path, {n: to_json(v) for n, v in {**kept, **out}.items()})
         return out
 
-    def _unseen_look(self, k: int, env: str) -> UnseenLook:
+    def _unseen_look(self, k: int, env: str, source_model: TEM, source_obs: Any) -> UnseenLook:
         """Unseen look k's head (zero interaction) scored against copy-last and the source Oh."""
         ev, cfg = self.protocol.evaluation, self.protocol.adapt
-        source = self.source_record()
-        source_model: TEM = self.store.load(source.env, source.tem_version)
-        source_obs = self.family.observations(self.protocol.source.name)
         need = max(cfg.target_observations, cfg.transitions)
         transitions = self.family.transitions(env, count=need)
         adaptation = self.tem_trainer.adapt(

@@ -85,7 +85,7 @@ def unseen_over_looks(per_seed: list[dict[str, UnseenLook]]) -> dict[str, Spread
         add("tem_to_oh_unadapted", [u.tem_to_oh_unadapted for u in rows])
         add("below_oh_unadapted", [u.tem_to_oh_unadapted < 1 for u in rows])
         if full:
-            ratios = [float(u.tem_to_oh_full or 0.0) for u in rows]
+            ratios = [u.tem_to_oh_full for u in rows if u.tem_to_oh_full is not None]
             add("tem_to_oh_full", ratios)
             add("within_1.25_oh_full", [r <= 1.25 for r in ratios])
     return {name: Spread.of(values) for name, values in figures.items()}
