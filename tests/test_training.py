@@ -33,7 +33,7 @@ from tem_continual.training import (
     windows_from_transitions,
 )
 from tem_continual.training.baseline import multistep_loss
-from tem_continual.training.loop import SYNC_EVERY, only_trainable
+from tem_continual.training.loop import SYNC_EVERY, adam, only_trainable
 from tem_continual.training.phases import abstractor_loss, predictor_loss
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -135,6 +135,23 @@ def test_loop_minimises_a_quadratic_and_logs_every_step_and_epoch() -> None:
     )  # fmt: skip
     assert len(h.steps) == 40 and len(h.epochs) == 20 and h.samples == 200
     assert abs(float(p.detach())) < 1.0 and h.epochs[-1]["loss"] < h.epochs[0]["loss"]
+
+
+def test_adam_is_fused_on_cpu_and_takes_the_same_steps_as_the_reference_update() -> None:
+    """The loop's optimiser uses the fused kernel on CPU; its steps are Adam's (to rounding)."""
+    torch.manual_seed(0)
+    w = torch.randn(257, 33)
+    grads = [torch.randn(257, 33) for _ in range(5)]
+    fused, plain = torch.nn.Parameter(w.clone()), torch.nn.Parameter(w.clone())
+    opt = adam([fused], 1e-2)
+    ref = torch.optim.Adam([plain], lr=1e-2, foreach=False)
+    assert opt.defaults["fused"] is True
+    for g in grads:
+        fused.grad, plain.grad = g.clone(), g.clone()
+        opt.step()
+        ref.step()
+    assert not torch.equal(fused.detach(), w)
+    torch.testing.assert_close(fused.detach(), plain.detach(), rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

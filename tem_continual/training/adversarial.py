@@ -28,7 +28,7 @@ from tem_continual.protocol import AdaptConfig
 from tem_continual.seeds import generator as seeded_generator
 from tem_continual.seeds import seed_for, seed_torch
 from tem_continual.training.heads import ColourMappedHead, init_head
-from tem_continual.training.loop import Terms
+from tem_continual.training.loop import Terms, adam
 
 
 class PatchDiscriminator(nn.Module):
@@ -84,7 +84,7 @@ def adversarial_loss_fn(
         seed_torch(seed_for("adversarial_init", seed))
         d_x, d_y = PatchDiscriminator(), PatchDiscriminator()
     d_params = [*d_x.parameters(), *d_y.parameters()]
-    d_opt = torch.optim.Adam(d_params, lr=2e-4, betas=(0.5, 0.999))
+    d_opt = adam(d_params, 2e-4, betas=(0.5, 0.999))
     generator = seeded_generator(seed_for("adversarial_batches", seed))
 
     def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:

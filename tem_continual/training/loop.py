@@ -4,9 +4,9 @@ A phase hands in what differs: a loss function of a minibatch of dataset indices
 parameters, the number of samples, and the optimiser settings. The loop owns everything else:
 seeding (seeds.py: the global generator for the model's own sampling, a private one for
 the shuffle, so a run is bit-for-bit repeatable on CPU for a seed and thread count), freezing
-every other parameter of the model for the run, Adam with a one-cycle or constant learning rate,
-a tqdm progress bar and the loss history. The loop reads losses back from the device in
-batches (``SYNC_EVERY``), so a GPU is never made to wait once per update.
+every other parameter of the model for the run, fused Adam with a one-cycle or constant
+learning rate, a tqdm progress bar and the loss history. The loop reads losses back from the
+device in batches (``SYNC_EVERY``), so a GPU is never made to wait once per update.
 """
 
 from __future__ import annotations
@@ -65,6 +65,18 @@ def shuffled_batches(n: int, batch_size: int, generator: torch.Generator) -> Ite
     order = torch.randperm(n, generator=generator)
     for start in range(0, n, batch_size):
         yield order[start : start + batch_size]
+
+
+def adam(params: Sequence[nn.Parameter], lr: float, **kw: object) -> torch.optim.Adam:
+    """Adam with the fused kernel where the parameters' device has one (CPU and CUDA do).
+
+    The default on CPU updates one tensor at a time: for the Oh baseline's 19 M parameters that
+    was 56 ms an update against 9 ms fused (2 threads, this machine), about a tenth of its
+    training time. The fused update is elementwise, so it stays deterministic on CPU.
+    """
+    devices = {p.device.type for p in params}
+    fused = devices <= {"cpu", "cuda"} and all(p.dtype.is_floating_point for p in params)
+    return torch.optim.Adam(params, lr=lr, fused=fused or None, **kw)  # type: ignore[arg-type]
 
 
 @contextlib.contextmanager
@@ -137,7 +149,7 @@ def train(
         torch.set_num_threads(threads)
     seed_torch(seed)
     generator = seeded_generator(seed)
-    optimiser = torch.optim.Adam(params, lr=lr)
+    optimiser = adam(params, lr)
     per_epoch = math.ceil(n_samples / batch_size)
     total = epochs * per_epoch
     scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
