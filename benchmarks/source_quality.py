@@ -30,6 +30,13 @@ size (seed 0) and scores it on the same frames.
         --horizon 50 --dynamics markov,recurrent --context 1,4,16 --training teacher,own \\
         --transitions 5000,20000 --seeds 0,1,2 --out /root/tem-runs/core/source-quality
 
+``--score-train`` asks whether a cell that is no better than the mean image on the test
+trajectories fits the ones it was trained on: every kept cell (its saved predictor on its
+abstractor) is also scored on ``--test`` trajectories cut from the first exploring episodes of
+its own D_T (the same length and alignment), beside the VAE ceiling and the mean image there.
+Low error there and not on the test says generalisation (data); error as high there says fit
+(capacity, updates). Kept under ``train`` in ``rows.json``; nothing is retrained.
+
 Every finished cell is kept in ``rows.json`` under ``--out`` (with its predictor and each
 abstractor as safetensors), so a rerun resumes. Writes ``curves.png`` (MSE and PSNR per step,
 mean and a band of ± one std over seeds) and ``strip.png`` (k = 1..30 of the best cell) and
@@ -51,6 +58,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from tem_continual.atomic import write_atomic
+from tem_continual.data import episode_bounds
 from tem_continual.device import resolve_device
 from tem_continual.evaluation.metrics import (
     CopyLastFrame,
@@ -170,6 +178,104 @@ def reconstruction(model: TEM, frames: np.ndarray) -> dict[str, Any]:
     pred = to_uint8(recon).cpu().numpy().reshape(f.shape)
     scores = frame_scores(pred, f.numpy())
     return {name: [float(v) for v in s.view(n, k).mean(dim=0)] for name, s in scores.items()}
+
+
+def train_trajectories(data: Any, count: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` trajectories of ``length`` steps from the start of D_T's first exploring
+    episodes that long: frames (count, length + 1, S, S, 3) and actions (count, length)."""
+    frames, actions = [], []
+    for start, end in episode_bounds(data):
+        if end - start < length:
+            continue
+        stop = start + length
+        frames.append(torch.cat([data.obs[start:stop], data.next_obs[stop - 1 : stop]]).numpy())
+        actions.append(data.actions[start:stop].numpy())
+        if len(frames) == count:
+            return np.stack(frames), np.stack(actions)
+    raise SystemExit(f"--score-train: D_T has fewer than {count} episodes of {length} steps")
+
+
+def score_train(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> None:
+    """Score every kept cell on trajectories of its own training data (``--score-train``)."""
+    device = resolve_device(args.device)
+    family = EnvironmentFamily(p, cache_dir=Path(args.cache) if args.cache else None)
+    refs = rows.rows["references"]
+    longest = refs["align"]
+    length = refs["horizon"] + longest - 1
+    kept: dict[str, Any] = dict(rows.rows.get("train", {}))
+    cells = sorted(
+        (k, r) for k, r in rows.rows.items() if isinstance(r, dict) and r.get("kind") == "tem"
+    )
+    by_data: dict[tuple[int, int], list[tuple[str, Any]]] = {}
+    for key, row in cells:
+        if key not in kept and (out / "cells" / f"{key}.safetensors").exists():
+            by_data.setdefault((row["transitions"], row["seed"]), []).append((key, row))
+    for (n, seed), todo in sorted(by_data.items()):
+        data = family.transitions(p.source.name, n)
+        frames, actions = train_trajectories(data, refs["trajectories"], length)
+        base_f, base_a = aligned(frames, actions, 1, longest)
+        if "references" not in kept:
+            kept["references"] = {
+                "copy_last": curve_row(k_step_errors(CopyLastFrame(), base_f, base_a)),
+                "mean_image": curve_row(k_step_errors(MeanImage(data.obs), base_f, base_a)),
+            }
+        model, _ = abstractor(p, family, n, seed, out, args.phase1_images, device)
+        kept[f"T{n}-s{seed}-ceiling"] = reconstruction(model, base_f)
+        for key, row in todo:
+            cell = TEM.build(
+                dataclasses.replace(p.model, dynamics=row["dynamics"]), N_ACTIONS,
+                p.data.frame_size,
+            )  # fmt: skip
+            cell.head, cell.core.encoder, cell.core.decoder = (
+                model.head, model.core.encoder, model.core.decoder,
+            )  # fmt: skip
+            cell.core.predictor.load_state_dict(
+                load_file(str(out / "cells" / f"{key}.safetensors"))
+            )
+            cell.to(device).eval()
+            f_c, a_c = aligned(frames, actions, row["context"], longest)
+            scores = k_step_errors(cell, f_c, a_c, "pixel", context=row["context"])
+            kept[key] = {**curve_row(scores), "mean_mse": scores["mean_mse"]}
+            mean_image = float(np.mean(kept["references"]["mean_image"]["mse"]))
+            print(
+                f"{key}: train-trajectory mean MSE {scores['mean_mse']:.5f} "
+                f"({scores['mean_mse'] / mean_image:.3f} of the mean image there; test "
+                f"{row['mean_mse']:.5f})",
+                flush=True,
+            )
+            rows.add("train", kept)
+    rows.add("train", kept)
+
+
+def train_table(rows: dict[str, Any]) -> str:
+    """Test against training trajectories per configuration: mean K-step MSE / mean image."""
+    train = rows.get("train", {})
+    refs_train = train.get("references")
+    if not refs_train:
+        return ""
+    test_mean = float(np.mean(rows["references"]["mean_image"]["mse"]))
+    train_mean = float(np.mean(refs_train["mean_image"]["mse"]))
+    groups: dict[str, list[tuple[float, float]]] = {}
+    for key, row in rows.items():
+        if isinstance(row, dict) and row.get("kind") == "tem" and key in train:
+            groups.setdefault(config_of(row), []).append(
+                (row["mean_mse"] / test_mean, train[key]["mean_mse"] / train_mean)
+            )
+    ceilings = [np.mean(v["mse"]) / train_mean for k, v in train.items() if k.endswith("ceiling")]
+    lines = [
+        "| configuration | seeds | test: mean / mean image | training trajectories: the same |",
+        "|---|---|---|---|",
+        f"| VAE reconstruction (ceiling) | {len(ceilings)} | - | {_pm(ceilings)} |",
+    ]
+    for name, pairs in sorted(groups.items(), key=lambda kv: np.mean([b for _, b in kv[1]])):
+        test, fit = zip(*pairs, strict=True)
+        lines.append(f"| {name} | {len(pairs)} | {_pm(test)} | {_pm(fit)} |")
+    return "\n".join(lines)
+
+
+def _pm(values: Any) -> str:
+    v = np.asarray(values, dtype=float)
+    return f"{v.mean():.2f} ± {v.std(ddof=1):.2f}" if len(v) > 1 else f"{v.mean():.2f}"
 
 
 def run_cells(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> None:
@@ -477,6 +583,10 @@ def main() -> None:
     ap.add_argument("--cache", default=None, help="dataset cache folder")
     ap.add_argument("--out", default="/root/tem-runs/core/source-quality")
     ap.add_argument("--plot-only", action="store_true", help="tables and figures from rows.json")
+    ap.add_argument(
+        "--score-train", action="store_true",
+        help="also score every kept cell on trajectories of its own training data",
+    )  # fmt: skip
     args = ap.parse_args()
     for t in args.training:
         if t not in TRAININGS:
@@ -493,9 +603,13 @@ def main() -> None:
     start = time.perf_counter()
     if not args.plot_only:
         run_cells(args, p, out, rows)
+    if args.score_train and not args.plot_only:
+        score_train(args, p, out, rows)
     summary = summarise(rows.rows)
     refs = rows.rows["references"]
     print(table(summary, refs, rows.rows))
+    if rows.rows.get("train"):
+        print(train_table(rows.rows))
     plot(summary, refs, out / "curves.png")
     # the best among the configurations measured on the most seeds (a lucky single seed does
     # not win against a 3-seed mean)

@@ -565,3 +565,35 @@ def test_source_training_benchmark_puts_the_trivial_predictors_beside_tem(tmp_pa
     assert strip.stat().st_size > 0
     bad = subprocess.run([*cmd, "--history", "0"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "--history must be >= 1" in bad.stderr
+
+
+def test_training_trajectories_for_the_fit_check_are_cut_from_whole_episodes() -> None:
+    """benchmarks/source_quality.py --score-train scores a cell on the starts of its D_T's own
+    exploring episodes: each cut is consecutive frames of one episode, none crosses a spawn."""
+    import importlib.util
+
+    from tem_continual.data.datasets import Transitions
+
+    root = Path(__file__).parents[1]
+    spec = importlib.util.spec_from_file_location("sq", root / "benchmarks" / "source_quality.py")
+    assert spec is not None and spec.loader is not None
+    sq = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sq)
+    # three episodes of 5, 8 and 7 transitions; frame value = its index along the D_T's frames
+    lengths, frames, actions = [5, 8, 7], [], []
+    value = 0
+    for n in lengths:
+        frames.append(torch.arange(value, value + n + 1))
+        actions.append(torch.arange(value, value + n) % 3)
+        value += n + 1
+    obs = torch.cat([f[:-1] for f in frames]).to(torch.uint8)
+    nxt = torch.cat([f[1:] for f in frames]).to(torch.uint8)
+    image = lambda v: v.view(-1, 1, 1, 1).expand(-1, 2, 2, 3).contiguous()  # noqa: E731
+    data = Transitions(image(obs), torch.cat(actions), image(nxt), torch.zeros(len(obs), 3))
+    got_frames, got_actions = sq.train_trajectories(data, 2, 6)
+    assert got_frames.shape == (2, 7, 2, 2, 3) and got_actions.shape == (2, 6)
+    # the 5-step episode is too short; the cuts are the starts of the other two
+    assert got_frames[:, :, 0, 0, 0].tolist() == [list(range(6, 13)), list(range(15, 22))]
+    assert got_actions.tolist() == [[v % 3 for v in range(6, 12)], [v % 3 for v in range(15, 21)]]
+    with pytest.raises(SystemExit, match="fewer than 3 episodes of 6 steps"):
+        sq.train_trajectories(data, 3, 6)
