@@ -30,6 +30,9 @@ size (seed 0) and scores it on the same frames.
         --horizon 50 --dynamics markov,recurrent --context 1,4,16 --training teacher,own \\
         --transitions 5000,20000 --seeds 0,1,2 --out /root/tem-runs/core/source-quality
 
+``--fit-cuts N`` trains phase II on those N cuts only (can the predictor fit them at all?),
+``--width W`` sets the predictor's hidden and factor widths (a probe of capacity).
+
 ``--score-train`` asks whether a cell that is no better than the mean image on the test
 trajectories fits the ones it was trained on: every kept cell (its saved predictor on its
 abstractor) is also scored on ``--test`` trajectories cut from the first exploring episodes of
@@ -59,6 +62,7 @@ from safetensors.torch import load_file, save_file
 
 from tem_continual.atomic import write_atomic
 from tem_continual.data import episode_bounds
+from tem_continual.data.datasets import Transitions
 from tem_continual.device import resolve_device
 from tem_continual.evaluation.metrics import (
     CopyLastFrame,
@@ -195,6 +199,23 @@ def train_trajectories(data: Any, count: int, length: int) -> tuple[np.ndarray, 
     raise SystemExit(f"--score-train: D_T has fewer than {count} episodes of {length} steps")
 
 
+def train_cuts(data: Any, count: int, length: int) -> Transitions:
+    """The transitions of :func:`train_trajectories`'s cuts, as a D_T of their own."""
+    spans = [(s, s + length) for s, e in episode_bounds(data) if e - s >= length][:count]
+    if len(spans) < count:
+        raise SystemExit(f"--fit-cuts: D_T has fewer than {count} episodes of {length} steps")
+    idx = torch.cat([torch.arange(s, e) for s, e in spans])
+    return Transitions(
+        data.obs[idx], data.actions[idx], data.next_obs[idx], data.poses[idx], dict(data.meta)
+    )
+
+
+def cell_config(p: Protocol, dynamics: str, width: int):
+    """The protocol's model with ``dynamics`` and, if ``width``, that predictor width."""
+    widths = {"predictor_hidden": width, "predictor_factors": width} if width else {}
+    return dataclasses.replace(p.model, dynamics=dynamics, **widths)
+
+
 def score_train(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> None:
     """Score every kept cell on trajectories of its own training data (``--score-train``)."""
     device = resolve_device(args.device)
@@ -222,10 +243,8 @@ def score_train(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) ->
         model, _ = abstractor(p, family, n, seed, out, args.phase1_images, device)
         kept[f"T{n}-s{seed}-ceiling"] = reconstruction(model, base_f)
         for key, row in todo:
-            cell = TEM.build(
-                dataclasses.replace(p.model, dynamics=row["dynamics"]), N_ACTIONS,
-                p.data.frame_size,
-            )  # fmt: skip
+            cell = TEM.build(cell_config(p, row["dynamics"], args.width), N_ACTIONS,
+                             p.data.frame_size)  # fmt: skip
             cell.head, cell.core.encoder, cell.core.decoder = (
                 model.head, model.core.encoder, model.core.decoder,
             )  # fmt: skip
@@ -302,9 +321,10 @@ def run_cells(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> N
     kept = rows.rows.get("settings")
     if kept is None:  # rows kept before settings were recorded are taken as made with these
         rows.add("settings", settings)
-    elif kept != settings:
-        diff = ", ".join(f"--{k.replace('_', '-')} {kept.get(k)}" for k in SETTINGS
-                         if kept.get(k) != settings[k])  # fmt: skip
+    # a setting added later is taken at its default in rows kept before it existed
+    differ = [k for k in SETTINGS if kept is not None and kept.get(k, LATER.get(k)) != settings[k]]
+    if differ:
+        diff = ", ".join(f"--{k.replace('_', '-')} {kept.get(k, LATER.get(k))}" for k in differ)
         raise SystemExit(
             f"{rows.path}: kept rows were made with {diff}; use those or another --out"
         )
@@ -335,11 +355,13 @@ def run_cells(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> N
             if not todo:
                 continue
             data = family.transitions(p.source.name, n)
+            if args.fit_cuts:  # phase II on the cuts --score-train scores: can it fit them?
+                data = train_cuts(data, args.fit_cuts, refs["horizon"] + longest - 1)
             pool = phase2_windows(data, phase2_config(p, "own", args)).pool
             latents = encode_frames(model, pool)
             for dyn, c, tr in todo:
                 key = f"T{n}-s{seed}-{dyn}-c{c}-{tr}"
-                cfg = dataclasses.replace(p.model, dynamics=dyn)
+                cfg = cell_config(p, dyn, args.width)
                 seed_torch(seed)
                 cell = TEM.build(cfg, N_ACTIONS, p.data.frame_size)
                 cell.head, cell.core.encoder, cell.core.decoder = (
@@ -378,9 +400,10 @@ def run_cells(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> N
                     str(cells / f"{key}.safetensors"),
                 )  # fmt: skip
                 rows.add(key, row)
+                k10 = min(10, len(row["mse"])) - 1
                 print(
-                    f"{key}: mean MSE {row['mean_mse']:.5f}, k=10 {row['mse'][9]:.5f} "
-                    f"({row['psnr'][9]:.2f} dB), /mean image {np.mean(row['to_mean_image']):.3f},"
+                    f"{key}: mean MSE {row['mean_mse']:.5f}, k={k10 + 1} {row['mse'][k10]:.5f} "
+                    f"({row['psnr'][k10]:.2f} dB), /mean image {np.mean(row['to_mean_image']):.3f},"
                     f" train {train_s:.0f} s",
                     flush=True,
                 )
@@ -411,8 +434,10 @@ def run_cells(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> N
 #: the settings every kept row of an --out shares (rows are keyed by data, seed and cell only)
 SETTINGS = (
     "horizon", "test", "unroll", "unroll_max", "noise", "updates", "batch", "phase1_images",
-    "beta",
+    "beta", "width", "fit_cuts",
 )  # fmt: skip
+#: settings added after rows were first kept, with the value those rows were made with
+LATER = {"width": 0, "fit_cuts": 0}
 
 
 def config_of(row: dict[str, Any]) -> str:
@@ -574,6 +599,14 @@ def main() -> None:
     ap.add_argument("--noise", type=float, default=0.05, help="std on the context latents")
     ap.add_argument("--updates", type=int, default=600, help="phase II updates per cell")
     ap.add_argument("--batch", type=int, default=64, help="phase II batch size")
+    ap.add_argument(
+        "--width", type=int, default=0,
+        help="predictor hidden and factor width (0: the protocol's)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--fit-cuts", type=int, default=0,
+        help="train phase II on only the first N episode cuts --score-train scores (0: all D_T)",
+    )  # fmt: skip
     ap.add_argument("--phase1-images", type=int, default=30000, help="phase I images seen")
     ap.add_argument(
         "--beta", type=float, default=0.0, help="weight of L_raw (0: latent loss only, fast)"
