@@ -555,8 +555,9 @@ class ContinualRunner:
         exist (the from-scratch Oh models under ``<out>/baseline/``), so a rerun scores only what
         is missing: a look not scored yet, or the from-scratch reference of a kept look.
 
-        The looks run here in sequence whatever the executor (with ``unseen_oh_full`` at paper
-        scale that is one Oh training per look: about an hour each on one core)."""
+        The from-scratch Oh models are independent pieces (:meth:`unseen_reference`), so an
+        executor that runs pieces elsewhere trains them in parallel (at paper scale each is
+        about an hour of one core); the heads and the scoring run here, look after look."""
         names = self.family.unseen_names
         if not names:
             return {}
@@ -578,6 +579,14 @@ class ContinualRunner:
             model: TEM = self.store.load(record.env, record.tem_version)
             return model, self.family.observations(self.protocol.source.name)
 
+        if full:
+            todo = [
+                k
+                for k, env in enumerate(names)
+                if (kept.get(env) is None or kept[env].tem_to_oh_full is None)
+                and not self.baselines.scratch_path(env).exists()
+            ]
+            self._each(self.unseen_reference, todo)
         out: dict[str, UnseenLook] = {}
         for k, env in enumerate(names):
             look = kept.get(env)
@@ -621,8 +630,7 @@ class ContinualRunner:
         """``look`` with Oh trained from scratch on the look's own D_T beside it; TEM's and the
         other references' scores are kept as they are."""
         ev = self.protocol.evaluation
-        seed = self._seed("oh_full", step=len(self.family.names) + k)
-        self.baselines.ensure_scratch(env, self.family.transitions(env), seed)
+        self.unseen_reference(k)
         test = self.family.test(env)
         curve = score(
             self.baselines.scratch(env), test.frames, test.actions, context=ev.context
@@ -634,6 +642,14 @@ class ContinualRunner:
             mean_kstep={**look.mean_kstep, "oh_full": mean},
             tem_to_oh_full=look.mean_kstep["tem"] / max(mean, 1e-12),
         )
+
+    def unseen_reference(self, k: int) -> float:
+        """Unseen look k's Oh model trained from scratch on its own D_T, kept under
+        ``<out>/baseline/`` (a piece: nothing else depends on another look's); returns the
+        seconds spent, 0.0 when it was kept."""
+        env = self.family.unseen_names[k]
+        seed = self._seed("oh_full", step=len(self.family.names) + k)
+        return self.baselines.ensure_scratch(env, self.family.transitions(env), seed)
 
     # Re-testing ---------------------------------------------------------------------------
     def retest_step(self, i: int, steps: dict[int, StepRecord]) -> StepRecord:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -18,8 +19,8 @@ pytestmark = pytest.mark.slow
 TINY = Path(__file__).parent / "protocols" / "tiny_run.yaml"
 
 
-def _run(root: Path, executor, progress: bool = False) -> tuple[dict, HeadStore]:
-    p = load_protocol(TINY)
+def _run(root: Path, executor, progress: bool = False, p=None) -> tuple[dict, HeadStore]:
+    p = p or load_protocol(TINY)
     store = HeadStore(root / "store", create=True)
     context = RunContext(p, str((root / "store").resolve()), None, str(root / "out"), progress)
     runner = ContinualRunner(
@@ -42,10 +43,17 @@ def test_a_ray_run_writes_the_report_of_a_serial_run(tmp_path: Path) -> None:
     pytest.importorskip("ray")
     # Serial pieces pinned to one thread, as each Ray task is: kernels may sum in another
     # order with another thread count, and the claim here is bit-identity.
-    serial, serial_store = _run(tmp_path / "serial", SerialExecutor(pin_threads=True))
+    p = load_protocol(TINY)  # with an unseen look and its from-scratch Oh reference
+    p = p.with_changes(
+        evaluation=dataclasses.replace(p.evaluation, unseen_looks=1, unseen_oh_full=True)
+    )
+    serial, serial_store = _run(tmp_path / "serial", SerialExecutor(pin_threads=True), p=p)
     with RayExecutor(workers=2, progress=False) as ray_executor:
-        through_ray, ray_store = _run(tmp_path / "ray", ray_executor, progress=True)
+        through_ray, ray_store = _run(tmp_path / "ray", ray_executor, progress=True, p=p)
     assert through_ray == serial
+    assert through_ray["unseen"]["unseen00"]["tem_to_oh_full"] > 0
+    log = (tmp_path / "ray" / "out" / "tasks" / "unseen_reference-0.log").read_text()
+    assert "--- unseen_reference-0: done" in log and "oh 1-step" in log
     # each task drew its progress into a log of its own (a task has no terminal)
     log = (tmp_path / "ray" / "out" / "tasks" / "adapt_target-1.log").read_text()
     assert log.startswith("--- adapt_target-1: host ") and "--- adapt_target-1: done" in log
