@@ -20,6 +20,7 @@ from tem_continual.models import checkpoint
 from tem_continual.models.oh import OhModel
 from tem_continual.protocol import Protocol
 from tem_continual.trainers import OhTrainer
+from tem_continual.training.resume import resumable
 
 
 class BaselineChain:
@@ -71,11 +72,12 @@ class BaselineChain:
         """Train oh_full from scratch (with ``oh_full: finetuned`` the chain provides it)."""
         if self.protocol.baseline.oh_full == "finetuned":
             return 0.0
-        return self.ensure_scratch(env, transitions, seed)
+        return self.ensure_scratch(env, lambda: transitions, seed)
 
-    def ensure_scratch(self, env: str, transitions: Transitions, seed: int) -> float:
-        """Oh from scratch on ``env`` (an unseen look's reference, evaluation.unseen_oh_full)."""
-        return self._ensure(self.scratch_path(env), lambda: self.trainer.train(transitions, seed))
+    def ensure_scratch(self, env: str, transitions: Callable[[], Transitions], seed: int) -> float:
+        """Oh from scratch on ``env`` (an unseen look's reference, evaluation.unseen_oh_full);
+        ``transitions`` is called only when the model is not kept yet (it may collect)."""
+        return self._ensure(self.scratch_path(env), lambda: self.trainer.train(transitions(), seed))
 
     def scratch(self, env: str) -> OhModel:
         return checkpoint.load(self.scratch_path(env), OhModel)
@@ -85,7 +87,8 @@ class BaselineChain:
         if path.exists():
             return 0.0
         t = time.perf_counter()
-        model = train()
+        with resumable(path.parent / f".{path.stem}.resume"):  # a kill loses one epoch at most
+            model = train()
         seconds = round(time.perf_counter() - t, 3)
         checkpoint.save(model, path)
         return seconds

@@ -9,8 +9,10 @@
     fine-tuned on each target's D_T, re-tested on every previous environment after each step
 
 Once the source is learnt, the targets' heads depend on the source only, so the runner adapts
-them as independent pieces (and the oh_full references, and the re-tests of every step); only
-the baseline's fine-tuning chain runs in order. Each finished step is written to
+them as independent pieces (and the oh_full references, the re-tests of every step and the
+unseen looks' from-scratch references); only the baseline's fine-tuning chain runs in order.
+Every model trained here keeps epoch checkpoints while it trains (``training/resume.py``), so
+a kill loses at most an epoch of it. Each finished step is written to
 ``<out>/steps/step-<i>.json`` (a :class:`StepRecord`, atomically) and the baseline's weights to
 ``<out>/baseline/`` (:class:`BaselineChain`); a rerun of the same protocol skips finished steps,
 and heads already stored by this run are found by their recorded ``run_key`` instead of being
@@ -58,6 +60,7 @@ from tem_continual.protocol import Protocol
 from tem_continual.seeds import seed_for
 from tem_continual.trainers import LOOK_FRAMES, OhTrainer, TEMTrainer
 from tem_continual.training.adapt import resolve
+from tem_continual.training.resume import resumable
 from tem_continual.typed import JsonObject, to_mapping
 
 RUN_SECTIONS = (
@@ -197,7 +200,8 @@ class RunContext:
 
 
 def run_piece(context: RunContext, piece: str, args: tuple[Any, ...], item: int) -> Any:
-    """One independent piece of a run (``adapt_target``, ``retest_step``) in this process,
+    """One independent piece of a run (``adapt_target``, ``retest_step``,
+    ``unseen_reference``) in this process,
     its progress in ``<out>/tasks/<piece>-<item>.log``."""
     with task_log(context.out, f"{piece}-{item}", context.progress) as progress:
         runner = context.runner(progress)
@@ -223,8 +227,9 @@ class ContinualRunner:
     """Algorithm 2 over ``protocol.sequence``, with its collaborators handed in.
 
     ``executor`` (executor.py) runs the independent pieces: the targets' heads (with their
-    oh_full references) and the re-tests. Serial executors call this runner's own methods; any
-    other rebuilds a runner from ``context`` in each task, so it needs one.
+    oh_full references), the re-tests and the unseen looks' from-scratch references. Serial
+    executors call this runner's own methods; any other rebuilds a runner from ``context`` in
+    each task, so it needs one.
     """
 
     def __init__(
@@ -412,7 +417,8 @@ class ContinualRunner:
             if looks is not None and not self.protocol.model.look_dim:
                 # one shared head under randomisation: phase I sees every look's frames
                 obs = looks.flatten(0, 1)
-            model = self.tem_trainer.train_source(obs, transitions, looks)
+            with resumable(self.out / "resume" / "tem-source"):  # a kill loses an epoch at most
+                model = self.tem_trainer.train_source(obs, transitions, looks)
             seconds["tem_source"] = round(time.perf_counter() - t, 3)
             core_id = self.store.save_core(model, key=key, tags=self.core_provenance())
             version = self.store.save_head(
@@ -649,7 +655,7 @@ class ContinualRunner:
         seconds spent, 0.0 when it was kept."""
         env = self.family.unseen_names[k]
         seed = self._seed("oh_full", step=len(self.family.names) + k)
-        return self.baselines.ensure_scratch(env, self.family.transitions(env), seed)
+        return self.baselines.ensure_scratch(env, lambda: self.family.transitions(env), seed)
 
     # Re-testing ---------------------------------------------------------------------------
     def retest_step(self, i: int, steps: dict[int, StepRecord]) -> StepRecord:

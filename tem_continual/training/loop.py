@@ -24,6 +24,7 @@ from tqdm import tqdm
 from tem_continual.errors import TemContinualError
 from tem_continual.seeds import generator as seeded_generator
 from tem_continual.seeds import seed_torch
+from tem_continual.training import resume
 from tem_continual.typed import JsonObject
 
 Terms = dict[str, float | torch.Tensor]
@@ -68,14 +69,16 @@ def shuffled_batches(n: int, batch_size: int, generator: torch.Generator) -> Ite
 
 
 def adam(params: Sequence[nn.Parameter], lr: float, **kw: object) -> torch.optim.Adam:
-    """Adam with the fused kernel where the parameters' device has one (CPU and CUDA do).
+    """Adam with the fused kernel for parameters on CPU or CUDA (the devices checked here).
 
     The default on CPU updates one tensor at a time: for the Oh baseline's 19 M parameters that
     was 56 ms an update against 9 ms fused (2 threads, this machine), about a tenth of its
     training time. The fused update is elementwise, so it stays deterministic on CPU.
     """
+    params = list(params)
     devices = {p.device.type for p in params}
     fused = devices <= {"cpu", "cuda"} and all(p.dtype.is_floating_point for p in params)
+    # None, not False, where not fused: False would also rule out torch's foreach default
     return torch.optim.Adam(params, lr=lr, fused=fused or None, **kw)  # type: ignore[arg-type]
 
 
@@ -159,11 +162,26 @@ def train(
         )
     elif schedule not in ("onecycle", "constant"):
         raise TemContinualError(f"{desc}: unknown schedule {schedule!r}")
-    bar = tqdm(total=total, desc=desc, disable=not progress, leave=False, dynamic_ncols=True)
+    checkpoint = resume.for_call(
+        desc,
+        {"desc": desc, "samples": n_samples, "epochs": epochs, "batch_size": batch_size,
+         "lr": lr, "schedule": schedule, "seed": seed, "grad_clip": grad_clip,
+         "shapes": [list(p.shape) for p in params]},
+    )  # fmt: skip
     start = time.perf_counter()
-    updates = 0
+    updates, first = 0, 0
     with only_trainable(model, params), channels_last(model):
-        for _ in range(epochs):
+        restored = checkpoint and checkpoint.restore(params, optimiser, scheduler, generator)
+        if restored:
+            first, updates = restored.epochs, restored.updates
+            history.steps, history.epochs = restored.steps, restored.epoch_terms
+            history.samples = restored.samples
+            start -= restored.seconds
+        bar = tqdm(
+            total=total, initial=first * per_epoch, desc=desc, disable=not progress,
+            leave=False, dynamic_ncols=True,
+        )  # fmt: skip
+        for epoch in range(first, epochs):
             sums: dict[str, float] = {}
             count = 0
             pending: list[tuple[torch.Tensor, Terms, int]] = []
@@ -189,6 +207,13 @@ def train(
                 updates += len(pending)
             history.epochs.append({k: v / count for k, v in sums.items()})
             history.samples += count
+            if checkpoint is not None:
+                done = resume.Restored(
+                    epochs=epoch + 1, updates=updates, steps=history.steps,
+                    epoch_terms=history.epochs, samples=history.samples,
+                    seconds=time.perf_counter() - start,
+                )  # fmt: skip
+                checkpoint.save(params, optimiser, scheduler, generator, done)
     history.seconds = time.perf_counter() - start
     bar.close()
     return history
