@@ -210,7 +210,7 @@ def train_cuts(data: Any, count: int, length: int) -> Transitions:
     )
 
 
-def cell_config(p: Protocol, dynamics: str, width: int):
+def cell_config(p: Protocol, dynamics: str, width: int) -> Any:
     """The protocol's model with ``dynamics`` and, if ``width``, that predictor width."""
     widths = {"predictor_hidden": width, "predictor_factors": width} if width else {}
     return dataclasses.replace(p.model, dynamics=dynamics, **widths)
@@ -232,6 +232,11 @@ def score_train(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) ->
         if key not in kept and (out / "cells" / f"{key}.safetensors").exists():
             by_data.setdefault((row["transitions"], row["seed"]), []).append((key, row))
     for (n, seed), todo in sorted(by_data.items()):
+        if not (out / "abstractors" / f"T{n}-s{seed}.safetensors").exists():
+            raise SystemExit(
+                f"--score-train: {out}/abstractors/T{n}-s{seed}.safetensors is missing, so the "
+                "cells kept for it cannot be scored on the abstractor they were trained with"
+            )
         data = family.transitions(p.source.name, n)
         frames, actions = train_trajectories(data, refs["trajectories"], length)
         base_f, base_a = aligned(frames, actions, 1, longest)
@@ -561,7 +566,7 @@ def strip(args, p: Protocol, out: Path, best: dict[str, Any]) -> None:
     device = resolve_device(args.device)
     family = EnvironmentFamily(p, cache_dir=Path(args.cache) if args.cache else None)
     base, _ = abstractor(p, family, n, seed, out, args.phase1_images, device)
-    cell = TEM.build(dataclasses.replace(p.model, dynamics=row["dynamics"]), N_ACTIONS,
+    cell = TEM.build(cell_config(p, row["dynamics"], args.width), N_ACTIONS,
                      p.data.frame_size)  # fmt: skip
     cell.head, cell.core.encoder, cell.core.decoder = (
         base.head, base.core.encoder, base.core.decoder,
@@ -618,7 +623,8 @@ def main() -> None:
     ap.add_argument("--plot-only", action="store_true", help="tables and figures from rows.json")
     ap.add_argument(
         "--score-train", action="store_true",
-        help="also score every kept cell on trajectories of its own training data",
+        help="also score every kept cell on trajectories of its own training data (cells of "
+        "the grid given that are not kept yet are trained first)",
     )  # fmt: skip
     args = ap.parse_args()
     for t in args.training:
@@ -628,6 +634,13 @@ def main() -> None:
         ap.error("--dynamics, --context and --seeds need at least one value each")
     if max(args.context) > args.align:
         ap.error(f"--context {max(args.context)} is longer than --align {args.align}")
+    if args.width < 0 or args.fit_cuts < 0:
+        ap.error("--width and --fit-cuts take 0 (the default) or a positive number")
+    if args.fit_cuts and args.fit_cuts != args.test:
+        ap.error(f"--fit-cuts {args.fit_cuts}: --score-train scores --test ({args.test}) cuts, "
+                 "so train on as many (--fit-cuts equal to --test)")  # fmt: skip
+    if args.score_train and args.plot_only:
+        ap.error("--score-train scores kept cells; --plot-only only draws: choose one")
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
