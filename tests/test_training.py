@@ -597,3 +597,37 @@ def test_training_trajectories_for_the_fit_check_are_cut_from_whole_episodes() -
     assert got_actions.tolist() == [[v % 3 for v in range(6, 12)], [v % 3 for v in range(15, 21)]]
     with pytest.raises(SystemExit, match="fewer than 3 episodes of 6 steps"):
         sq.train_trajectories(data, 3, 6)
+
+
+@pytest.mark.slow
+def test_the_pose_oracle_benchmark_scores_true_poses_through_the_ablations_abstractor(
+    tmp_path: Path,
+) -> None:
+    """benchmarks/pose_oracle.py on source_quality.py's abstractor: a JSON line whose ratios
+    are its MSE over the mean image's, on the test frames and on D_T's cuts."""
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).parents[1]
+    tiny = str(root / "tests" / "protocols" / "tiny_run.yaml")
+    grid = ["--horizon", "4", "--test", "2", "--align", "2", "--transitions", "64"]
+    made = subprocess.run(
+        [sys.executable, str(root / "benchmarks" / "source_quality.py"), tiny, *grid,
+         "--seeds", "0", "--dynamics", "markov", "--context", "1", "--training", "own",
+         "--unroll", "2", "--updates", "2", "--phase1-images", "64", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=300, cwd=root,
+    )  # fmt: skip
+    assert made.returncode == 0, made.stderr[-2000:]
+    cmd = [sys.executable, str(root / "benchmarks" / "pose_oracle.py"), tiny, *grid]
+    cmd += ["--abstractors", str(tmp_path / "abstractors"), "--updates", "20", "--width", "16"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    line = json.loads(done.stdout.strip().splitlines()[-1])
+    (row,) = line["rows"]
+    assert row["test_over_mean_image"] == pytest.approx(
+        row["test_mean_mse"] / line["mean_image_mse"]["test"]
+    )
+    assert row["cuts_mean_mse"] > 0 and row["ceiling_over_mean_image"] > 0
+    missing = subprocess.run([*cmd, "--seeds", "3"], capture_output=True, text=True, timeout=300)
+    assert missing.returncode != 0 and "T64-s3.safetensors: no abstractor" in missing.stderr
