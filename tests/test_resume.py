@@ -133,3 +133,44 @@ def test_a_training_process_killed_mid_run_resumes_to_the_same_weights(tmp_path:
     assert clean.returncode == 0
     a, b = load_file(str(killed_out)), load_file(str(clean_out))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_phase_two_with_a_growing_unroll_resumes_on_its_schedule(tmp_path: Path) -> None:
+    """The unroll length follows the loop's update count, so a run resumed mid-schedule goes on
+    at the length the interrupted one had reached, and ends where an uninterrupted one does."""
+    from test_training import SIZE, TINY_TEM, episodes
+
+    from tem_continual.models import TEM
+    from tem_continual.protocol import ModelConfig, Phase2Config
+    from tem_continual.training.phases import train_phase2
+
+    cfg = Phase2Config(epochs=4, batch_size=16, lr=3e-3, unroll=1, unroll_max=4)
+    arch = ModelConfig(**{**TINY_TEM.__dict__, "dynamics": "recurrent", "state_dim": 16})
+    data = episodes()
+
+    def fresh() -> TEM:
+        torch.manual_seed(0)
+        return TEM.build(arch, 3, SIZE)
+
+    clean = fresh()
+    train_phase2(clean, data, cfg, progress=False)
+    folder = tmp_path / "resume"
+    net = fresh()
+    calls = {"n": 0}
+    step = net.core.predictor.step
+
+    def dying(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > 60:  # inside epoch 2 (about 5 updates of 1-2 steps an epoch)
+            raise KeyboardInterrupt
+        return step(*args, **kwargs)
+
+    net.core.predictor.step = dying
+    with pytest.raises(KeyboardInterrupt), resumable(folder):
+        train_phase2(net, data, cfg, progress=False)
+    assert any(folder.iterdir())
+    net = fresh()
+    with resumable(folder):
+        train_phase2(net, data, cfg, progress=False)
+    for a, b in zip(clean.parameters(), net.parameters(), strict=True):
+        assert torch.equal(a, b)

@@ -12,6 +12,7 @@ device in batches (``SYNC_EVERY``), so a GPU is never made to wait once per upda
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -31,6 +32,18 @@ Terms = dict[str, float | torch.Tensor]
 """Named terms of a loss for logging: floats, or detached 0-d tensors on the model's device."""
 LossFn = Callable[[torch.Tensor], tuple[torch.Tensor, Terms]]
 """Maps a minibatch of sample indices (B,) to (scalar loss, named terms for logging)."""
+
+_UPDATE: contextvars.ContextVar[int] = contextvars.ContextVar("update", default=0)
+
+
+def current_update() -> int:
+    """The index of the update the running :func:`train` call is computing (0 outside one).
+
+    A loss whose shape changes over training (phase II's growing unroll) reads it here rather
+    than counting its own calls, so a run resumed from an epoch checkpoint goes on where the
+    interrupted one was."""
+    return _UPDATE.get()
+
 
 #: Losses and terms are read back from the device once per this many updates, not every update:
 #: on a GPU each read waits for the queued kernels, which would starve it of work.
@@ -186,7 +199,11 @@ def train(
             count = 0
             pending: list[tuple[torch.Tensor, Terms, int]] = []
             for idx in shuffled_batches(n_samples, batch_size, generator):
-                loss, terms = loss_fn(idx)
+                token = _UPDATE.set(updates + len(pending))
+                try:
+                    loss, terms = loss_fn(idx)
+                finally:
+                    _UPDATE.reset(token)
                 optimiser.zero_grad(set_to_none=True)
                 loss.backward()
                 if grad_clip is not None:

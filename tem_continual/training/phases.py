@@ -36,7 +36,7 @@ from tem_continual.models.abstractor import kl_to_standard_normal, reconstructio
 from tem_continual.models.base import quantize, to_float
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Phase1Config, Phase2Config
-from tem_continual.training.loop import History, LossFn, Terms, train
+from tem_continual.training.loop import History, LossFn, Terms, current_update, train
 from tem_continual.training.windows import Windows, as_tensor, as_windows
 
 
@@ -180,11 +180,9 @@ def phase2_loss_fn(
         )
     device = latents.device
     length = unroll_schedule(cfg, total_updates)
-    updates = [0]
 
     def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
-        k = length(updates[0])
-        updates[0] += 1
+        k = length(current_update())  # the loop's count, so a resumed run keeps the schedule
         raw_steps = sorted({1, k})
         w = windows.index[idx][:, : c + k]
         a = windows.actions[idx].to(device)
