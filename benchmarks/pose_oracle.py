@@ -39,10 +39,11 @@ import source_quality as sq
 
 from tem_continual.evaluation.metrics import MeanImage, frame_scores, k_step_errors
 from tem_continual.family import EnvironmentFamily
-from tem_continual.models.base import to_float, to_uint8
+from tem_continual.models.base import to_uint8
 from tem_continual.protocol import load_protocol
 from tem_continual.seeds import seed_torch
 from tem_continual.training.loop import train
+from tem_continual.training.phases import encode_frames
 
 
 class PoseFeatures(nn.Module):
@@ -97,13 +98,6 @@ def scores_on(pred: np.ndarray, truth: np.ndarray) -> dict[str, Any]:
     return out
 
 
-@torch.no_grad()
-def encode_means(model: Any, frames: torch.Tensor) -> torch.Tensor:
-    return torch.cat(
-        [model.encode(to_float(frames[i : i + 256])) for i in range(0, len(frames), 256)]
-    )
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("protocol")
@@ -155,7 +149,7 @@ def main() -> None:
         model, _ = sq.abstractor(  # loads the kept file (images=0: it never trains here)
             p, family, args.transitions, seed, path.parent.parent, 0, torch.device("cpu")
         )
-        target = encode_means(model, data.obs)
+        target = encode_frames(model, data.obs)  # posterior means, as phase II's latents
         pose = data.poses.to(torch.float32)
         seed_torch(seed)
         features = PoseFeatures(pose[:, :2].min(0).values, pose[:, :2].max(0).values,

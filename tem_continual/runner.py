@@ -55,6 +55,7 @@ from tem_continual.evaluation.report import build_report, save_png, write_report
 from tem_continual.executor import task_log
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models.base import to_float
+from tem_continual.models.oh import OhModel
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Protocol
 from tem_continual.seeds import seed_for
@@ -580,10 +581,11 @@ class ContinualRunner:
         full = self.protocol.evaluation.unseen_oh_full
 
         @functools.cache
-        def source() -> tuple[TEM, Any]:  # loaded once, and only if a look needs a head
+        def source() -> tuple[TEM, Any, OhModel]:  # loaded once, and only if a look needs one
             record = self.source_record()
             model: TEM = self.store.load(record.env, record.tem_version)
-            return model, self.family.observations(self.protocol.source.name)
+            obs = self.family.observations(self.protocol.source.name)
+            return model, obs, self.baselines.source()
 
         if full:
             todo = [
@@ -605,7 +607,9 @@ class ContinualRunner:
                 _write_json(path, {n: to_json(v) for n, v in {**kept, **out}.items()})
         return out
 
-    def _unseen_look(self, k: int, env: str, source_model: TEM, source_obs: Any) -> UnseenLook:
+    def _unseen_look(
+        self, k: int, env: str, source_model: TEM, source_obs: Any, source_oh: OhModel
+    ) -> UnseenLook:
         """Unseen look k's head (zero interaction) scored against copy-last and the source Oh."""
         ev, cfg = self.protocol.evaluation, self.protocol.adapt
         need = max(cfg.target_observations, cfg.transitions)
@@ -618,9 +622,7 @@ class ContinualRunner:
         curves = {
             "tem": score(model, test.frames, test.actions, ev.unroll, ev.context).kstep,
             "copy_last": score_copy_last(test.frames, test.actions, ev.context).kstep,
-            "oh_unadapted": score(
-                self.baselines.source(), test.frames, test.actions, context=ev.context
-            ).kstep,
+            "oh_unadapted": score(source_oh, test.frames, test.actions, context=ev.context).kstep,
         }
         mean = {name: float(np.mean(c)) for name, c in curves.items()}
         return UnseenLook(
