@@ -6,7 +6,9 @@ data size (``--phase1-images``), and every frame of D_T is encoded once; each dy
 trains a fresh predictor on those cached latents (phase II, ``--updates`` updates whatever the
 data size) and is scored on the same test trajectories:
 
-- ``--dynamics markov,recurrent``: the paper's p_ω, or the core's GRU state;
+- ``--dynamics markov,recurrent,pose``: the paper's p_ω, the core's GRU state, or the pose
+  core (``models/pose.py``: trained with D_T's poses, so ``--training`` and the context do not
+  change its training; it is trained once per data size and seed and scored at every context);
 - ``--context 1,4,16``: observed frames (with their actions) before the first prediction, in
   training (warm-up) and in the test. Every context predicts the SAME test frames: the test
   trajectories hold ``horizon + max(context) - 1`` steps and a context C starts C - 1 steps
@@ -216,6 +218,17 @@ def cell_config(p: Protocol, dynamics: str, width: int) -> Any:
     return dataclasses.replace(p.model, dynamics=dynamics, **widths)
 
 
+def pose_map_for(cfg: Any, transitions: int) -> Any:
+    """A pose cell keeps every frame of its D_T as its map."""
+    return dataclasses.replace(cfg, pose_map=transitions) if cfg.dynamics == "pose" else cfg
+
+
+def kept_config(p: Protocol, row: dict[str, Any], width: int, saved: dict[str, Any]) -> Any:
+    """The model of a kept cell (a pose cell's map as large as the one it saved)."""
+    cfg = cell_config(p, row["dynamics"], width)
+    return pose_map_for(cfg, saved["map_z"].shape[0]) if "map_z" in saved else cfg
+
+
 def score_train(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> None:
     """Score every kept cell on trajectories of its own training data (``--score-train``)."""
     device = resolve_device(args.device)
@@ -248,14 +261,13 @@ def score_train(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) ->
         model, _ = abstractor(p, family, n, seed, out, args.phase1_images, device)
         kept[f"T{n}-s{seed}-ceiling"] = reconstruction(model, base_f)
         for key, row in todo:
-            cell = TEM.build(cell_config(p, row["dynamics"], args.width), N_ACTIONS,
+            saved = load_file(str(out / "cells" / f"{key}.safetensors"))
+            cell = TEM.build(kept_config(p, row, args.width, saved), N_ACTIONS,
                              p.data.frame_size)  # fmt: skip
             cell.head, cell.core.encoder, cell.core.decoder = (
                 model.head, model.core.encoder, model.core.decoder,
             )  # fmt: skip
-            cell.core.predictor.load_state_dict(
-                load_file(str(out / "cells" / f"{key}.safetensors"))
-            )
+            cell.core.predictor.load_state_dict(saved)
             cell.to(device).eval()
             f_c, a_c = aligned(frames, actions, row["context"], longest)
             scores = k_step_errors(cell, f_c, a_c, "pixel", context=row["context"])
@@ -364,9 +376,10 @@ def run_cells(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> N
                 data = train_cuts(data, args.fit_cuts, refs["horizon"] + longest - 1)
             pool = phase2_windows(data, phase2_config(p, "own", args)).pool
             latents = encode_frames(model, pool)
+            pose_trained: dict[str, Any] = {}  # a pose core trains the same for every context
             for dyn, c, tr in todo:
                 key = f"T{n}-s{seed}-{dyn}-c{c}-{tr}"
-                cfg = cell_config(p, dyn, args.width)
+                cfg = pose_map_for(cell_config(p, dyn, args.width), len(data))
                 seed_torch(seed)
                 cell = TEM.build(cfg, N_ACTIONS, p.data.frame_size)
                 cell.head, cell.core.encoder, cell.core.decoder = (
@@ -377,11 +390,19 @@ def run_cells(args: argparse.Namespace, p: Protocol, out: Path, rows: Rows) -> N
                 cell.to(device)
                 p2 = phase2_config(p, tr, args)
                 start = time.perf_counter()
-                h = train_phase2(
-                    cell, data, p2, seed=seed + 1, progress=False, context=c, latents=latents,
-                    samples_per_epoch=args.updates * p2.batch_size,
-                )  # fmt: skip
-                train_s = time.perf_counter() - start
+                if dyn == "pose" and pose_trained:
+                    cell.core.predictor.load_state_dict(pose_trained["state"])
+                    h, train_s = pose_trained["history"], pose_trained["train_s"]
+                else:
+                    h = train_phase2(
+                        cell, data, p2, seed=seed + 1, progress=False, context=c,
+                        latents=latents, samples_per_epoch=args.updates * p2.batch_size,
+                    )  # fmt: skip
+                    train_s = time.perf_counter() - start
+                    if dyn == "pose":
+                        pose_trained.update(
+                            state=cell.core.predictor.state_dict(), history=h, train_s=train_s
+                        )
                 cell.eval()
                 f_c, a_c = aligned(frames, actions, c, longest)
                 start = time.perf_counter()
@@ -566,13 +587,14 @@ def strip(args, p: Protocol, out: Path, best: dict[str, Any]) -> None:
     device = resolve_device(args.device)
     family = EnvironmentFamily(p, cache_dir=Path(args.cache) if args.cache else None)
     base, _ = abstractor(p, family, n, seed, out, args.phase1_images, device)
-    cell = TEM.build(cell_config(p, row["dynamics"], args.width), N_ACTIONS,
+    key = f"T{n}-s{seed}-{row['dynamics']}-c{c}-{row['training']}"
+    saved = load_file(str(out / "cells" / f"{key}.safetensors"))
+    cell = TEM.build(kept_config(p, row, args.width, saved), N_ACTIONS,
                      p.data.frame_size)  # fmt: skip
     cell.head, cell.core.encoder, cell.core.decoder = (
         base.head, base.core.encoder, base.core.decoder,
     )  # fmt: skip
-    key = f"T{n}-s{seed}-{row['dynamics']}-c{c}-{row['training']}"
-    cell.core.predictor.load_state_dict(load_file(str(out / "cells" / f"{key}.safetensors")))
+    cell.core.predictor.load_state_dict(saved)
     cell.to(device).eval()
     test = family.test(p.source.name)
     f_c, a_c = aligned(np.asarray(test.frames), np.asarray(test.actions), c, args.align)

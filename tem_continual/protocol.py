@@ -142,12 +142,30 @@ class ModelConfig:
     )
     predictor_hidden: int = field(512, min=1, limit=65_536, help="width of the predictor's MLP")
     predictor_factors: int = field(512, min=1, limit=65_536, help="factors of (W_z z) * (W_a a)")
-    dynamics: Literal["markov", "recurrent"] = field(
+    dynamics: Literal["markov", "recurrent", "pose"] = field(
         "markov",
-        help="the core's predictor: markov (the paper's p_ω, one latent in) or recurrent "
-        "(a GRU state h_t updated from z_t and a_t; part of the core)",
+        help="the core's predictor: markov (the paper's p_ω, one latent in), recurrent "
+        "(a GRU state h_t updated from z_t and a_t; part of the core) or pose (the state is "
+        "the agent's pose, learnt on the source with the pose ViZDoom records as supervision: "
+        "localised from the context, moved along the actions, rendered to z)",
     )
     state_dim: int = field(256, min=1, limit=65_536, help="recurrent: size of the GRU state h_t")
+    pose_frequencies: int = field(
+        6, min=0, limit=16, help="pose: Fourier octaves of x and y fed to its maps"
+    )
+    pose_candidates: int = field(
+        64,
+        min=1,
+        limit=4096,
+        help="pose: poses each context frame proposes (its nearest map latents) when localising",
+    )
+    pose_map: int = field(
+        5000,
+        min=1,
+        limit=1_000_000,
+        help="pose: D_T frames (latent and pose) the core keeps to localise with, evenly spaced "
+        "over D_T; at most data.transitions",
+    )
     look_dim: int = field(
         0,
         min=0,
@@ -682,6 +700,11 @@ def _check_shapes(raw: ProtocolFile, source: str) -> None:
                 f"{where}{key}: {count} is more than a target's D_T holds "
                 f"(data.transitions: {raw.data.transitions})"
             )
+    if raw.model.dynamics == "pose" and raw.model.pose_map > raw.data.transitions:
+        raise ProtocolError(
+            f"{where}model.pose_map: {raw.model.pose_map} map entries are more than the "
+            f"source's D_T holds (data.transitions: {raw.data.transitions})"
+        )
     # every training window lies inside one exploring episode of D_T
     episode = min(raw.data.explore.episode_steps, raw.data.transitions)
     p2 = raw.training.phase2

@@ -9,9 +9,10 @@ transforms around it as in Oh et al.'s action-conditional transform: ``f = (W_z 
   does not show (where the agent is in a maze of look-alike corridors, its momentum):
   ``h_{t+1} = GRU(W_d f, h_t)`` and ``ẑ_{t+1} = z_t + MLP([h_{t+1}, W_d f])``.
 
-Both expose ``step(z, a, state) -> (ẑ, state)`` (the Markov state is always ``None``) and
-``warm(z (B, C, d), a (B, C - 1))``, which runs the state over C context latents and returns
-the last latent with the state reached, so every caller unrolls either one the same way.
+A third, :class:`~tem_continual.models.pose.PosePredictor` (``pose``), carries the agent's pose
+as its state. All expose ``step(z, a, state) -> (ẑ, state)`` (the Markov state is always
+``None``) and ``warm(z (B, C, d), a (B, C - 1))``, which runs the state over C context latents
+and returns the last latent with the state reached, so every caller unrolls each the same way.
 """
 
 from __future__ import annotations
@@ -108,9 +109,23 @@ class RecurrentPredictor(nn.Module):
 
 
 def build_predictor(
-    dynamics: str, latent_dim: int, n_actions: int, factors: int, hidden: int, state_dim: int
-) -> Predictor | RecurrentPredictor:
-    """The core's predictor for ``model.dynamics``."""
+    dynamics: str,
+    latent_dim: int,
+    n_actions: int,
+    factors: int,
+    hidden: int,
+    state_dim: int,
+    pose_frequencies: int = 6,
+    pose_candidates: int = 64,
+    pose_map: int = 5000,
+) -> nn.Module:
+    """The core's predictor for ``model.dynamics`` (``pose``: :mod:`tem_continual.models.pose`)."""
+    if dynamics == "pose":
+        from tem_continual.models.pose import PosePredictor
+
+        return PosePredictor(
+            latent_dim, n_actions, hidden, pose_frequencies, pose_candidates, pose_map
+        )
     if dynamics == "recurrent":
         return RecurrentPredictor(latent_dim, n_actions, factors, hidden, state_dim)
     return Predictor(latent_dim, n_actions, factors, hidden)

@@ -72,8 +72,8 @@ class Head(nn.Module):
 
 
 class Core(nn.Module):
-    """The shared parts: f_S, g_S and the predictor p_ω (Markov or recurrent, as
-    ``model.dynamics`` says), frozen after source training and shared by every head."""
+    """The shared parts: f_S, g_S and the predictor p_ω (Markov, recurrent or pose,
+    as ``model.dynamics`` says), frozen after source training and shared by every head."""
 
     def __init__(self, arch: TEMArchitecture) -> None:
         super().__init__()
@@ -91,6 +91,9 @@ class Core(nn.Module):
             m.predictor_factors,
             m.predictor_hidden,
             m.state_dim,
+            m.pose_frequencies,
+            m.pose_candidates,
+            m.pose_map,
         )
         # A family core (model.look_dim > 0) also makes a look's head from one of its frames.
         self.looks = LookConditioner(m.head_channels, m.look_dim) if m.look_dim else None

@@ -37,6 +37,7 @@ from tem_continual.models.base import quantize, to_float
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Phase1Config, Phase2Config
 from tem_continual.training.loop import History, LossFn, Terms, current_update, train
+from tem_continual.training.pose import train_pose_core
 from tem_continual.training.windows import Windows, as_tensor, as_windows
 
 
@@ -240,8 +241,14 @@ def train_phase2(
     ``latents``, the posterior means of the windows' pool, so several predictors can train on
     one encoding), and L_raw's gradient flows through the frozen decoder to the predictor only.
     An epoch draws ``max(len(windows), samples_per_epoch)`` windows, cycling through small data
-    (so a benchmark can give every data size the same number of updates).
+    (so a benchmark can give every data size the same number of updates). A pose core
+    (``model.dynamics: pose``) trains its own maps instead (:mod:`tem_continual.training.pose`).
     """
+    if model.arch.model.dynamics == "pose":
+        return train_pose_core(
+            model, data, cfg, seed=seed, progress=progress, latents=latents,
+            samples_per_epoch=samples_per_epoch,
+        )  # fmt: skip
     windows = phase2_windows(data, cfg, context)
     model.eval()
     if latents is None:

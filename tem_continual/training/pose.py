@@ -1,0 +1,130 @@
+"""Phase II for the pose core (``model.dynamics: pose``, ``models/pose.py``).
+
+The abstractor is frozen, as in eq. 5-7; what is trained is the predictor's three maps, with the
+pose ViZDoom recorded beside every frame of D_T as supervision (on the source only):
+
+    L = ||r(p_t) - z_t||² + ||(m(p_t, a_t) - p_{t+1}) / s||² + ||(m⁻¹(p_{t+1}, a_t) - p_t) / s||²
+
+over consecutive transitions of one episode, z the frozen encoder's posterior means, s the mean
+size of one step per pose dimension (headings compared modulo a full turn). The map the core
+localises with is ``model.pose_map`` of D_T's frames (latent and pose), evenly spaced over it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from tem_continual.device import model_device
+from tem_continual.errors import DatasetError
+from tem_continual.models.pose import PosePredictor, wrap_degrees
+from tem_continual.protocol import Phase2Config
+from tem_continual.training.loop import History, LossFn, Terms, train
+from tem_continual.training.windows import as_tensor, windows_from_transitions
+
+
+def pose_change(before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
+    """after - before per pose dimension, the heading's wrapped to (-180, 180]."""
+    d = after - before
+    return torch.cat([d[:, :2], wrap_degrees(d[:, 2:])], dim=1)
+
+
+def consecutive(data: Any) -> torch.Tensor:
+    """Indices i of D_T whose transition i + 1 continues the same episode."""
+    return windows_from_transitions(data, 2).index[:, 0]
+
+
+def pose_loss_fn(
+    predictor: PosePredictor,
+    latents: torch.Tensor,
+    poses: torch.Tensor,
+    actions: torch.Tensor,
+    pairs: torch.Tensor,
+) -> LossFn:
+    """The minibatch loss over pairs (t, t + 1) of D_T: render, move and unmove terms."""
+    scale = predictor.step_scale
+
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
+        t = pairs[idx]
+        p, p_next, a = poses[t], poses[t + 1], actions[t]
+        render = (predictor.rendered(p) - latents[t]).pow(2).sum(dim=1).mean()
+        ahead = (pose_change(p_next, predictor.moved(p, a)) / scale).pow(2).sum(dim=1).mean()
+        back = (pose_change(p, predictor.moved(p_next, a, inverse=True)) / scale).pow(2)
+        back = back.sum(dim=1).mean()
+        return render + ahead + back, {
+            "latent": render.detach(),
+            "move": ahead.detach(),
+            "unmove": back.detach(),
+        }
+
+    return loss_fn
+
+
+def train_pose_core(
+    model: Any,
+    data: Any,
+    cfg: Phase2Config,
+    *,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "phase II (pose core)",
+    latents: torch.Tensor | None = None,
+    samples_per_epoch: int = 0,
+) -> History:
+    """Fit the pose core's render, move and unmove maps on D_T and keep its map.
+
+    ``data`` is D_T as Transitions with ``poses``; ``latents``, when given, are the posterior
+    means of phase II's pool (D_T's ``obs`` then its ``next_obs``), of which the first
+    ``len(data)`` are those of ``obs``.
+    """
+    from tem_continual.training.phases import encode_frames  # phases dispatches here
+
+    predictor = model.core.predictor
+    if not hasattr(data, "next_obs") or getattr(data, "poses", None) is None:
+        raise DatasetError(
+            f"phase II (pose core): needs D_T as transitions with their poses, got "
+            f"{type(data).__name__}"
+        )
+    n = len(data)
+    device = model_device(model)
+    poses = as_tensor(data.poses).to(device=device, dtype=torch.float32)
+    if poses.shape != (n, 3):
+        raise DatasetError(
+            f"phase II (pose core): poses must be ({n}, 3), got {tuple(poses.shape)}"
+        )
+    model.eval()
+    if latents is None:
+        latents = encode_frames(model, as_tensor(data.obs))
+    elif latents.shape[0] not in (n, 2 * n):
+        raise DatasetError(
+            f"phase II (pose core): {latents.shape[0]} cached latents for {n} transitions"
+        )
+    z = latents[:n].to(device)
+    pairs = consecutive(data).to(device)
+    actions = as_tensor(data.actions, torch.int64).to(device)
+    size = predictor.map_z.shape[0]
+    if size > n:
+        raise DatasetError(
+            f"phase II (pose core): model.pose_map is {size}, more than D_T's {n} transitions "
+            "(set it to at most data.transitions)"
+        )
+    kept = torch.linspace(0, n - 1, size, device=device).round().long()
+    predictor.set_map(z[kept], poses[kept], pose_change(poses[pairs], poses[pairs + 1]))
+    per_epoch = max(len(pairs), samples_per_epoch)
+    base = pose_loss_fn(predictor, z, poses, actions, pairs)
+    m = len(pairs)
+    params = [p for name, p in predictor.named_parameters() if not name.startswith("features")]
+    return train(
+        base if per_epoch == m else (lambda idx: base(idx % m)),
+        params,
+        per_epoch,
+        epochs=cfg.epochs,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        schedule=cfg.schedule,
+        seed=seed,
+        model=model,
+        desc=desc,
+        progress=progress,
+    )

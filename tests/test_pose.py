@@ -1,0 +1,180 @@
+"""The pose core (``model.dynamics: pose``): trained on real ViZDoom D_T with its poses, it moves,
+localises far better than chance, is stored with its map, and refuses what it cannot use."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from tem_continual import HeadStore
+from tem_continual.data import collect_transitions
+from tem_continual.envs import ACTIONS
+from tem_continual.errors import DatasetError, TemContinualError
+from tem_continual.models import TEM
+from tem_continual.models.pose import PosePredictor
+from tem_continual.protocol import EnvSpec, ExploreConfig, ModelConfig, Phase1Config, Phase2Config
+from tem_continual.training import train_phase1, train_phase2, windows_from_transitions
+from tem_continual.training.phases import encode_frames
+from tem_continual.training.pose import consecutive, pose_change
+
+SIZE = 32
+POSE_TEM = ModelConfig(
+    latent_dim=16, head_channels=8, core_channels=[16, 32], predictor_hidden=64,
+    predictor_factors=64, dynamics="pose", pose_candidates=16, pose_map=480,
+)  # fmt: skip
+
+
+def state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in module.state_dict().items()}
+
+
+@pytest.fixture(scope="module")
+def source() -> SimpleNamespace:
+    """A small real D_T of the source (poses recorded) and a pose core trained on it."""
+    data = collect_transitions(
+        EnvSpec(name="source", frame_size=SIZE), 480, 0, ExploreConfig(episode_steps=120),
+        progress=False,
+    )  # fmt: skip
+    torch.manual_seed(0)
+    model = TEM.build(POSE_TEM, len(ACTIONS), SIZE)
+    train_phase1(model, data.obs, Phase1Config(epochs=4, batch_size=32, lr=2e-3), progress=False)
+    frozen = {n: state(getattr(model.core, n)) for n in ("encoder", "decoder")}
+    frozen["head"] = state(model.head)
+    history = train_phase2(
+        model, data, Phase2Config(epochs=60, batch_size=32, lr=3e-3), progress=False
+    )
+    return SimpleNamespace(data=data, model=model.eval(), frozen=frozen, history=history)
+
+
+def test_the_pose_core_learns_the_moves_with_the_abstractor_frozen(source) -> None:
+    model, data = source.model, source.data
+    for name, before in source.frozen.items():
+        module = model.head if name == "head" else getattr(model.core, name)
+        assert all(torch.equal(before[k], v) for k, v in module.state_dict().items()), name
+    pred = model.core.predictor
+    assert isinstance(pred, PosePredictor)
+    t = consecutive(data)
+    poses = data.poses.to(torch.float32)
+    with torch.no_grad():
+        moved = pred.moved(poses[t], data.actions[t])
+        back = pred.moved(poses[t + 1], data.actions[t], inverse=True)
+    stay = pose_change(poses[t], poses[t + 1]).pow(2).sum(1).mean()  # "nothing moves"
+    assert pose_change(moved, poses[t + 1]).pow(2).sum(1).mean() < 0.1 * stay
+    assert pose_change(back, poses[t]).pow(2).sum(1).mean() < 0.1 * stay
+    assert source.history.epochs[-1]["latent"] < source.history.epochs[0]["latent"]
+
+
+def test_the_map_is_d_t_and_localising_from_context_beats_chance(source) -> None:
+    model, data = source.model, source.data
+    pred = model.core.predictor
+    assert pred.map_z.shape == (len(data), POSE_TEM.latent_dim)
+    assert torch.equal(pred.map_pose, data.poses.to(torch.float32))
+    c = 4
+    starts = windows_from_transitions(data, c - 1).index[::7, 0]  # c frames of one episode
+    idx = starts[:, None] + torch.arange(c)[None]
+    z = encode_frames(model, data.obs[idx.flatten()]).view(len(idx), c, -1)
+    got = pred.localise(z, data.actions[idx[:, :-1]])
+    truth = data.poses[idx[:, -1]].to(torch.float32)
+    err = (got[:, :2] - truth[:, :2]).norm(dim=1)
+    rng = torch.Generator().manual_seed(0)
+    chance = (pred.map_pose[torch.randint(len(data), (len(idx),), generator=rng), :2]
+              - truth[:, :2]).norm(dim=1)  # fmt: skip
+    assert len(idx) >= 20
+    assert err.median() < 0.5 * chance.median()
+
+
+def kinematics(pose: torch.Tensor, action: torch.Tensor, inverse: bool = False) -> torch.Tensor:
+    """Exact moves of a wall-less maze: forward 10 units along the heading, turns of 30 deg."""
+    sign = -1.0 if inverse else 1.0
+    ahead = (action == 0).to(pose.dtype) * 10.0 * sign
+    heading = torch.deg2rad(pose[:, 2])
+    turn = ((action == 1).to(pose.dtype) - (action == 2).to(pose.dtype)) * 30.0 * sign
+    return torch.stack(
+        [pose[:, 0] + ahead * heading.cos(), pose[:, 1] + ahead * heading.sin(),
+         (pose[:, 2] + turn) % 360], dim=1,
+    )  # fmt: skip
+
+
+def test_localising_carries_a_proposal_over_the_context_to_the_last_pose() -> None:
+    """With an exact renderer and exact moves, a context whose only frame in the map is its
+    middle one is localised exactly: the proposal is carried back and forward along the
+    actions, and the path that explains every context latent wins."""
+    g = torch.Generator().manual_seed(0)
+    pred = PosePredictor(
+        latent_dim=8, n_actions=3, hidden=8, frequencies=2, candidates=3, map_size=201
+    )
+    w = torch.randn(pred.features.size, 8, generator=g)
+    pred.moved = kinematics
+    pred.rendered = lambda pose: pred.features(pose) @ w
+    actions = torch.tensor([[0, 1, 0, 0, 2, 0]])
+    path = [torch.tensor([[40.0, 50.0, 10.0]])]
+    for a in actions[0]:
+        path.append(kinematics(path[-1], a[None]))
+    path = torch.cat(path)  # 7 poses
+    others = torch.cat(
+        [torch.rand(200, 2, generator=g) * 100, torch.rand(200, 1, generator=g) * 360], 1
+    )
+    poses = torch.cat([others, path[3:4]])
+    pred.features.set_box(torch.cat([poses, path]))
+    pred.set_map(pred.rendered(poses), poses, torch.ones(1, 3))
+    pred.features.set_box(torch.cat([poses, path]))  # set_map set the box from the map alone
+    got = pred.localise(pred.rendered(path)[None], actions)
+    assert torch.allclose(got[0], path[-1], atol=1e-3)
+
+
+def test_a_pose_core_is_stored_with_its_map_and_predicts_the_same_loaded(
+    source, tmp_path: Path
+) -> None:
+    store = HeadStore(tmp_path / "store", create=True)
+    try:
+        store.save_core(source.model)
+        version = store.save_head("source", source.model)
+        loaded = store.load("source", version)
+    finally:
+        store.close()
+    assert loaded.core.predictor.map_z.shape == source.model.core.predictor.map_z.shape
+    obs = source.data.obs[:6].numpy().reshape(2, 3, SIZE, SIZE, 3)
+    past, actions = [[0, 1], [2, 0]], [[0, 0, 1], [1, 2, 0]]
+    want = source.model.predict(obs, actions, context_actions=past)
+    assert np.array_equal(loaded.predict(obs, actions, context_actions=past), want)
+    one = source.data.obs[:2].numpy()
+    assert np.array_equal(loaded.predict(one, actions), source.model.predict(one, actions))
+
+
+def test_an_untrained_pose_core_refuses_to_predict() -> None:
+    model = TEM.build(POSE_TEM, len(ACTIONS), SIZE)
+    with pytest.raises(TemContinualError, match="no map"):
+        model.predict(np.zeros((SIZE, SIZE, 3), np.uint8), [0, 1])
+
+
+def test_pose_phase_two_needs_transitions_with_their_poses(source) -> None:
+    model = TEM.build(POSE_TEM, len(ACTIONS), SIZE)
+    d = source.data
+    no_poses = SimpleNamespace(obs=d.obs, actions=d.actions, next_obs=d.next_obs, meta={})
+    trajectories = SimpleNamespace(frames=d.obs[None, :5], actions=d.actions[None, :4])
+    for bad in (no_poses, trajectories):
+        with pytest.raises(DatasetError, match="pose core"):
+            train_phase2(model, bad, Phase2Config(epochs=1), progress=False)
+    wrong = dataclasses.replace(d, poses=d.poses[:, :2])
+    with pytest.raises(DatasetError, match="poses must be"):
+        train_phase2(model, wrong, Phase2Config(epochs=1), progress=False)
+    short = dataclasses.replace(d, obs=d.obs[:100], actions=d.actions[:100],
+                                next_obs=d.next_obs[:100], poses=d.poses[:100])  # fmt: skip
+    with pytest.raises(DatasetError, match="pose_map is 480, more than D_T's 100"):
+        train_phase2(model, short, Phase2Config(epochs=1), progress=False)
+
+
+def test_a_protocol_whose_pose_map_outgrows_its_d_t_is_refused() -> None:
+    from tem_continual.errors import ProtocolError
+    from tem_continual.protocol import protocol_from_mapping
+
+    base = {"name": "p", "sequence": [{"name": "source"}], "data": {"transitions": 300}}
+    ok = protocol_from_mapping({**base, "model": {"dynamics": "pose", "pose_map": 300}})
+    assert ok.model.dynamics == "pose" and ok.model.pose_map == 300
+    with pytest.raises(ProtocolError, match=r"model\.pose_map: 301 map entries"):
+        protocol_from_mapping({**base, "model": {"dynamics": "pose", "pose_map": 301}})
