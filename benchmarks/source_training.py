@@ -12,7 +12,8 @@ rate before and after, so the time can be compared across machines as a ratio
 machine's matmul throughput).
 
     flock /tmp/tem-cpu.lock python benchmarks/source_training.py protocols/paper.yaml \\
-        [--dynamics markov|recurrent] [--unroll 10] [--unroll-max 30] [--seed 0] [--threads 2] \\
+        [--dynamics markov|recurrent|pose] [--transitions N] [--phase1-epochs E] \\
+        [--phase2-epochs E] [--unroll 10] [--unroll-max 30] [--seed 0] [--threads 2] \\
         [--context C] [--model tem|oh] [--history H] [--limit-min 45] [--references-only] \\
         [--strip PNG] [--strip-steps 30]
 
@@ -82,7 +83,10 @@ def ratios(mine: EnvScore, ref: EnvScore) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("protocol")
-    ap.add_argument("--dynamics", choices=("markov", "recurrent"), default=None)
+    ap.add_argument("--dynamics", choices=("markov", "recurrent", "pose"), default=None)
+    ap.add_argument("--transitions", type=int, default=None, help="data.transitions (D_T, D_O)")
+    ap.add_argument("--phase1-epochs", type=int, default=None, help="training.phase1.epochs")
+    ap.add_argument("--phase2-epochs", type=int, default=None, help="training.phase2.epochs")
     ap.add_argument("--unroll", type=int, default=None, help="training.phase2.unroll")
     ap.add_argument("--unroll-max", type=int, default=None, help="training.phase2.unroll_max")
     ap.add_argument("--seed", type=int, default=None, help="default: the protocol's")
@@ -103,14 +107,28 @@ def main() -> None:
     p = load_protocol(args.protocol)
     if args.seed is not None:
         p = p.for_seed(args.seed)
+    if args.transitions is not None:
+        if args.transitions < 1:
+            ap.error(f"--transitions must be >= 1, got {args.transitions}")
+        p = p.with_changes(data=dataclasses.replace(p.data, transitions=args.transitions))
     if args.dynamics is not None:
-        p = dataclasses.replace(p, model=dataclasses.replace(p.model, dynamics=args.dynamics))
+        model = dataclasses.replace(p.model, dynamics=args.dynamics)
+        if args.dynamics == "pose":  # the map: every frame of the source's D_T
+            model = dataclasses.replace(model, pose_map=p.data.transitions)
+        p = p.with_changes(model=model)
+    phase1 = p.training.phase1
+    if args.phase1_epochs is not None:
+        phase1 = dataclasses.replace(phase1, epochs=max(1, args.phase1_epochs))
     phase2 = p.training.phase2
+    if args.phase2_epochs is not None:
+        phase2 = dataclasses.replace(phase2, epochs=max(1, args.phase2_epochs))
     if args.unroll is not None:
         phase2 = dataclasses.replace(phase2, unroll=args.unroll)
     if args.unroll_max is not None:
         phase2 = dataclasses.replace(phase2, unroll_max=args.unroll_max)
-    p = dataclasses.replace(p, training=dataclasses.replace(p.training, phase2=phase2))
+    p = dataclasses.replace(
+        p, training=dataclasses.replace(p.training, phase1=phase1, phase2=phase2)
+    )
     if args.history is not None:
         if args.history < 1:
             ap.error(f"--history must be >= 1, got {args.history}")
