@@ -165,6 +165,27 @@ def test_another_seed_gives_another_report(finished_run, tmp_path: Path) -> None
     assert report["forgetting"]["tem"] == {"source": 0.0, "target1": 0.0}
 
 
+def test_a_pose_core_runs_algorithm_2_with_context_and_forgets_nothing(tmp_path: Path) -> None:
+    """The whole run on a pose core (model.dynamics: pose, 4 context frames): it trains on the
+    source's recorded poses, is stored with its map, adapts a head and forgets nothing."""
+    raw = yaml.safe_load(TINY.read_text())
+    raw["model"].update(dynamics="pose", pose_map=64, pose_candidates=8)
+    raw["evaluation"]["context"] = 4
+    f = tmp_path / "pose.yaml"
+    f.write_text(yaml.safe_dump(raw))
+    store, out = tmp_path / "store", tmp_path / "out"
+    result = CliRunner().invoke(
+        main, ["run", str(f), "--store", str(store), "--out", str(out), "--quiet"]
+    )
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["forgetting"]["tem"] == {"source": 0.0, "target1": 0.0}
+    assert all(report["bit_identical"]["tem"].values())
+    loaded = HeadStore(store).load("target1")
+    assert loaded.arch.model.dynamics == "pose"
+    assert loaded.core.predictor.map_z.shape == (64, 8) and bool(loaded.core.predictor.mapped)
+
+
 def test_several_seeds_give_a_report_per_seed_and_their_mean_and_std(
     finished_run, tmp_path: Path
 ) -> None:
