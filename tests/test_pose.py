@@ -144,6 +144,11 @@ def test_a_pose_core_is_stored_with_its_map_and_predicts_the_same_loaded(
     assert np.array_equal(loaded.predict(obs, actions, context_actions=past), want)
     one = source.data.obs[:2].numpy()
     assert np.array_equal(loaded.predict(one, actions), source.model.predict(one, actions))
+    with torch.no_grad():  # one step from a cold state (what the dynamics adaptation uses)
+        z = loaded.encode(torch.as_tensor(one).permute(0, 3, 1, 2).float() / 255)
+        a = torch.tensor([0, 1])
+        first = loaded.rollout(torch.as_tensor(one).permute(0, 3, 1, 2).float() / 255, a[:, None])
+        assert torch.equal(loaded.decode(loaded.step_latent(z, a)), first[:, 0])
 
 
 def test_an_untrained_pose_core_refuses_to_predict() -> None:

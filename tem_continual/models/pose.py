@@ -143,8 +143,9 @@ class PosePredictor(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(z_t, a_t, pose_t) -> (r(m(pose_t, a_t)), m(pose_t, a_t)); with no state the pose is
         localised from z_t alone."""
-        pose = state if state is not None else self.localise(z[:, None], action[:, :0])
-        pose = self.moved(pose, action)
+        if state is None:
+            state = self.localise(z[:, None], action.new_zeros((len(z), 0)))
+        pose = self.moved(state, action)
         return self.rendered(pose), pose
 
     def forward(self, z: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
