@@ -116,6 +116,10 @@ def main() -> None:
         if args.dynamics == "pose":  # the map: every frame of the source's D_T
             model = dataclasses.replace(model, pose_map=p.data.transitions)
         p = p.with_changes(model=model)
+    if p.model.dynamics == "pose" and p.model.pose_map > p.data.transitions:
+        ap.error(
+            f"model.pose_map {p.model.pose_map} is more than --transitions {p.data.transitions}"
+        )
     phase1 = p.training.phase1
     if args.phase1_epochs is not None:
         phase1 = dataclasses.replace(phase1, epochs=max(1, args.phase1_epochs))

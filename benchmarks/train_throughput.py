@@ -88,6 +88,11 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     protocol = load_protocol(args.protocol)
+    if protocol.model.dynamics == "pose":
+        ap.error(
+            f"{args.protocol}: model.dynamics: pose trains small MLPs on recorded poses, not the "
+            "latent unrolls this benchmark measures; give a markov or recurrent protocol"
+        )
     size = protocol.data.frame_size
     p1, p2 = protocol.training.phase1, protocol.training.phase2
     stage = protocol.baseline.curriculum[0]

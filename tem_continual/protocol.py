@@ -151,7 +151,7 @@ class ModelConfig:
     )
     state_dim: int = field(256, min=1, limit=65_536, help="recurrent: size of the GRU state h_t")
     pose_frequencies: int = field(
-        6, min=0, limit=16, help="pose: Fourier octaves of x and y fed to its maps"
+        6, min=1, limit=16, help="pose: Fourier octaves of x and y fed to its maps"
     )
     pose_candidates: int = field(
         64,
@@ -174,6 +174,10 @@ class ModelConfig:
         "an L-vector) and per-channel scales and shifts of a template head computed from it, "
         "so one frame of a look gives its head (adapt.method zero-shot)",
     )
+
+
+#: ModelConfig keys only a pose core reads (left out of other cores' settings hashes)
+POSE_KEYS = ("pose_frequencies", "pose_candidates", "pose_map")
 
 
 @dataclass(frozen=True)
@@ -588,6 +592,9 @@ class Protocol:
         ``omit`` leaves keys out of a section (a key added later that decides nothing stored,
         so the hashes of runs made before it stay what they were)."""
         d = self.to_dict()
+        if d["model"]["dynamics"] != "pose":  # the pose keys decide nothing for other cores
+            for key in POSE_KEYS:
+                d["model"].pop(key, None)
         for section, keys in (omit or {}).items():
             for key in keys:
                 d[section].pop(key, None)

@@ -20,12 +20,12 @@ from tem_continual.models.pose import PosePredictor
 from tem_continual.protocol import EnvSpec, ExploreConfig, ModelConfig, Phase1Config, Phase2Config
 from tem_continual.training import train_phase1, train_phase2, windows_from_transitions
 from tem_continual.training.phases import encode_frames
-from tem_continual.training.pose import consecutive, pose_change
+from tem_continual.training.pose import consecutive, map_indices, pose_change
 
 SIZE = 32
 POSE_TEM = ModelConfig(
     latent_dim=16, head_channels=8, core_channels=[16, 32], predictor_hidden=64,
-    predictor_factors=64, dynamics="pose", pose_candidates=16, pose_map=480,
+    predictor_factors=64, dynamics="pose", pose_candidates=16, pose_map=240,
 )  # fmt: skip
 
 
@@ -69,23 +69,41 @@ def test_the_pose_core_learns_the_moves_with_the_abstractor_frozen(source) -> No
     assert source.history.epochs[-1]["latent"] < source.history.epochs[0]["latent"]
 
 
-def test_the_map_is_d_t_and_localising_from_context_beats_chance(source) -> None:
+def test_the_map_keeps_evenly_spaced_frames_and_localises_held_out_ones_better_than_chance(
+    source,
+) -> None:
     model, data = source.model, source.data
     pred = model.core.predictor
-    assert pred.map_z.shape == (len(data), POSE_TEM.latent_dim)
-    assert torch.equal(pred.map_pose, data.poses.to(torch.float32))
-    c = 4
-    starts = windows_from_transitions(data, c - 1).index[::7, 0]  # c frames of one episode
+    kept = map_indices(len(data), POSE_TEM.pose_map)
+    assert len(set(kept.tolist())) == POSE_TEM.pose_map and int(kept[-1]) == len(data) - 1
+    assert pred.map_z.shape == (POSE_TEM.pose_map, POSE_TEM.latent_dim)
+    assert torch.equal(pred.map_pose, data.poses[kept].to(torch.float32))
+    c = 4  # frames s .. s + c - 1 of one episode, the last one left out of the map
+    starts = windows_from_transitions(data, c).index[:, 0]
+    held_out = ~torch.isin(starts + c - 1, kept)
+    starts = starts[held_out][::5]
     idx = starts[:, None] + torch.arange(c)[None]
     z = encode_frames(model, data.obs[idx.flatten()]).view(len(idx), c, -1)
     got = pred.localise(z, data.actions[idx[:, :-1]])
     truth = data.poses[idx[:, -1]].to(torch.float32)
     err = (got[:, :2] - truth[:, :2]).norm(dim=1)
     rng = torch.Generator().manual_seed(0)
-    chance = (pred.map_pose[torch.randint(len(data), (len(idx),), generator=rng), :2]
+    chance = (pred.map_pose[torch.randint(len(kept), (len(idx),), generator=rng), :2]
               - truth[:, :2]).norm(dim=1)  # fmt: skip
     assert len(idx) >= 20
     assert err.median() < 0.5 * chance.median()
+
+
+def test_the_pose_keys_decide_a_pose_core_and_nothing_else() -> None:
+    from tem_continual.protocol import protocol_from_mapping
+
+    base = {"name": "p", "sequence": [{"name": "source"}], "data": {"transitions": 300}}
+    markov = protocol_from_mapping(base)
+    other = protocol_from_mapping({**base, "model": {"pose_map": 200, "pose_candidates": 8}})
+    assert markov.settings_hash("model") == other.settings_hash("model")
+    pose = protocol_from_mapping({**base, "model": {"dynamics": "pose", "pose_map": 300}})
+    smaller = protocol_from_mapping({**base, "model": {"dynamics": "pose", "pose_map": 200}})
+    assert pose.settings_hash("model") != smaller.settings_hash("model")
 
 
 def kinematics(pose: torch.Tensor, action: torch.Tensor, inverse: bool = False) -> torch.Tensor:
@@ -100,31 +118,35 @@ def kinematics(pose: torch.Tensor, action: torch.Tensor, inverse: bool = False) 
     )  # fmt: skip
 
 
-def test_localising_carries_a_proposal_over_the_context_to_the_last_pose() -> None:
-    """With an exact renderer and exact moves, a context whose only frame in the map is its
-    middle one is localised exactly: the proposal is carried back and forward along the
-    actions, and the path that explains every context latent wins."""
+def test_localising_carries_proposals_back_and_forward_along_each_samples_actions() -> None:
+    """With an exact renderer and exact moves, contexts whose only frame in the map is the
+    middle one are localised exactly at every frame: the proposal is carried back (m⁻¹) and
+    forward (m) along that sample's actions, and the path that explains every latent wins."""
     g = torch.Generator().manual_seed(0)
     pred = PosePredictor(
-        latent_dim=8, n_actions=3, hidden=8, frequencies=2, candidates=3, map_size=201
+        latent_dim=8, n_actions=3, hidden=8, frequencies=2, candidates=3, map_size=202
     )
     w = torch.randn(pred.features.size, 8, generator=g)
     pred.moved = kinematics
     pred.rendered = lambda pose: pred.features(pose) @ w
-    actions = torch.tensor([[0, 1, 0, 0, 2, 0]])
-    path = [torch.tensor([[40.0, 50.0, 10.0]])]
-    for a in actions[0]:
-        path.append(kinematics(path[-1], a[None]))
-    path = torch.cat(path)  # 7 poses
+    actions = torch.tensor([[0, 1, 0, 0, 2, 0], [2, 0, 0, 1, 0, 0]])
+    paths = []
+    for start, acts in zip(([40.0, 50.0, 10.0], [20.0, 70.0, 200.0]), actions, strict=True):
+        path = [torch.tensor([start])]
+        for a in acts:
+            path.append(kinematics(path[-1], a[None]))
+        paths.append(torch.cat(path))
+    paths = torch.stack(paths)  # (2, 7, 3)
     others = torch.cat(
         [torch.rand(200, 2, generator=g) * 100, torch.rand(200, 1, generator=g) * 360], 1
     )
-    poses = torch.cat([others, path[3:4]])
-    pred.features.set_box(torch.cat([poses, path]))
-    pred.set_map(pred.rendered(poses), poses, torch.ones(1, 3))
-    pred.features.set_box(torch.cat([poses, path]))  # set_map set the box from the map alone
-    got = pred.localise(pred.rendered(path)[None], actions)
-    assert torch.allclose(got[0], path[-1], atol=1e-3)
+    poses = torch.cat([others, paths[:, 3]])
+    box = torch.cat([poses, paths.flatten(0, 1)])  # inside [-1, 1]: no Fourier aliases
+    pred.features.set_box(box)  # rendered() below needs it before set_map sets it
+    pred.set_map(pred.rendered(poses), poses, torch.ones(1, 3), box=box)
+    z = pred.rendered(paths.flatten(0, 1)).view(2, 7, -1)
+    assert torch.allclose(pred.localise_path(z, actions), paths, atol=1e-3)
+    assert torch.allclose(pred.localise(z, actions), paths[:, -1], atol=1e-3)
 
 
 def test_a_pose_core_is_stored_with_its_map_and_predicts_the_same_loaded(
@@ -170,7 +192,7 @@ def test_pose_phase_two_needs_transitions_with_their_poses(source) -> None:
         train_phase2(model, wrong, Phase2Config(epochs=1), progress=False)
     short = dataclasses.replace(d, obs=d.obs[:100], actions=d.actions[:100],
                                 next_obs=d.next_obs[:100], poses=d.poses[:100])  # fmt: skip
-    with pytest.raises(DatasetError, match="pose_map is 480, more than D_T's 100"):
+    with pytest.raises(DatasetError, match="pose_map is 240, more than D_T's 100"):
         train_phase2(model, short, Phase2Config(epochs=1), progress=False)
 
 

@@ -33,7 +33,7 @@ FULL_TURN = 360.0
 
 
 def wrap_degrees(d: torch.Tensor) -> torch.Tensor:
-    """A heading difference in (-180, 180]."""
+    """A heading difference in [-180, 180)."""
     return (d + 180.0) % FULL_TURN - 180.0
 
 
@@ -58,6 +58,7 @@ class PoseFeatures(nn.Module):
         self.span.copy_((high - low).clamp(min=1e-6))
 
     def forward(self, pose: torch.Tensor) -> torch.Tensor:
+        pose = pose.to(self.low.dtype)  # D_T records float64 poses
         xy = (pose[:, :2] - self.low) / self.span * 2 - 1
         arg = xy[:, :, None] * self.scales
         heading = torch.deg2rad(pose[:, 2:3])
@@ -107,17 +108,23 @@ class PosePredictor(nn.Module):
 
     # What D_T sets ---------------------------------------------------------------------
     @torch.no_grad()
-    def set_map(self, latents: torch.Tensor, poses: torch.Tensor, steps: torch.Tensor) -> None:
-        """Keep ``model.pose_map`` frame latents (N, d) with their poses (N, 3) of D_T, and set
-        the pose box from them; ``steps`` (M, 3) are the pose changes of its transitions, whose
-        mean size sets the moves' units."""
+    def set_map(
+        self,
+        latents: torch.Tensor,
+        poses: torch.Tensor,
+        steps: torch.Tensor,
+        box: torch.Tensor | None = None,
+    ) -> None:
+        """Keep ``model.pose_map`` frame latents (N, d) with their poses (N, 3) of D_T. The pose
+        box is that of ``box`` (all of D_T's poses; default: the map's); ``steps`` (M, 3) are
+        the pose changes of its transitions, whose mean size sets the moves' units."""
         if latents.shape != self.map_z.shape or poses.shape != self.map_pose.shape:
             raise TemContinualError(
                 f"pose core: the map holds {tuple(self.map_z.shape)} latents and "
                 f"{tuple(self.map_pose.shape)} poses, got {tuple(latents.shape)} and "
                 f"{tuple(poses.shape)}"
             )
-        self.features.set_box(poses)
+        self.features.set_box(poses if box is None else box)
         self.step_scale.copy_(steps.abs().mean(dim=0).clamp(min=1e-3))
         self.map_z.copy_(latents)
         self.map_pose.copy_(poses)
@@ -157,12 +164,19 @@ class PosePredictor(nn.Module):
 
     @torch.no_grad()
     def localise(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """The pose at the last of C context latents (B, C, d) given the C - 1 actions (B, C - 1).
+        """The pose at the last of C context latents (B, C, d) given the C - 1 actions (B, C - 1)
+        between them (see :meth:`localise_path`)."""
+        return self.localise_path(z, actions)[:, -1]
+
+    @torch.no_grad()
+    def localise_path(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The poses (B, C, 3) at the C context latents (B, C, d), ``actions[:, t]`` taken
+        between context frames t and t + 1.
 
         Every context frame proposes the poses of its ``candidates`` nearest map latents; each
         proposal is carried to every other context step (m forward, m⁻¹ backward), and the
         path whose rendered latents are nearest the context latents, summed over the context,
-        gives the pose.
+        is the answer.
         """
         if not bool(self.mapped):
             raise TemContinualError(
@@ -170,22 +184,43 @@ class PosePredictor(nn.Module):
             )
         b, c, _ = z.shape
         m = min(self.candidates, self.map_z.shape[0])
-        near = torch.cdist(z.flatten(0, 1), self.map_z).topk(m, largest=False).indices
-        proposals = self.map_pose[near].view(b, c, m, 3)
+        flat = z.flatten(0, 1)
+        near = torch.cat(  # in chunks: one distance row per context latent over the whole map
+            [
+                torch.cdist(flat[i : i + 256], self.map_z).topk(m, largest=False).indices
+                for i in range(0, len(flat), 256)
+            ]
+        )
+        proposals = self.map_pose[near].view(b, c * m, 3)  # proposal j comes from frame j // m
+        origin = torch.arange(c, device=z.device).repeat_interleave(m)
+        per_chunk = max(1, 65_536 // (c * m * c))  # samples whose paths are rendered at once
         out = []
-        for i in range(b):
-            origin = torch.arange(c, device=z.device).repeat_interleave(m)
-            path = z.new_zeros((c * m, c, 3))
-            path[torch.arange(c * m), origin] = proposals[i].reshape(c * m, 3)
-            for t in range(1, c):  # forward from each proposal's frame
-                later = origin < t
-                path[later, t] = self.moved(path[later, t - 1], actions[i, t - 1].expand(
-                    int(later.sum())))  # fmt: skip
-            for t in range(c - 2, -1, -1):  # and back to the first frame
-                earlier = origin > t
-                path[earlier, t] = self.moved(path[earlier, t + 1], actions[i, t].expand(
-                    int(earlier.sum())), inverse=True)  # fmt: skip
-            r = self.rendered(path.flatten(0, 1)).view(c * m, c, -1)
-            score = (r - z[i][None]).pow(2).sum(dim=-1).sum(dim=1)
-            out.append(path[score.argmin(), c - 1])
-        return torch.stack(out)
+        for i in range(0, b, per_chunk):
+            out.append(self._best_paths(z[i : i + per_chunk], actions[i : i + per_chunk],
+                                        proposals[i : i + per_chunk], origin))  # fmt: skip
+        return torch.cat(out)
+
+    def _best_paths(
+        self, z: torch.Tensor, actions: torch.Tensor, proposals: torch.Tensor, origin: torch.Tensor
+    ) -> torch.Tensor:
+        """Carry proposals (B, P, 3) from their frames ``origin`` (P,) over the context and keep
+        each sample's path (B, C, 3) that best explains its latents z (B, C, d)."""
+        b, c, _ = z.shape
+        p = len(origin)
+        path = z.new_zeros((b, p, c, 3))
+        path[:, torch.arange(p, device=z.device), origin] = proposals
+        for t in range(1, c):  # forward from each proposal's frame
+            later = origin < t
+            n = int(later.sum())
+            moved = self.moved(path[:, later, t - 1].reshape(-1, 3),
+                               actions[:, t - 1].repeat_interleave(n))  # fmt: skip
+            path[:, later, t] = moved.view(b, n, 3)
+        for t in range(c - 2, -1, -1):  # and back to the first frame
+            earlier = origin > t
+            n = int(earlier.sum())
+            moved = self.moved(path[:, earlier, t + 1].reshape(-1, 3),
+                               actions[:, t].repeat_interleave(n), inverse=True)  # fmt: skip
+            path[:, earlier, t] = moved.view(b, n, 3)
+        r = self.rendered(path.reshape(-1, 3)).view(b, p, c, -1)
+        score = (r - z[:, None]).pow(2).sum(dim=-1).sum(dim=-1)  # (B, P)
+        return path[torch.arange(b, device=z.device), score.argmin(dim=1)]

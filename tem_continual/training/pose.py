@@ -21,7 +21,7 @@ from tem_continual.errors import DatasetError
 from tem_continual.models.pose import PosePredictor, wrap_degrees
 from tem_continual.protocol import Phase2Config
 from tem_continual.training.loop import History, LossFn, Terms, train
-from tem_continual.training.windows import as_tensor, windows_from_transitions
+from tem_continual.training.windows import as_tensor, episode_continues
 
 
 def pose_change(before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
@@ -32,7 +32,13 @@ def pose_change(before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
 
 def consecutive(data: Any) -> torch.Tensor:
     """Indices i of D_T whose transition i + 1 continues the same episode."""
-    return windows_from_transitions(data, 2).index[:, 0]
+    obs, next_obs = as_tensor(data.obs), as_tensor(data.next_obs)
+    return torch.nonzero(episode_continues(data, obs, next_obs)).flatten()
+
+
+def map_indices(n: int, size: int) -> torch.Tensor:
+    """``size`` distinct indices evenly spaced over 0 .. n - 1 (the first and last included)."""
+    return torch.arange(size, dtype=torch.int64) * (n - 1) // max(size - 1, 1)
 
 
 def pose_loss_fn(
@@ -109,8 +115,9 @@ def train_pose_core(
             f"phase II (pose core): model.pose_map is {size}, more than D_T's {n} transitions "
             "(set it to at most data.transitions)"
         )
-    kept = torch.linspace(0, n - 1, size, device=device).round().long()
-    predictor.set_map(z[kept], poses[kept], pose_change(poses[pairs], poses[pairs + 1]))
+    kept = map_indices(n, size).to(device)
+    steps = pose_change(poses[pairs], poses[pairs + 1])
+    predictor.set_map(z[kept], poses[kept], steps, box=poses)
     per_epoch = max(len(pairs), samples_per_epoch)
     base = pose_loss_fn(predictor, z, poses, actions, pairs)
     m = len(pairs)

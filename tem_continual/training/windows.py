@@ -47,7 +47,7 @@ class Windows:
         return to_float(self.pool[self.index[rows][:, steps]])
 
 
-def _episode_breaks(transitions: Any, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+def episode_continues(transitions: Any, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
     """cont (N-1,) bool: transition i+1 continues the episode of transition i."""
     meta = getattr(transitions, "meta", None) or {}
     episode = meta.get("episode") if isinstance(meta, dict) else None
@@ -75,7 +75,7 @@ def windows_from_transitions(transitions: Any, k: int) -> Windows:
     n = obs.shape[0]
     if k < 1:
         raise DatasetError(f"window length must be at least 1, got {k}")
-    cont = _episode_breaks(transitions, obs, next_obs)
+    cont = episode_continues(transitions, obs, next_obs)
     # window starting at i is valid when cont[i .. i+k-2] all hold and i + k <= n
     breaks = torch.cat([torch.zeros(1, dtype=torch.int64), (~cont).to(torch.int64).cumsum(0)])
     starts = torch.arange(0, max(n - k + 1, 0))
