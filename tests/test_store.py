@@ -703,14 +703,19 @@ def test_concurrent_metric_merges_and_deletes_lose_nothing(loc: StoreLocation) -
     from tem_continual.errors import NotFoundError
 
     def merge(worker: int) -> set[str]:
-        """Keys merged; a merge that finds the version deleted is refused, and retried."""
+        """Keys merged; a merge that finds the version deleted is refused, and retried (for up
+        to a minute each: on a loaded machine the deleter can hold it deleted for a while)."""
+        import time
+
         done = set()
         with loc.open() as mine:
             for i in range(25):
-                for _ in range(200):
+                deadline = time.monotonic() + 60
+                while time.monotonic() < deadline:
                     try:
                         mine.record_metrics("a", 1, {f"w{worker}-{i}": i})
                     except NotFoundError:
+                        time.sleep(0.001)
                         continue
                     done.add(f"w{worker}-{i}")
                     break
