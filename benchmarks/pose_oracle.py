@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -40,33 +39,11 @@ import source_quality as sq
 from tem_continual.evaluation.metrics import MeanImage, frame_scores, k_step_errors
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models.base import to_uint8
+from tem_continual.models.pose import PoseFeatures
 from tem_continual.protocol import load_protocol
 from tem_continual.seeds import seed_torch
 from tem_continual.training.loop import train
 from tem_continual.training.phases import encode_frames
-
-
-class PoseFeatures(nn.Module):
-    """(x, y, heading in degrees) -> Fourier features of x, y in D_T's box, sin and cos."""
-
-    def __init__(self, low: torch.Tensor, high: torch.Tensor, frequencies: int) -> None:
-        super().__init__()
-        self.register_buffer("low", low)
-        self.register_buffer("span", (high - low).clamp(min=1e-6))
-        self.register_buffer("scales", 2.0 ** torch.arange(frequencies) * math.pi)
-
-    @property
-    def size(self) -> int:
-        return 2 + 4 * len(self.scales)
-
-    def forward(self, pose: torch.Tensor) -> torch.Tensor:
-        xy = (pose[:, :2] - self.low) / self.span * 2 - 1  # [-1, 1] over D_T's box
-        arg = xy[:, :, None] * self.scales  # (B, 2, F)
-        heading = torch.deg2rad(pose[:, 2:3])
-        return torch.cat(
-            [torch.sin(heading), torch.cos(heading), arg.sin().flatten(1), arg.cos().flatten(1)],
-            dim=1,
-        )
 
 
 def oracle(features: PoseFeatures, width: int, latent_dim: int) -> nn.Module:
@@ -152,8 +129,8 @@ def main() -> None:
         target = encode_frames(model, data.obs)  # posterior means, as phase II's latents
         pose = data.poses.to(torch.float32)
         seed_torch(seed)
-        features = PoseFeatures(pose[:, :2].min(0).values, pose[:, :2].max(0).values,
-                                args.frequencies)  # fmt: skip
+        features = PoseFeatures(args.frequencies)  # the pose core's features
+        features.set_box(pose)
         net = oracle(features, args.width, target.shape[1])
 
         def loss_fn(idx: torch.Tensor, net=net, pose=pose, target=target):
