@@ -39,7 +39,7 @@ import source_quality as sq
 from tem_continual.evaluation.metrics import MeanImage, frame_scores, k_step_errors
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models.base import to_uint8
-from tem_continual.models.pose import PoseFeatures
+from tem_continual.models.pose import PoseFeatures, pose_mlp
 from tem_continual.protocol import load_protocol
 from tem_continual.seeds import seed_torch
 from tem_continual.training.loop import train
@@ -47,16 +47,7 @@ from tem_continual.training.phases import encode_frames
 
 
 def oracle(features: PoseFeatures, width: int, latent_dim: int) -> nn.Module:
-    return nn.Sequential(
-        features,
-        nn.Linear(features.size, width),
-        nn.SiLU(),
-        nn.Linear(width, width),
-        nn.SiLU(),
-        nn.Linear(width, width),
-        nn.SiLU(),
-        nn.Linear(width, latent_dim),
-    )
+    return nn.Sequential(features, pose_mlp(features.size, width, latent_dim))
 
 
 @torch.no_grad()

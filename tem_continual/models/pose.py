@@ -67,7 +67,8 @@ class PoseFeatures(nn.Module):
         )
 
 
-def _mlp(inputs: int, width: int, outputs: int) -> nn.Sequential:
+def pose_mlp(inputs: int, width: int, outputs: int) -> nn.Sequential:
+    """Three SiLU layers of ``width``: the shape of the render and the moves (and the oracle's)."""
     return nn.Sequential(
         nn.Linear(inputs, width),
         nn.SiLU(),
@@ -95,9 +96,9 @@ class PosePredictor(nn.Module):
         self.n_actions = n_actions
         self.candidates = candidates
         self.features = PoseFeatures(frequencies)
-        self.render = _mlp(self.features.size, hidden, latent_dim)
-        self.move = _mlp(self.features.size + n_actions, hidden, 3)
-        self.unmove = _mlp(self.features.size + n_actions, hidden, 3)
+        self.render = pose_mlp(self.features.size, hidden, latent_dim)
+        self.move = pose_mlp(self.features.size + n_actions, hidden, 3)
+        self.unmove = pose_mlp(self.features.size + n_actions, hidden, 3)
         # the size of one step per pose dimension (set from D_T): the moves predict in its units
         self.register_buffer("step_scale", torch.ones(3))
         # the map (model.pose_map entries, so the architecture fixes every shape) and whether
