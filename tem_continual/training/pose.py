@@ -121,10 +121,9 @@ def train_pose_core(
     per_epoch = max(len(pairs), samples_per_epoch)
     base = pose_loss_fn(predictor, z, poses, actions, pairs)
     m = len(pairs)
-    params = [p for name, p in predictor.named_parameters() if not name.startswith("features")]
     return train(
         base if per_epoch == m else (lambda idx: base(idx % m)),
-        params,
+        list(predictor.parameters()),  # the features hold buffers only
         per_epoch,
         epochs=cfg.epochs,
         batch_size=cfg.batch_size,
