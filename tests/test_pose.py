@@ -149,6 +149,50 @@ def test_localising_carries_proposals_back_and_forward_along_each_samples_action
     assert torch.allclose(pred.localise(z, actions), paths[:, -1], atol=1e-3)
 
 
+def test_one_step_scoring_warms_all_windows_of_a_trajectory_at_once_with_the_same_answer(
+    source,
+) -> None:
+    """``one_step_windows`` (what the scorer uses for a pose core after C frames) localises
+    every window of a trajectory from shared carries; it must choose the poses and predict the
+    frames that localising and predicting each window alone gives."""
+    from tem_continual.evaluation.metrics import (
+        context_one_step_errors,
+        one_step_errors,
+        trajectory_contexts,
+    )
+
+    model, data = source.model, source.data
+    steps, c = 9, 4
+    starts = windows_from_transitions(data, steps).index[::40, 0][:3]
+    idx = starts[:, None] + torch.arange(steps + 1)[None]
+    frames, actions = data.obs[idx].numpy(), data.actions[idx[:, :-1]].numpy()
+    assert np.array_equal(data.obs[idx[:, -1]], data.next_obs[idx[:, -2]])  # one episode each
+    pred = model.core.predictor
+    z = encode_frames(model, data.obs[idx.flatten()]).view(len(idx), steps + 1, -1)
+    a = torch.as_tensor(actions)
+    last, poses = pred.warm_windows(z[:, :steps], a[:, : steps - 1], c)
+    alone = torch.stack(
+        [pred.localise(z[:, w : w + c], a[:, w : w + c - 1]) for w in range(steps - c + 1)],
+        dim=1,
+    )
+    assert poses.shape == alone.shape == (3, steps - c + 1, 3)
+    assert torch.allclose(poses, alone, atol=1e-4)
+    assert torch.equal(last, z[:, c - 1 : steps])
+    ctx, past, acts, nxt = trajectory_contexts(frames, actions, c)
+    each = model.predict(ctx, acts[:, None], context_actions=past)[:, 0]
+    shared = model.one_step_windows(frames, actions, c)
+    assert shared.shape == each.shape == nxt.shape
+    assert np.abs(shared.astype(int) - each.astype(int)).max() <= 1  # float rounding only
+    fast = context_one_step_errors(model, frames, actions, context=c)
+    slow = one_step_errors(model, ctx, acts, nxt, context_actions=past)
+    assert fast.keys() == slow.keys()
+    assert all(abs(fast[k] - slow[k]) <= 1e-3 * max(abs(slow[k]), 1e-6) for k in slow)
+    with pytest.raises(TemContinualError, match="1 <= context <= 9"):
+        model.one_step_windows(frames, actions, steps + 1)
+    with pytest.raises(TemContinualError, match="windows of 4 frames"):
+        pred.warm_windows(z[:, :steps], a[:, :2], c)
+
+
 def test_a_pose_core_is_stored_with_its_map_and_predicts_the_same_loaded(
     source, tmp_path: Path
 ) -> None:

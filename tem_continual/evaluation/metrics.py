@@ -244,6 +244,11 @@ def context_one_step_errors(
     if context == 1:
         obs, acts, nxt = trajectory_transitions(frames, actions)
         return one_step_errors(model, obs, acts, nxt, unroll)
+    if getattr(model, "slides_context", False):  # the windows share their warm-up's work
+        f = np.asarray(frames)
+        pred = model.one_step_windows(f, actions, context)
+        truth = f[:, context:].reshape(-1, *f.shape[2:])
+        return {name: float(s.mean()) for name, s in frame_scores(pred, truth).items()}
     ctx, past, acts, nxt = trajectory_contexts(frames, actions, context)
     return one_step_errors(model, ctx, acts, nxt, unroll, context_actions=past)
 

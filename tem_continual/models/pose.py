@@ -179,20 +179,10 @@ class PosePredictor(nn.Module):
         path whose rendered latents are nearest the context latents, summed over the context,
         is the answer.
         """
-        if not bool(self.mapped):
-            raise TemContinualError(
-                "pose core: no map of D_T's latents and poses (train phase II on the source)"
-            )
+        self._check_mapped()
         b, c, _ = z.shape
         m = min(self.candidates, self.map_z.shape[0])
-        flat = z.flatten(0, 1)
-        near = torch.cat(  # in chunks: one distance row per context latent over the whole map
-            [
-                torch.cdist(flat[i : i + 256], self.map_z).topk(m, largest=False).indices
-                for i in range(0, len(flat), 256)
-            ]
-        )
-        proposals = self.map_pose[near].view(b, c * m, 3)  # proposal j comes from frame j // m
+        proposals = self._proposals(z.flatten(0, 1), m).view(b, c * m, 3)  # from frame j // m
         origin = torch.arange(c, device=z.device).repeat_interleave(m)
         per_chunk = max(1, 65_536 // (c * m * c))  # samples whose paths are rendered at once
         out = []
@@ -200,6 +190,85 @@ class PosePredictor(nn.Module):
             out.append(self._best_paths(z[i : i + per_chunk], actions[i : i + per_chunk],
                                         proposals[i : i + per_chunk], origin))  # fmt: skip
         return torch.cat(out)
+
+    @torch.no_grad()
+    def warm_windows(
+        self, z: torch.Tensor, actions: torch.Tensor, c: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`warm` on every window of ``c`` consecutive latents of trajectories z (N, L, d)
+        with the L - 1 actions between them: (last latents, poses), each (N, L - c + 1, ...),
+        window w holding frames w .. w + c - 1.
+
+        The same rule as :meth:`localise_path` per window, with the work the windows share done
+        once: a frame's proposals and their carries m, m⁻¹ along the trajectory do not depend
+        on the window they are scored in, so each frame's proposals are carried c - 1 steps
+        each way and rendered once, and a window's score of a proposal sums the render errors
+        at the window's positions. One-step scoring after c frames costs about c / 2 times
+        less than localising every window alone.
+        """
+        self._check_mapped()
+        n, length, _ = z.shape
+        if not 1 <= c <= length or actions.shape != (n, length - 1):
+            raise TemContinualError(
+                f"pose core: windows of {c} frames need trajectories of at least {c} latents "
+                f"and one action between consecutive ones, got latents {tuple(z.shape)} and "
+                f"actions {tuple(actions.shape)}"
+            )
+        m = min(self.candidates, self.map_z.shape[0])
+        start = self._proposals(z.flatten(0, 1), m).view(n, length, m, 3)
+        # carried[..., c - 1 + k]: the proposal of frame j carried to frame j + k, k in -(c-1)..c-1
+        carried = start.new_zeros((n, length, m, 2 * c - 1, 3))
+        carried[:, :, :, c - 1] = start
+        padded = torch.cat([actions, actions.new_zeros((n, c))], dim=1)  # past the end: unused
+        for k in range(1, c):
+            ahead = padded[:, k - 1 : k - 1 + length]  # a_{j + k - 1}, taken into frame j + k
+            carried[:, :, :, c - 1 + k] = self.moved(
+                carried[:, :, :, c - 2 + k].reshape(-1, 3),
+                ahead[:, :, None].expand(n, length, m).reshape(-1),
+            ).view(n, length, m, 3)
+            behind = torch.cat([actions.new_zeros((n, k)), actions], dim=1)[:, :length]
+            carried[:, :, :, c - 1 - k] = self.moved(  # a_{j - k}, taken out of frame j - k
+                carried[:, :, :, c - k].reshape(-1, 3),
+                behind[:, :, None].expand(n, length, m).reshape(-1),
+                inverse=True,
+            ).view(n, length, m, 3)
+        # the render error of every carried pose against the frame it stands at
+        offsets = torch.arange(-(c - 1), c, device=z.device)
+        at = torch.arange(length, device=z.device)[:, None] + offsets
+        target = z[:, at.clamp(0, length - 1)]  # (N, L, 2c - 1, d); off-trajectory: unused
+        flat = carried.reshape(-1, 3)
+        rendered = torch.cat(
+            [self.rendered(flat[i : i + 16_384]) for i in range(0, len(flat), 16_384)]
+        ).view(n, length, m, 2 * c - 1, -1)
+        error = (rendered - target[:, :, None]).pow(2).sum(dim=-1)  # (N, L, m, 2c - 1)
+        windows = length - c + 1
+        # the proposal of frame w + i in window w covers offsets -i .. c - 1 - i
+        score = torch.stack(
+            [error[:, i : i + windows, :, c - 1 - i : 2 * c - 1 - i].sum(dim=-1) for i in range(c)],
+            dim=2,
+        ).view(n, windows, c * m)  # ordered as localise_path's proposals: frame-major
+        best = score.argmin(dim=2)
+        frame, cand = best // m, best % m
+        w = torch.arange(windows, device=z.device)
+        rows = torch.arange(n, device=z.device)[:, None]
+        poses = carried[rows, w[None] + frame, cand, 2 * c - 2 - frame]  # at frame w + c - 1
+        return z[:, c - 1 :], poses
+
+    def _check_mapped(self) -> None:
+        if not bool(self.mapped):
+            raise TemContinualError(
+                "pose core: no map of D_T's latents and poses (train phase II on the source)"
+            )
+
+    def _proposals(self, flat: torch.Tensor, m: int) -> torch.Tensor:
+        """The poses (L, m, 3) of the ``m`` map latents nearest each latent of ``flat`` (L, d)."""
+        near = torch.cat(  # in chunks: one distance row per latent over the whole map
+            [
+                torch.cdist(flat[i : i + 256], self.map_z).topk(m, largest=False).indices
+                for i in range(0, len(flat), 256)
+            ]
+        )
+        return self.map_pose[near]
 
     def _best_paths(
         self, z: torch.Tensor, actions: torch.Tensor, proposals: torch.Tensor, origin: torch.Tensor

@@ -11,17 +11,28 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
+from tem_continual.device import model_device
+from tem_continual.errors import TemContinualError
 from tem_continual.models.abstractor import (
     IndividualDecoder,
     IndividualEncoder,
     SharedDecoder,
     SharedEncoder,
 )
-from tem_continual.models.base import EnvironmentModel, Unroll, context_form, quantize
+from tem_continual.models.base import (
+    EnvironmentModel,
+    Unroll,
+    context_form,
+    quantize,
+    to_float,
+    to_uint8,
+)
 from tem_continual.models.looks import LookConditioner
 from tem_continual.models.predictor import State, build_predictor
 from tem_continual.protocol import ModelConfig
@@ -175,6 +186,61 @@ class TEM(EnvironmentModel):
         if not frames:
             return ctx.new_zeros((b, 0, *ctx.shape[2:]))
         return torch.stack(frames, dim=1)
+
+    @property
+    def slides_context(self) -> bool:
+        """Whether this core's warm-up shares work between the overlapping context windows of
+        one trajectory (the pose core's localisation), so that :meth:`one_step_windows` is the
+        cheap way to score every transition after C frames."""
+        return hasattr(self.core.predictor, "warm_windows")
+
+    @torch.no_grad()
+    def one_step_windows(
+        self, frames: Any, actions: Any, context: int, trajectories: int = 2
+    ) -> np.ndarray:
+        """ô_{t+1} after the C = ``context`` frames o_{t-C+1} .. o_t, for every t >= C - 1 of
+        trajectories frames (N, T + 1, S, S, 3) uint8 with actions (N, T): uint8 (N (T - C +
+        1), S, S, 3), trajectory-major like ``trajectory_contexts``. Every frame is encoded
+        once and the core warms on all windows of a trajectory together; the predictions are
+        those of ``predict`` on each window (one step: pixel and latent unrolls agree)."""
+        if not self.slides_context:
+            raise TemContinualError(
+                f"one_step_windows: the {self.arch.model.dynamics} core warms on each window "
+                "alone; score its windows with predict"
+            )
+        f = torch.as_tensor(np.asarray(frames))
+        a = torch.as_tensor(np.asarray(actions), dtype=torch.int64)
+        s = self.frame_size
+        if f.dtype != torch.uint8 or f.dim() != 5 or tuple(f.shape[2:]) != (s, s, 3):
+            raise TemContinualError(
+                f"one_step_windows: frames must be uint8 (N, T + 1, {s}, {s}, 3), got "
+                f"{f.dtype} {tuple(f.shape)}"
+            )
+        n, steps = f.shape[0], f.shape[1] - 1
+        if tuple(a.shape) != (n, steps) or not 1 <= context <= steps:
+            raise TemContinualError(
+                f"one_step_windows: {n} trajectories of {steps} steps need actions ({n}, "
+                f"{steps}) and 1 <= context <= {steps}, got {tuple(a.shape)} and {context}"
+            )
+        device = model_device(self)
+        was_training = self.training
+        self.eval()
+        try:
+            out = []
+            for i in range(0, n, trajectories):
+                x = to_float(f[i : i + trajectories, :steps].to(device))
+                acts = a[i : i + trajectories].to(device)
+                b = len(x)
+                z = torch.cat([self.encode(x.flatten(0, 1)[j : j + 256])
+                               for j in range(0, b * steps, 256)]).view(b, steps, -1)  # fmt: skip
+                last, state = self.core.predictor.warm_windows(z, acts[:, : steps - 1], context)
+                w = last.shape[1]
+                nxt, _ = self.step(last.flatten(0, 1), acts[:, context - 1 :].flatten(),
+                                   state.flatten(0, 1))  # fmt: skip
+                out.append(to_uint8(self.decode(nxt)).view(b * w, s, s, 3))
+        finally:
+            self.train(was_training)
+        return torch.cat(out).cpu().numpy()
 
     # Parts for the store and for adaptation ----------------------------------------------
     @torch.no_grad()
