@@ -121,8 +121,9 @@ class EnvironmentFamily:
         return self.names.index(name)
 
     def transitions(self, name: str, count: int | None = None) -> Transitions:
-        """D_T of ``name`` (``data.transitions`` of them, or ``count``)."""
-        n = count or self.protocol.data.transitions
+        """D_T of ``name`` (``count`` transitions, default the protocol's |D_T| of it:
+        ``data.source_transitions`` for the source where set, else ``data.transitions``)."""
+        n = count or self.protocol.transitions_of(name)
         key = f"{name}:{n}"
         if key not in self._transitions:
             self._transitions[key] = load_or_collect_transitions(

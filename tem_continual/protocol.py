@@ -108,6 +108,13 @@ class ExploreConfig:
 @dataclass(frozen=True)
 class DataConfig:
     transitions: int = field(5000, min=1, limit=10_000_000, help="|D_T| per environment")
+    source_transitions: int | None = field(
+        None,
+        min=1,
+        limit=10_000_000,
+        help="|D_T| of the source alone, the data the core (and the source's Oh model) trains "
+        "on; null: data.transitions. The targets keep data.transitions",
+    )
     observations: int | None = field(
         None, min=1, limit=10_000_000, help="|D_O|; default: every o_t of D_T"
     )
@@ -164,7 +171,7 @@ class ModelConfig:
         min=1,
         limit=1_000_000,
         help="pose: D_T frames (latent and pose) the core keeps to localise with, evenly spaced "
-        "over D_T; at most data.transitions",
+        "over D_T; at most the source's D_T (data.source_transitions or data.transitions)",
     )
     look_dim: int = field(
         0,
@@ -569,6 +576,13 @@ class Protocol:
             f"{self.source_file or self.name}: no environment {name!r} (known: {known})"
         )
 
+    def transitions_of(self, name: str) -> int:
+        """|D_T| of environment ``name``: ``data.source_transitions`` for the source where it
+        is set, else ``data.transitions``."""
+        if name == self.source.name and self.data.source_transitions is not None:
+            return self.data.source_transitions
+        return self.data.transitions
+
     def horizon(self, name: str) -> int:
         return self.data.horizon if name == self.source.name else self.data.target_horizon
 
@@ -595,6 +609,8 @@ class Protocol:
         if d["model"]["dynamics"] != "pose":  # the pose keys decide nothing for other cores
             for key in POSE_KEYS:
                 d["model"].pop(key, None)
+        if d["data"].get("source_transitions") is None:  # unset: every D_T as before it
+            d["data"].pop("source_transitions", None)
         for section, keys in (omit or {}).items():
             for key in keys:
                 d[section].pop(key, None)
@@ -707,10 +723,12 @@ def _check_shapes(raw: ProtocolFile, source: str) -> None:
                 f"{where}{key}: {count} is more than a target's D_T holds "
                 f"(data.transitions: {raw.data.transitions})"
             )
-    if raw.model.dynamics == "pose" and raw.model.pose_map > raw.data.transitions:
+    source_d_t = raw.data.source_transitions or raw.data.transitions
+    if raw.model.dynamics == "pose" and raw.model.pose_map > source_d_t:
+        which = "source_transitions" if raw.data.source_transitions else "transitions"
         raise ProtocolError(
             f"{where}model.pose_map: {raw.model.pose_map} map entries are more than the "
-            f"source's D_T holds (data.transitions: {raw.data.transitions})"
+            f"source's D_T holds (data.{which}: {source_d_t})"
         )
     # every training window lies inside one exploring episode of D_T
     episode = min(raw.data.explore.episode_steps, raw.data.transitions)

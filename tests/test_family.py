@@ -316,3 +316,16 @@ def test_the_scaling_benchmark_ends_with_its_figures(tmp_path: Path) -> None:
     assert (tmp_path / "scaling.png").stat().st_size > 0
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=root)
     assert json.loads(again.stdout.strip().splitlines()[-1])["figures"] == figures["figures"]
+
+
+def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tmp_path) -> None:
+    """``data.source_transitions``: the core's D_T grows, the targets' stays data.transitions
+    (real ViZDoom collections, cached apart by size)."""
+    from tem_continual.family import EnvironmentFamily
+
+    p = load_protocol(Path(__file__).resolve().parent / "protocols" / "tiny_run.yaml")
+    p = p.with_changes(data=replace(p.data, source_transitions=96))
+    family = EnvironmentFamily(p, cache_dir=tmp_path, progress=False)
+    assert len(family.transitions("source").actions) == 96
+    assert len(family.transitions("target1").actions) == 64
+    assert len(family.observations("source")) == 96  # D_O: every o_t of the source's D_T

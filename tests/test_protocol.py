@@ -189,6 +189,26 @@ def test_settings_hash_changes_with_the_named_section_only() -> None:
     assert a.settings_hash("adapt") != b.settings_hash("adapt")
 
 
+def test_source_transitions_sizes_the_source_d_t_only_and_unset_changes_no_hash() -> None:
+    base = {"name": "p", "sequence": [{"name": "source"}, {"name": "target1"}],
+            "data": {"transitions": 300}}  # fmt: skip
+    plain = protocol_from_mapping(base, "f")
+    assert plain.transitions_of("source") == plain.transitions_of("target1") == 300
+    bigger = {**base, "data": {"transitions": 300, "source_transitions": 900}}
+    p = protocol_from_mapping(bigger, "f")
+    assert (p.transitions_of("source"), p.transitions_of("target1")) == (900, 300)
+    assert p.settings_hash("data") != plain.settings_hash("data")
+    unset = protocol_from_mapping({**base, "data": {"transitions": 300,
+                                                   "source_transitions": None}}, "f")  # fmt: skip
+    assert unset.settings_hash("data") == plain.settings_hash("data")
+    pose = {**bigger, "model": {"dynamics": "pose", "pose_map": 900}}
+    assert protocol_from_mapping(pose, "f").model.pose_map == 900
+    with pytest.raises(ProtocolError, match=r"pose_map: 901 .*data\.source_transitions: 900"):
+        protocol_from_mapping({**pose, "model": {"dynamics": "pose", "pose_map": 901}}, "f")
+    with pytest.raises(ProtocolError, match=r"data\.source_transitions"):
+        protocol_from_mapping({**base, "data": {"source_transitions": 0}}, "f")
+
+
 yaml_scalars = st.one_of(
     st.none(),
     st.booleans(),

@@ -59,7 +59,10 @@ def register(main: click.Group) -> None:
         family = EnvironmentFamily(
             protocol, cache_dir=Path(cache_dir) if cache_dir else None, progress=progress
         )
-        click.echo(f"collecting {protocol.data.transitions} transitions of {spec.name!r}", err=True)
+        click.echo(
+            f"collecting {protocol.transitions_of(spec.name)} transitions of {spec.name!r}",
+            err=True,
+        )
         transitions = family.transitions(spec.name)
         d_o = family.observations(spec.name)
         trajectories = family.test(spec.name)
