@@ -113,7 +113,7 @@ def train_pose_core(
     if size > n:
         raise DatasetError(
             f"phase II (pose core): model.pose_map is {size}, more than D_T's {n} transitions "
-            "(set it to at most data.transitions)"
+            "(set it to at most the source's D_T: data.source_transitions or data.transitions)"
         )
     kept = map_indices(n, size).to(device)
     steps = pose_change(poses[pairs], poses[pairs + 1])
