@@ -15,7 +15,7 @@ machine's matmul throughput).
         [--dynamics markov|recurrent|pose] [--transitions N] [--phase1-epochs E] \\
         [--phase2-epochs E] [--unroll 10] [--unroll-max 30] [--seed 0] [--threads 2] \\
         [--context C] [--model tem|oh] [--history H] [--limit-min 45] [--references-only] \\
-        [--strip PNG] [--strip-steps 30]
+        [--strip PNG] [--strip-steps 30] [--save MODEL.safetensors | --load MODEL.safetensors]
 
 ``--model oh`` trains the protocol's Oh et al. baseline on the source instead, as the runner
 does (the curriculum, the ``oh_source`` seed), with ``--history H`` stacked input frames (Oh et
@@ -23,6 +23,10 @@ al.'s published input is 4); ``--context C`` scores every predictor after C obse
 (``evaluation.context``: the test trajectories grow by C - 1 steps, so compare rows of one C).
 ``--strip PNG`` draws three test trajectories, the truth over the model's prediction and the
 mean image, for k = 1..``--strip-steps``: where corridors, corners and openings stay visible.
+
+``--save`` writes the trained model (one safetensors checkpoint); ``--load`` scores such a
+model instead of training one (with the flags it was trained with, any ``--context``; the
+time then is the load's, and the JSON line says ``loaded``).
 
 ``--references-only`` scores the two trivial predictors on that seed's test trajectories and
 trains nothing, to put beside an earlier run of the same protocol and seed.
@@ -47,7 +51,9 @@ from tem_continual.evaluation.metrics import CopyLastFrame, MeanImage, unroll_pr
 from tem_continual.evaluation.plots import trajectory_strip_png
 from tem_continual.evaluation.records import EnvScore
 from tem_continual.family import EnvironmentFamily
-from tem_continual.protocol import load_protocol
+from tem_continual.models import TEM, checkpoint
+from tem_continual.models.oh import OhModel
+from tem_continual.protocol import Protocol, load_protocol
 from tem_continual.seeds import seed_for
 from tem_continual.trainers import OhTrainer, TEMTrainer
 
@@ -80,6 +86,17 @@ def ratios(mine: EnvScore, ref: EnvScore) -> dict[str, float]:
     return out
 
 
+def loaded(path: Path, p: Protocol, kind: str) -> TEM | OhModel:
+    """A model saved by ``--save``, checked to be the one these flags would train."""
+    model = checkpoint.load(path, TEM if kind == "tem" else OhModel)
+    if isinstance(model, TEM) and model.arch.model != p.model:
+        raise SystemExit(
+            f"--load {path}: its model section {model.arch.model} is not the protocol's with "
+            f"these flags, {p.model}"
+        )
+    return model
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("protocol")
@@ -98,6 +115,13 @@ def main() -> None:
     ap.add_argument("--strip", type=Path, default=None, help="PNG of predicted trajectories")
     ap.add_argument("--strip-steps", type=int, default=30, help="steps drawn in --strip")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--save", type=Path, default=None, help="write the trained model here")
+    ap.add_argument(
+        "--load",
+        type=Path,
+        default=None,
+        help="score this saved model (from --save with the same flags) instead of training",
+    )
     ap.add_argument(
         "--references-only", action="store_true", help="score mean image and copy-last only"
     )
@@ -175,13 +199,17 @@ def main() -> None:
 
     before = matmul_gflops()
     t = time.perf_counter()
-    if args.model == "oh":
+    if args.load is not None:
+        model = loaded(args.load, p, args.model)
+    elif args.model == "oh":
         trainer = OhTrainer(p, progress=not args.quiet)
         model = trainer.train(transitions, seed=seed_for("oh_source", p.seed))
     else:
         model = TEMTrainer(p, progress=not args.quiet).train_source(obs, transitions, looks)
     train_s = time.perf_counter() - t
     after = matmul_gflops()
+    if args.save is not None:
+        checkpoint.save(model, args.save)
 
     unroll_as = "pixel" if args.model == "oh" else unroll  # the Oh model has no latent unroll
     s = score(model, test.frames, test.actions, unroll_as, context)
@@ -218,6 +246,7 @@ def main() -> None:
             ),
             "threads": args.threads,
             "tem_source_s": round(train_s, 1),
+            **({"loaded": str(args.load)} if args.load is not None else {}),
             "limit_s": args.limit_min * 60,
             "within_limit": train_s <= args.limit_min * 60,
             "matmul_gflops_before": round(before, 1),
