@@ -46,6 +46,7 @@ from pathlib import Path
 import torch
 
 from tem_continual.device import matmul_gflops
+from tem_continual.errors import ProtocolError
 from tem_continual.evaluation.continual import score
 from tem_continual.evaluation.metrics import CopyLastFrame, MeanImage, unroll_predictions
 from tem_continual.evaluation.plots import trajectory_strip_png
@@ -131,45 +132,40 @@ def main() -> None:
     p = load_protocol(args.protocol)
     if args.seed is not None:
         p = p.for_seed(args.seed)
+    for flag in ("transitions", "history", "context"):
+        value = getattr(args, flag)
+        if value is not None and value < 1:
+            ap.error(f"--{flag} must be >= 1, got {value}")
+    data, model, baseline, evaluation = p.data, p.model, p.baseline, p.evaluation
     if args.transitions is not None:
-        if args.transitions < 1:
-            ap.error(f"--transitions must be >= 1, got {args.transitions}")
-        p = p.with_changes(data=dataclasses.replace(p.data, transitions=args.transitions))
+        data = dataclasses.replace(data, transitions=args.transitions)
     if args.dynamics is not None:
-        model = dataclasses.replace(p.model, dynamics=args.dynamics)
+        model = dataclasses.replace(model, dynamics=args.dynamics)
         if args.dynamics == "pose":  # the map: every frame of the source's D_T
-            model = dataclasses.replace(model, pose_map=p.data.transitions)
-        p = p.with_changes(model=model)
-    if p.model.dynamics == "pose" and p.model.pose_map > p.data.transitions:
-        ap.error(
-            f"model.pose_map {p.model.pose_map} is more than --transitions {p.data.transitions}"
-        )
-    phase1 = p.training.phase1
+            model = dataclasses.replace(model, pose_map=data.source_transitions or data.transitions)
+    phase1, phase2 = p.training.phase1, p.training.phase2
     if args.phase1_epochs is not None:
         phase1 = dataclasses.replace(phase1, epochs=max(1, args.phase1_epochs))
-    phase2 = p.training.phase2
     if args.phase2_epochs is not None:
         phase2 = dataclasses.replace(phase2, epochs=max(1, args.phase2_epochs))
     if args.unroll is not None:
         phase2 = dataclasses.replace(phase2, unroll=args.unroll)
     if args.unroll_max is not None:
         phase2 = dataclasses.replace(phase2, unroll_max=args.unroll_max)
-    p = dataclasses.replace(
-        p, training=dataclasses.replace(p.training, phase1=phase1, phase2=phase2)
-    )
     if args.history is not None:
-        if args.history < 1:
-            ap.error(f"--history must be >= 1, got {args.history}")
-        p = p.with_changes(baseline=dataclasses.replace(p.baseline, history=args.history))
+        baseline = dataclasses.replace(baseline, history=args.history)
     if args.context is not None:
-        if args.context < 1:
-            ap.error(f"--context must be >= 1, got {args.context}")
-        p = p.with_changes(evaluation=dataclasses.replace(p.evaluation, context=args.context))
-    if p.evaluation.context < p.baseline.history:  # as protocol files are checked
-        ap.error(
-            f"--history {p.baseline.history} needs --context of at least {p.baseline.history} "
-            "(the Oh model is trained on stacks of that many true frames)"
+        evaluation = dataclasses.replace(evaluation, context=args.context)
+    try:  # checked as a protocol file is: the Oh model's history against the context, ...
+        p = p.with_changes(
+            data=data,
+            model=model,
+            training=dataclasses.replace(p.training, phase1=phase1, phase2=phase2),
+            baseline=baseline,
+            evaluation=evaluation,
         )
+    except ProtocolError as exc:
+        ap.error(f"the flags make a protocol its checks refuse: {exc}")
     family = EnvironmentFamily(p, progress=not args.quiet)
     name = p.source.name
     t = time.perf_counter()

@@ -618,7 +618,17 @@ class Protocol:
         return hashlib.sha256(json.dumps(chosen, sort_keys=True).encode()).hexdigest()
 
     def with_changes(self, **changes: Any) -> Protocol:
-        return replace(self, **changes)
+        """This protocol with whole sections (or top-level keys) replaced, validated as a file
+        would be: each replaced section goes back through the file's checks of its keys, and
+        the checks across sections run again, so a benchmark flag or a CLI option cannot build a
+        protocol that loading its YAML would refuse."""
+        where = self.source_file or self.name
+        for key, value in changes.items():
+            if dataclasses.is_dataclass(value) and not isinstance(value, type):
+                from_mapping(type(value), to_mapping(value), source=where, path=key)
+        changed = replace(self, **changes)
+        _check_shapes(changed, where)
+        return changed
 
 
 def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
@@ -689,7 +699,7 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
     )
 
 
-def _check_shapes(raw: ProtocolFile, source: str) -> None:
+def _check_shapes(raw: ProtocolFile | Protocol, source: str) -> None:
     """Sizes that must agree with each other: the frame is halved exactly by every conv."""
     where = f"{source}: " if source else ""
     size = raw.data.frame_size

@@ -209,6 +209,44 @@ def test_source_transitions_sizes_the_source_d_t_only_and_unset_changes_no_hash(
         protocol_from_mapping({**base, "data": {"source_transitions": 0}}, "f")
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    transitions=st.integers(-5, 400),
+    history=st.integers(-2, 6),
+    context=st.integers(-2, 6),
+    pose_map=st.integers(0, 500),
+)
+def test_with_changes_refuses_exactly_what_the_protocol_file_refuses(
+    transitions: int, history: int, context: int, pose_map: int
+) -> None:
+    """A benchmark flag or CLI option changes whole sections; the result is the protocol the
+    edited file would load to, or the file's ProtocolError naming the key, never a protocol no
+    file could give."""
+    base = {"name": "p", "sequence": [{"name": "source"}, {"name": "target1"}],
+            "data": {"transitions": 300},
+            "model": {"dynamics": "pose", "pose_map": 200}}  # fmt: skip
+    p = protocol_from_mapping(base, "f.yaml")
+    edited = {**base, "data": {"transitions": transitions},
+              "model": {"dynamics": "pose", "pose_map": pose_map},
+              "baseline": {"history": history}, "evaluation": {"context": context}}  # fmt: skip
+    try:
+        want = protocol_from_mapping(edited, "f.yaml")
+    except ProtocolError:
+        want = None
+    try:
+        got = p.with_changes(
+            data=dataclasses.replace(p.data, transitions=transitions),
+            model=dataclasses.replace(p.model, pose_map=pose_map),
+            baseline=dataclasses.replace(p.baseline, history=history),
+            evaluation=dataclasses.replace(p.evaluation, context=context),
+        )
+    except ProtocolError as exc:
+        assert want is None, f"refused what the file loads: {exc}"
+        assert str(exc).startswith("f.yaml: ") and len(str(exc)) > len("f.yaml: ")
+        return
+    assert got == want
+
+
 yaml_scalars = st.one_of(
     st.none(),
     st.booleans(),
