@@ -6,11 +6,13 @@ carries and renders its C x ``candidates`` proposals over C frames; shared, each
 proposals are carried C - 1 steps each way and rendered once. The shapes are the paper-scale
 run's (z = 64, width 1024, a 50,000-frame map, 64 candidates, C = 16, 10 test trajectories
 of 65 steps); the weights are random, which changes no arithmetic. Timing every window alone
-takes long, so ``--sample`` windows are timed and scaled to all of them. Beside it, the same
+takes long, so ``--sample`` windows of each trajectory are timed and scaled to all of them;
+the two paths take turns trajectory by trajectory, so a change of the machine's load during
+the run weighs on both alike. Beside it, the same
 run's float32 matmul rate, to compare machines as a ratio.
 
     python benchmarks/pose_scoring.py [--trajectories 10] [--steps 65] [--context 16]
-        [--candidates 64] [--width 1024] [--map 50000] [--sample 64] [--threads 2]
+        [--candidates 64] [--width 1024] [--map 50000] [--sample 8] [--threads 2]
 
 Ends with one JSON line {alone_s, shared_s, ratio, windows, matmul_gflops, ...}.
 """
@@ -36,7 +38,9 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=1024)
     ap.add_argument("--map", type=int, default=50_000)
     ap.add_argument("--latent", type=int, default=64)
-    ap.add_argument("--sample", type=int, default=64, help="windows timed alone, then scaled")
+    ap.add_argument(
+        "--sample", type=int, default=8, help="windows per trajectory timed alone, then scaled"
+    )
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     if not 1 <= args.context <= args.steps:
@@ -52,21 +56,25 @@ def main() -> None:
     actions = torch.randint(0, 3, (n, length - 1))
     before = matmul_gflops()
 
-    t = time.perf_counter()
-    _, shared = pred.warm_windows(z, actions, c)
-    shared_s = time.perf_counter() - t
-
     windows = length - c + 1
-    ctx = torch.stack([z[:, w : w + c] for w in range(windows)], dim=1).flatten(0, 1)
-    past = torch.stack([actions[:, w : w + c - 1] for w in range(windows)], dim=1).flatten(0, 1)
-    sample = min(args.sample, len(ctx))
-    t = time.perf_counter()
-    alone = pred.localise(ctx[:sample], past[:sample])
-    alone_s = (time.perf_counter() - t) * len(ctx) / sample
+    sample = min(args.sample, windows)
+    picks = torch.linspace(0, windows - 1, sample).round().long().unique()
+    shared_s = alone_s = 0.0
+    same = True
+    for i in range(n):  # one trajectory at a time, both paths: a load change hits both alike
+        t = time.perf_counter()
+        _, shared = pred.warm_windows(z[i : i + 1], actions[i : i + 1], c)
+        shared_s += time.perf_counter() - t
+        ctx = torch.stack([z[i, w : w + c] for w in picks.tolist()])
+        past = torch.stack([actions[i, w : w + c - 1] for w in picks.tolist()])
+        t = time.perf_counter()
+        alone = pred.localise(ctx, past)
+        alone_s += (time.perf_counter() - t) * windows / len(picks)
+        same = same and torch.allclose(alone, shared[0, picks], atol=1e-3)
     after = matmul_gflops()
-    same = torch.allclose(alone, shared.flatten(0, 1)[:sample], atol=1e-3)
+    total, sample = n * windows, n * len(picks)
     print(
-        f"{len(ctx)} windows of {c} frames: every window alone {alone_s:.0f} s (from {sample}), "
+        f"{total} windows of {c} frames: every window alone {alone_s:.0f} s (from {sample}), "
         f"shared {shared_s:.0f} s, {alone_s / shared_s:.1f}x; same poses: {same}; "
         f"matmul {before:.0f} / {after:.0f} GFLOP/s",
         flush=True,
@@ -75,7 +83,7 @@ def main() -> None:
         json.dumps(
             {
                 "benchmark": "pose_scoring",
-                "windows": len(ctx),
+                "windows": total,
                 "context": c,
                 "candidates": args.candidates,
                 "width": args.width,

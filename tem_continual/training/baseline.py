@@ -24,7 +24,7 @@ from tem_continual.models.base import to_float
 from tem_continual.models.oh import OhModel
 from tem_continual.protocol import BaselineConfig, CurriculumStage
 from tem_continual.seeds import seed_for
-from tem_continual.training.loop import History, LossFn, Terms, train
+from tem_continual.training.loop import History, LossFn, Terms, cycled, train
 from tem_continual.training.windows import (
     Windows,
     as_windows,
@@ -88,13 +88,15 @@ def run_curriculum(
     model.train()
     for i, stage in enumerate(stages):
         windows = as_windows(data, stage.steps + model.history - 1)
-        n = len(windows)  # never 0: as_windows refuses data without a k-step window
-        base = multistep_loss_fn(model, windows)
+        # len(windows) is never 0: as_windows refuses data without a k-step window
+        loss_fn, per_epoch = cycled(
+            multistep_loss_fn(model, windows), len(windows), samples_per_epoch
+        )
         histories.append(
             train(
-                (lambda idx, base=base, n=n: base(idx % n)),
+                loss_fn,
                 list(model.parameters()),
-                max(n, samples_per_epoch),
+                per_epoch,
                 epochs=stage.epochs,
                 batch_size=stage.batch_size,
                 lr=stage.lr,

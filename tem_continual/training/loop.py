@@ -131,6 +131,16 @@ def only_trainable(model: nn.Module | None, params: Sequence[nn.Parameter]):
             p.requires_grad_(flag)
 
 
+def cycled(loss_fn: LossFn, n: int, samples_per_epoch: int) -> tuple[LossFn, int]:
+    """``loss_fn`` over ``n`` samples as an epoch of ``max(n, samples_per_epoch)`` draws: a small
+    data budget cycles through its samples, so it gets as many updates per epoch as a full one
+    (the same update count for every budget; a small budget must not mean little training)."""
+    per_epoch = max(n, samples_per_epoch)
+    if per_epoch == n:
+        return loss_fn, n
+    return (lambda idx: loss_fn(idx % n)), per_epoch
+
+
 def train(
     loss_fn: LossFn,
     params: Sequence[nn.Parameter],

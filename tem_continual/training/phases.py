@@ -36,7 +36,7 @@ from tem_continual.models.abstractor import kl_to_standard_normal, reconstructio
 from tem_continual.models.base import quantize, to_float
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Phase1Config, Phase2Config
-from tem_continual.training.loop import History, LossFn, Terms, current_update, train
+from tem_continual.training.loop import History, LossFn, Terms, current_update, cycled, train
 from tem_continual.training.pose import train_pose_core
 from tem_continual.training.windows import Windows, as_tensor, as_windows
 
@@ -266,12 +266,15 @@ def train_phase2(
         raise DatasetError(
             f"phase II: cached latents are on {latents.device}, the model on {model_device(model)}"
         )
-    n = len(windows)
-    per_epoch = max(n, samples_per_epoch)
-    total = cfg.epochs * math.ceil(per_epoch / cfg.batch_size)
-    base = phase2_loss_fn(model, windows, latents, cfg, context, total)
+    per_epoch = max(len(windows), samples_per_epoch)
+    total = cfg.epochs * math.ceil(per_epoch / cfg.batch_size)  # the unroll schedule's length
+    loss_fn, per_epoch = cycled(
+        phase2_loss_fn(model, windows, latents, cfg, context, total),
+        len(windows),
+        samples_per_epoch,
+    )
     return train(
-        base if per_epoch == n else (lambda idx: base(idx % n)),
+        loss_fn,
         list(model.core.predictor.parameters()),
         per_epoch,
         epochs=cfg.epochs,

@@ -20,7 +20,7 @@ from tem_continual.device import model_device
 from tem_continual.errors import DatasetError
 from tem_continual.models.pose import PosePredictor, wrap_degrees
 from tem_continual.protocol import Phase2Config
-from tem_continual.training.loop import History, LossFn, Terms, train
+from tem_continual.training.loop import History, LossFn, Terms, cycled, train
 from tem_continual.training.windows import as_tensor, episode_continues
 
 
@@ -118,11 +118,11 @@ def train_pose_core(
     kept = map_indices(n, size).to(device)
     steps = pose_change(poses[pairs], poses[pairs + 1])
     predictor.set_map(z[kept], poses[kept], steps, box=poses)
-    per_epoch = max(len(pairs), samples_per_epoch)
-    base = pose_loss_fn(predictor, z, poses, actions, pairs)
-    m = len(pairs)
+    loss_fn, per_epoch = cycled(
+        pose_loss_fn(predictor, z, poses, actions, pairs), len(pairs), samples_per_epoch
+    )
     return train(
-        base if per_epoch == m else (lambda idx: base(idx % m)),
+        loss_fn,
         list(predictor.parameters()),  # the features hold buffers only
         per_epoch,
         epochs=cfg.epochs,
