@@ -266,12 +266,11 @@ def train_phase2(
         raise DatasetError(
             f"phase II: cached latents are on {latents.device}, the model on {model_device(model)}"
         )
-    per_epoch = max(len(windows), samples_per_epoch)
-    total = cfg.epochs * math.ceil(per_epoch / cfg.batch_size)  # the unroll schedule's length
+    n = len(windows)
+    # the unroll schedule's length: every update of the run, cycled epochs included
+    total = cfg.epochs * math.ceil(max(n, samples_per_epoch) / cfg.batch_size)
     loss_fn, per_epoch = cycled(
-        phase2_loss_fn(model, windows, latents, cfg, context, total),
-        len(windows),
-        samples_per_epoch,
+        phase2_loss_fn(model, windows, latents, cfg, context, total), n, samples_per_epoch
     )
     return train(
         loss_fn,
