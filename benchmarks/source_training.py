@@ -90,10 +90,12 @@ def ratios(mine: EnvScore, ref: EnvScore) -> dict[str, float]:
 def loaded(path: Path, p: Protocol, kind: str) -> TEM | OhModel:
     """A model saved by ``--save``, checked to be the one these flags would train."""
     model = checkpoint.load(path, TEM if kind == "tem" else OhModel)
-    if isinstance(model, TEM) and model.arch.model != p.model:
+    section = "model" if isinstance(model, TEM) else "baseline"
+    saved, wanted = getattr(model.arch, section), getattr(p, section)
+    if saved != wanted:
         raise SystemExit(
-            f"--load {path}: its model section {model.arch.model} is not the protocol's with "
-            f"these flags, {p.model}"
+            f"--load {path}: its {section} section {saved} is not the protocol's with these "
+            f"flags, {wanted}"
         )
     return model
 
