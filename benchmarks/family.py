@@ -18,10 +18,11 @@ one) and is scored on its test trajectories:
 ``--method`` makes each head with an adapt.method started from the zero-shot head instead
 (``--cores DIR`` reuses another run's cores and Oh models, trained with the same settings).
 ``--budget T`` splits a fixed T frames between the M looks instead (T // M per look): the split
-of one transition budget between looks. ``--align``, ``--align-weight``, ``--translate-weight``
-and ``--start`` change the family pass (training.phase1's keys of those names). Finished cells
-are kept in ``rows.json`` under ``--out`` (models as safetensors checkpoints), so a rerun
-resumes. Writes ``scaling.png`` (mean ± std over seeds) and ends with one JSON line.
+of one transition budget between looks. ``--align``, ``--align-weight``, ``--translate-weight``,
+``--pose-weight`` and ``--start`` change the family pass (training.phase1's keys of those
+names), ``--look-film`` the core (model.look_film). Finished cells are kept in ``rows.json``
+under ``--out`` (models as safetensors checkpoints), so a rerun resumes. Writes
+``scaling.png`` (mean ± std over seeds) and ends with one JSON line.
 
     flock /tmp/tem-cpu.lock python benchmarks/family.py protocols/quick-family.yaml \\
         --looks 1,4,16,64 --seeds 0,1,2 --unseen 8 --out /root/tem-runs/family-scaling
@@ -83,9 +84,12 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
         translate_weight=p.training.phase1.translate_weight
         if args.translate_weight is None
         else args.translate_weight,
+        pose_weight=p.training.phase1.pose_weight if args.pose_weight is None else args.pose_weight,
     )
     training = dataclasses.replace(p.training, phase1=phase1)
-    model = dataclasses.replace(p.model, look_dim=p.model.look_dim or 32)
+    model = dataclasses.replace(
+        p.model, look_dim=p.model.look_dim or 32, look_film=args.look_film or p.model.look_film
+    )
     return dataclasses.replace(
         p.for_seed(seed), family=fam, training=training, model=model, device=args.device
     )
@@ -95,7 +99,7 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
 #: looks scored, what makes a row: cells are keyed by M and seed only, so an --out keeps one
 CORE_SETTINGS = (
     "protocol", "per_look", "budget", "images", "light", "start", "align", "align_weight",
-    "translate_weight",
+    "translate_weight", "look_film", "pose_weight",
 )  # fmt: skip
 ROW_SETTINGS = (*CORE_SETTINGS, "method", "unseen", "oh_full")
 
@@ -383,6 +387,13 @@ def main() -> None:
     ap.add_argument("--align", choices=("mse", "contrastive"), default=None)
     ap.add_argument("--align-weight", type=float, default=None)
     ap.add_argument("--translate-weight", type=float, default=None)
+    ap.add_argument("--pose-weight", type=float, default=None, help="phase1.pose_weight")
+    ap.add_argument(
+        "--look-film",
+        choices=("head", "decoder"),
+        default=None,
+        help="model.look_film: which head convolutions the look conditions",
+    )
     ap.add_argument(
         "--method",
         choices=("zero-shot", "paper", "colour", "adversarial"),

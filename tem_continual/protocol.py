@@ -181,6 +181,12 @@ class ModelConfig:
         "an L-vector) and per-channel scales and shifts of a template head computed from it, "
         "so one frame of a look gives its head (adapt.method zero-shot)",
     )
+    look_film: Literal["head", "decoder"] = field(
+        "head",
+        help="family cores: which of the template head's convolutions the look vector scales "
+        "and shifts: head (f and g: each look its own encoder) or decoder (g only: one encoder "
+        "f for every look, so a pose's latent can only differ between looks through f_S)",
+    )
 
 
 #: ModelConfig keys only a pose core reads (left out of other cores' settings hashes)
@@ -221,6 +227,14 @@ class Phase1Config:
         min=0.0,
         help="family cores: weight of the alignment term between two looks' latent means of "
         "one pose",
+    )
+    pose_weight: float = field(
+        0.0,
+        min=0.0,
+        help="family cores: weight of reading each frame's pose (x, y standardised over D_T, "
+        "cos and sin of the angle) from its latent mean with one linear map shared by every "
+        "look: a target that is the same in every look of a pose and that a collapsed latent "
+        "cannot meet (0: off)",
     )
     align: Literal["mse", "contrastive"] = field(
         "mse",
@@ -611,6 +625,11 @@ class Protocol:
                 d["model"].pop(key, None)
         if d["data"].get("source_transitions") is None:  # unset: every D_T as before it
             d["data"].pop("source_transitions", None)
+        if d["model"].get("look_film") == "head":  # the default: every core as before it
+            d["model"].pop("look_film", None)
+        phase1 = d.get("training", {}).get("phase1", {})
+        if phase1.get("pose_weight") == 0.0:  # off, the default: every core as before it
+            phase1.pop("pose_weight", None)
         for section, keys in (omit or {}).items():
             for key in keys:
                 d[section].pop(key, None)

@@ -29,6 +29,15 @@ from tem_continual.training.phases import train_phase1, train_phase2
 LOOK_FRAMES = 64
 
 
+def _family_poses(transitions: object, n: int) -> torch.Tensor | None:
+    """The poses of the family's N pose-paired frames: the first N of the source D_T's
+    (every look replays them), or None when D_T carries none."""
+    poses = getattr(transitions, "poses", None)
+    if poses is None or len(poses) < n:
+        return None
+    return torch.as_tensor(poses)[:n]
+
+
 class TEMTrainer:
     """Trains TEM's source model (Phase I then Phase II) and adapts heads (Algorithm 1)."""
 
@@ -63,6 +72,7 @@ class TEMTrainer:
                 family_cfg,
                 seed=seed_for("phase1_family", p.seed),
                 progress=self.progress,
+                poses=_family_poses(transitions, frames.shape[1]) if looks is not None else None,
             )
             device = next(model.parameters()).device
             source = torch.as_tensor(observations)[:LOOK_FRAMES].to(device)

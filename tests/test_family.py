@@ -38,7 +38,7 @@ from tem_continual.protocol import (
 )
 from tem_continual.runner import run_key
 from tem_continual.training.adapt import adapt
-from tem_continual.training.family import start_family, train_family_phase1
+from tem_continual.training.family import pose_features, start_family, train_family_phase1
 
 HERE = Path(__file__).parent
 TINY = HERE / "protocols" / "tiny_family.yaml"
@@ -122,9 +122,10 @@ def test_replayed_transitions_follow_the_source_poses_in_another_look() -> None:
         replay(look, [], torch.zeros((0, 3), dtype=torch.int64))
 
 
-def test_a_look_head_is_a_plain_head_equal_to_the_conditioned_one() -> None:
+@pytest.mark.parametrize("film", ["head", "decoder"])
+def test_a_look_head_is_a_plain_head_equal_to_the_conditioned_one(film: str) -> None:
     torch.manual_seed(0)
-    model = TEM.build(SMALL, 3, 32)
+    model = TEM.build(replace(SMALL, look_film=film), 3, 32)
     looks = model.core.looks
     assert looks is not None
     torch.nn.init.normal_(looks.film.weight, std=0.5)
@@ -136,6 +137,13 @@ def test_a_look_head_is_a_plain_head_equal_to_the_conditioned_one() -> None:
     plain = head.decoder(head.encoder(o))
     assert torch.allclose(conditioned, plain, atol=1e-5)
     assert sorted(head.state_dict()) == sorted(model.head.state_dict())
+    # decoder: every look's encoder is the template's; head: the look changes it
+    other = model.look_head(torch.rand(1, 3, 32, 32))
+    same_f = all(
+        torch.equal(v, other.encoder.state_dict()[k]) for k, v in head.encoder.state_dict().items()
+    )
+    assert same_f == (film == "decoder")
+    assert not torch.equal(head.decoder.net[0].weight, other.decoder.net[0].weight)
 
 
 def test_the_family_pass_starts_from_the_source_head() -> None:
@@ -160,6 +168,51 @@ def test_family_phase_one_trains_and_zero_shot_makes_a_head_without_training() -
     expected = model.look_head(to_float(frames[1, :1]))
     for name, value in expected.state_dict().items():
         assert torch.equal(result.head.state_dict()[name], value)
+
+
+def test_pose_features_standardise_the_position_and_wrap_the_angle() -> None:
+    poses = torch.tensor([[0.0, 10.0, 0.0], [2.0, 30.0, 90.0], [4.0, 50.0, 360.0]])
+    f = pose_features(poses)
+    assert f.shape == (3, 4) and f.dtype == torch.float32
+    assert torch.allclose(f[:, :2].mean(0), torch.zeros(2), atol=1e-6)
+    assert torch.allclose(f[:, :2].std(0), torch.ones(2), atol=1e-6)
+    assert torch.allclose(f[0, 2:], f[2, 2:], atol=1e-6)  # 0 and 360 degrees: one angle
+    assert torch.allclose(f[1, 2:], torch.tensor([0.0, 1.0]), atol=1e-6)
+
+
+def test_the_pose_term_trains_a_readout_and_needs_the_poses() -> None:
+    p = load_protocol(TINY)
+    cfg = replace(p.training.phase1, pose_weight=10.0, epochs=3)
+    frames = torch.randint(0, 256, (3, 24, 32, 32, 3), dtype=torch.uint8)
+    with pytest.raises(DatasetError, match=r"needs the frames' poses \(24, 3\)"):
+        train_family_phase1(TEM.build(SMALL, 3, 32), frames, cfg, progress=False)
+    poses = torch.rand(24, 3, dtype=torch.float64) * torch.tensor([100.0, 100.0, 360.0])
+    torch.manual_seed(0)
+    history = train_family_phase1(
+        TEM.build(SMALL, 3, 32), frames, cfg, seed=0, progress=False, poses=poses
+    )
+    first, last = history.epochs[0]["pose"], history.epochs[-1]["pose"]
+    assert last < first  # the readout learns (it starts at zero: error = |pi(p)|^2)
+    # off (the default) the term is absent and the settings hash is what it was before it
+    off = train_family_phase1(TEM.build(SMALL, 3, 32), frames, p.training.phase1, progress=False)
+    assert "pose" not in off.epochs[-1]
+    on = p.with_changes(training=replace(p.training, phase1=cfg))
+    assert p.settings_hash("training") != on.settings_hash("training")
+    zero = p.with_changes(training=replace(p.training, phase1=replace(cfg, pose_weight=0.0)))
+    assert zero.settings_hash("training") == replace(
+        p, training=replace(p.training, phase1=replace(p.training.phase1, epochs=3))
+    ).settings_hash("training")
+
+
+def test_look_film_decoder_is_another_core() -> None:
+    """The default (head) decides no hash (tests/test_runner.py pins the run key); decoder
+    is another core, and it folds fewer FiLM maps."""
+    p = load_protocol(TINY)
+    decoder = p.with_changes(model=replace(p.model, look_film="decoder"))
+    assert decoder.settings_hash("model") != p.settings_hash("model")
+    head, dec = TEM.build(p.model, 3, 32).core.looks, TEM.build(decoder.model, 3, 32).core.looks
+    assert head is not None and dec is not None
+    assert dec.film.out_features < head.film.out_features
 
 
 def test_zero_shot_needs_a_look_conditioned_core() -> None:

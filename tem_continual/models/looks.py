@@ -14,6 +14,10 @@ so for a fixed s the conditioned head *is* a plain :class:`~tem_continual.models
 heads, and adapting from one image needs no gradient step (``adapt.method: zero-shot``).
 Training runs the per-sample form (:meth:`encode` / :meth:`decode`), where every sample of a
 batch carries its own look.
+
+``film="decoder"`` (``model.look_film``) conditions g's two convolutions only: every look then
+shares one encoder f_T, the domain-randomisation form, where a pose's latent can differ between
+looks only as far as the shared encoder lets it; ``"head"`` (the default) conditions all four.
 """
 
 from __future__ import annotations
@@ -50,21 +54,30 @@ class LookEncoder(nn.Module):
         return self.fc(pooled)
 
 
+#: the head convolutions a look may condition (model.look_film)
+FILMS = ("head", "decoder")
+
+
 def _film(x: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    if gamma.shape[1] == 0:  # a convolution the look does not condition
+        return x
     return x * (1.0 + gamma)[:, :, None, None] + beta[:, :, None, None]
 
 
 class LookConditioner(nn.Module):
     """E, the template head and the FiLM maps; ``head_for(s)`` gives the plain head of look s."""
 
-    def __init__(self, head_channels: int, look_dim: int) -> None:
+    def __init__(self, head_channels: int, look_dim: int, film: str = "head") -> None:
         super().__init__()
+        if film not in FILMS:
+            raise ValueError(f"LookConditioner: film must be one of {FILMS}, got {film!r}")
         c = head_channels
         self.look_dim = look_dim
         self.look_encoder = LookEncoder(look_dim)
         self.template_encoder = IndividualEncoder(c)
         self.template_decoder = IndividualDecoder(c)
-        self.widths = (c, c, c, 3)  # f's two convs, g's conv, g's transposed conv
+        # output widths of f's two convs, g's conv and g's transposed conv; 0: not conditioned
+        self.widths = (c, c, c, 3) if film == "head" else (0, 0, c, 3)
         self.film = nn.Linear(look_dim, 2 * sum(self.widths))
         nn.init.zeros_(self.film.weight)  # every look starts as the template
         nn.init.zeros_(self.film.bias)
@@ -108,6 +121,10 @@ class LookConditioner(nn.Module):
             (self.template_decoder.net[2], head.decoder.net[2], True),
         ]
         for (src, dst, transposed), (gamma, beta) in zip(convs, params, strict=True):
+            if gamma.shape[1] == 0:  # not conditioned: the template's convolution as it is
+                dst.weight.copy_(src.weight)
+                dst.bias.copy_(src.bias)
+                continue
             scale = 1.0 + gamma[0]
             shape = (1, -1, 1, 1) if transposed else (-1, 1, 1, 1)  # output-channel axis
             w = src.weight * scale.view(shape)

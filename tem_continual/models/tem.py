@@ -107,7 +107,9 @@ class Core(nn.Module):
             m.pose_map,
         )
         # A family core (model.look_dim > 0) also makes a look's head from one of its frames.
-        self.looks = LookConditioner(m.head_channels, m.look_dim) if m.look_dim else None
+        self.looks = (
+            LookConditioner(m.head_channels, m.look_dim, m.look_film) if m.look_dim else None
+        )
 
 
 class TEM(EnvironmentModel):

@@ -10,11 +10,16 @@ look will give at test time; drawing q != p always would change every published 
     L = Σ_{m, m'} [ ||G_m(z_m) - x_m(p)||² + w_KL KL_m ]                       (eq. 4, per look)
         + w_T [ ||G_m'(z_m) - x_m'(p)||² + ||G_m(z_m') - x_m(p)||² ] / 2       (translation)
         + w_A ||μ_m - μ_m'||²   (or w_A InfoNCE(μ_m, μ_m'), ``align: contrastive``)  (alignment)
+        + w_P [ ||R μ_m - π(p)||² + ||R μ_m' - π(p)||² ] / 2                         (pose)
 
 The translation term asks the shared latent to hold what two looks of one pose share (the
 geometry) and the head to supply what differs (the look); the alignment term pulls the two
 posterior means of one pose together (``contrastive`` also pushes the batch's other poses away).
-Both need shared poses, which one-look data cannot give.
+Both need shared poses, which one-look data cannot give. The pose term (``pose_weight``) asks one
+linear readout R, shared by every look and trained with the pass (not stored), to give the
+pose's features π(p) (x and y standardised over D_T, cos and sin of the angle) from each look's
+latent mean: unlike the alignment term its target is absolute, so pulling two looks together
+cannot be met by one latent for every frame.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ __all__ = [
     "contrastive_alignment",
     "family_loss_fn",
     "family_parameters",
+    "pose_features",
     "start_family",
     "train_family_phase1",
 ]
@@ -77,14 +83,34 @@ def contrastive_alignment(mean: torch.Tensor, mean2: torch.Tensor) -> torch.Tens
     return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
 
 
-def family_loss_fn(model: TEM, looks: torch.Tensor, cfg: Phase1Config) -> LossFn:
+def pose_features(poses: torch.Tensor) -> torch.Tensor:
+    """π(p) of poses (N, 3) = (x, y, angle in degrees): x and y standardised over these poses,
+    then cos and sin of the angle, (N, 4) float32."""
+    poses = torch.as_tensor(poses, dtype=torch.float64)
+    xy = poses[:, :2]
+    xy = (xy - xy.mean(dim=0)) / xy.std(dim=0).clamp_min(1e-6)
+    angle = torch.deg2rad(poses[:, 2:3])
+    return torch.cat([xy, angle.cos(), angle.sin()], dim=1).float()
+
+
+def family_loss_fn(
+    model: TEM,
+    looks: torch.Tensor,
+    cfg: Phase1Config,
+    readout: torch.nn.Linear | None = None,
+    poses: torch.Tensor | None = None,
+) -> LossFn:
     """The minibatch loss over pose-paired frames ``looks`` (M, N, S, S, 3) uint8; sample
-    index i is pose ``i % N`` in look ``i // N``, its partner look and code frames drawn."""
+    index i is pose ``i % N`` in look ``i // N``, its partner look and code frames drawn.
+    ``readout`` and the pose features ``poses`` (N, 4) make the pose term."""
     conditioner = model.core.looks
     assert conditioner is not None
     m_looks, n = looks.shape[:2]
     device = model_device(model)
     flat = looks.flatten(0, 1)
+    if (readout is None) != (poses is None):
+        raise TemContinualError("family_loss_fn: the pose term needs both readout and poses")
+    targets = poses.to(device) if poses is not None else None
 
     def frames(look: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         return to_float(flat[look * n + pose].to(device))
@@ -123,6 +149,16 @@ def family_loss_fn(model: TEM, looks: torch.Tensor, cfg: Phase1Config) -> LossFn
                 align = (mean - mean2).pow(2).sum(dim=1).mean()
             loss = loss + cfg.align_weight * align
             terms["align"] = align.detach()
+        if readout is not None and targets is not None:
+            want = targets[pose.to(device)]
+            pose_err = (
+                0.5
+                * (
+                    (readout(mean) - want).pow(2).sum(dim=1) + (readout(mean2) - want).pow(2).sum(1)
+                ).mean()
+            )
+            loss = loss + cfg.pose_weight * pose_err
+            terms["pose"] = pose_err.detach()
         pixels = x[0].numel()
         terms["recon_mse"] = 0.5 * (rec + rec2).detach().mean() / pixels
         terms["kl"] = 0.5 * (kl + kl2).detach().mean()
@@ -139,18 +175,34 @@ def train_family_phase1(
     seed: int = 0,
     progress: bool = True,
     desc: str = "phase I (abstractor over the family)",
+    poses: torch.Tensor | None = None,
 ) -> History:
     """Phase I of a family core on pose-paired frames (M, N, S, S, 3) uint8; an epoch is one
     pass over every (look, pose). ``model.head`` is left as it is (the caller makes the
-    source's head from the trained conditioner)."""
+    source's head from the trained conditioner). ``poses`` (N, 3), the poses of the N
+    frames, are needed when ``cfg.pose_weight`` > 0."""
     if looks.ndim != 5 or looks.shape[0] < 1 or looks.shape[1] < 1:
         raise DatasetError(
             f"phase I over a family: expected frames (M, N, S, S, 3), got {tuple(looks.shape)}"
         )
+    readout, features = None, None
+    if cfg.pose_weight > 0:
+        if poses is None or tuple(poses.shape) != (looks.shape[1], 3):
+            got = None if poses is None else tuple(poses.shape)
+            raise DatasetError(
+                f"phase I over a family: pose_weight > 0 needs the frames' poses "
+                f"({looks.shape[1]}, 3), got {got}"
+            )
+        features = pose_features(poses)
+        # zero-initialised: deterministic, and its first gradients reach R before the latent
+        readout = torch.nn.Linear(model.arch.model.latent_dim, features.shape[1])
+        torch.nn.init.zeros_(readout.weight)
+        torch.nn.init.zeros_(readout.bias)
+        readout.to(model_device(model))
     model.train()
     return train(
-        family_loss_fn(model, looks, cfg),
-        family_parameters(model),
+        family_loss_fn(model, looks, cfg, readout, features),
+        [*family_parameters(model), *(readout.parameters() if readout is not None else ())],
         looks.shape[0] * looks.shape[1],
         epochs=cfg.epochs,
         batch_size=cfg.batch_size,
