@@ -22,7 +22,9 @@ of one transition budget between looks. ``--align``, ``--align-weight``, ``--tra
 ``--pose-weight`` and ``--start`` change the family pass (training.phase1's keys of those
 names), ``--look-film`` the core (model.look_film). Finished cells are kept in ``rows.json``
 under ``--out`` (models as safetensors checkpoints), so a rerun resumes. Writes
-``scaling.png`` (mean ± std over seeds) and ends with one JSON line.
+``scaling.png`` (mean ± std over seeds) and ends with one JSON line. ``--seen N`` also scores N
+of the family's own drawn looks (group ``seen``): whether the core aligns the looks it trained
+on, which tells a failure to learn invariance from a failure to carry it to new looks.
 
     flock /tmp/tem-cpu.lock python benchmarks/family.py protocols/quick-family.yaml \\
         --looks 1,4,16,64 --seeds 0,1,2 --unseen 8 --out /root/tem-runs/family-scaling
@@ -42,6 +44,7 @@ import torch
 
 from tem_continual.atomic import write_atomic
 from tem_continual.data import (
+    Trajectories,
     Transitions,
     load_or_collect_trajectories,
     load_or_collect_transitions,
@@ -101,7 +104,7 @@ CORE_SETTINGS = (
     "protocol", "per_look", "budget", "images", "light", "start", "align", "align_weight",
     "translate_weight", "look_film", "pose_weight",
 )  # fmt: skip
-ROW_SETTINGS = (*CORE_SETTINGS, "method", "unseen", "oh_full")
+ROW_SETTINGS = (*CORE_SETTINGS, "method", "unseen", "oh_full", "seen")
 
 
 class Rows:
@@ -218,6 +221,7 @@ def run_cell(
     cell["source"] = score(model, src_test.frames, src_test.actions).mean_kstep
     cell["envs"] = {}
     names = [s.name for s in p.sequence]
+    looks: list[tuple[EnvSpec, Trajectories, torch.nn.Module, bool]] = []
     for i, spec in enumerate(eval_looks(base, args.unseen)):
         # a target's first observation is the runner's (its D_T's first); unseen looks follow
         index = names.index(spec.name) if spec.name in names else len(names) + i
@@ -229,7 +233,16 @@ def run_cell(
             p.data.explore,
             progress=False,
         )
-        tem = model.with_head(head_for(p, model, family, spec, index, args.method))
+        looks.append((spec, test, head_for(p, model, family, spec, index, args.method), False))
+    for name in family.look_names[: args.seen or 0]:
+        # a look the core trained on: the source's test trajectories replayed in it, its head
+        # from its own first D_T frame (a training frame: nothing new is asked of the encoder)
+        spec = family.spec(name)
+        test = replay(spec, list(src_test.seeds), src_test.actions)
+        first = to_float(family.look_transitions(name).obs[:1])
+        looks.append((spec, test, model.look_head(first), True))
+    for spec, test, head, seen in looks:
+        tem = model.with_head(head)
         s = score(tem, test.frames, test.actions)
         row = {
             "tem": s.mean_kstep,
@@ -238,10 +251,11 @@ def run_cell(
             "copy_last": score_copy_last(test.frames, test.actions).mean_kstep,
             "oh_unadapted": score(oh, test.frames, test.actions).mean_kstep,
         }
-        if args.oh_full:
+        if args.oh_full and not seen:
             row["oh_full"] = score(
                 oh_full(p, spec, index, models, seed), test.frames, test.actions
             ).mean_kstep
+        row["seen"] = seen
         row.update(latent_use(tem, test.frames))
         paired = replay(p.source, list(test.seeds), test.actions)
         a = alignment(model, tem, paired.frames, test.frames, seed=seed)
@@ -282,9 +296,11 @@ def summary(rows: Rows, looks: list[int], seeds: list[int], targets: list[str]) 
             continue
         per: dict[str, list[float]] = {}
         for c in cells:
+            seen = {n for n, e in c["envs"].items() if e.get("seen")}
             for group, names in (
                 ("targets", [n for n in c["envs"] if n in targets]),
-                ("unseen", [n for n in c["envs"] if n not in targets]),
+                ("unseen", [n for n in c["envs"] if n not in targets and n not in seen]),
+                ("seen", sorted(seen)),
             ):
                 envs = [c["envs"][n] for n in names]
                 if not envs:
@@ -388,6 +404,13 @@ def main() -> None:
     ap.add_argument("--align-weight", type=float, default=None)
     ap.add_argument("--translate-weight", type=float, default=None)
     ap.add_argument("--pose-weight", type=float, default=None, help="phase1.pose_weight")
+    ap.add_argument(
+        "--seen",
+        type=int,
+        default=None,
+        help="also score this many of the family's own drawn looks (test trajectories replayed "
+        "in them): does the core align the looks it trained on?",
+    )
     ap.add_argument(
         "--look-film",
         choices=("head", "decoder"),

@@ -356,6 +356,8 @@ def test_the_scaling_benchmark_ends_with_its_figures(tmp_path: Path) -> None:
         "16",
         "--images",
         "32",
+        "--seen",
+        "1",
         "--out",
         str(tmp_path),
     ]
@@ -366,6 +368,9 @@ def test_the_scaling_benchmark_ends_with_its_figures(tmp_path: Path) -> None:
     for m in ("1", "2"):
         row = figures["figures"][m]
         assert {"unseen_to_copy_last", "targets_to_copy_last", "source", "unseen_z_std"} <= set(row)
+    # M = 2 has one drawn look to score as seen; M = 1 has none
+    assert "seen_alignment" in figures["figures"]["2"]
+    assert "seen_alignment" not in figures["figures"]["1"]
     assert (tmp_path / "scaling.png").stat().st_size > 0
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=root)
     assert json.loads(again.stdout.strip().splitlines()[-1])["figures"] == figures["figures"]
