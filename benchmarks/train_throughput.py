@@ -4,9 +4,12 @@ Each phase runs through the project's own training loop (``tem_continual.trainin
 synthetic uint8 frames of the protocol's size (throughput does not depend on pixel values), at
 the protocol's model widths and batch sizes. FLOPs per image are counted with
 ``torch.utils.flop_counter`` over one minibatch's forward and backward pass (the optimiser step
-is not counted). In the same run, the float32 2048x2048 matmul rate is measured before and after
-the phases; utilisation = achieved training FLOP/s (the three timed runs together) over the
-better of the two.
+is not counted). In the same run, the float32 2048x2048 matmul rate is measured before the first
+phase and after every phase; each phase is judged against the better of the two samples around it
+(the rate of a shared machine drifts within a run), and utilisation = the training FLOPs of all
+timed runs over what the machine could do in their time at those rates. ``matmul_spread`` (the
+samples' range over the best) says how far the machine moved: a run with a large spread says
+little.
 
     python benchmarks/train_throughput.py [--protocol protocols/paper.yaml] [--seconds 20]
 
@@ -105,13 +108,26 @@ def main() -> None:
     oh = OhModel.build(protocol.baseline, N_ACTIONS, size)
     results = {}
 
+    # The matmul rate of a shared machine drifts (measured here: 34 to 116 GFLOP/s within one
+    # run), so each phase is bracketed by its own samples and judged against them.
+    samples = [before]
+
     def run(name, loss_fn, params, model, available, batch, lr, per_sample: int, guess: float):
         fl = flops_per_sample(loss_fn, model, params, batch) / per_sample
         n = max(2 * batch, math.ceil(args.seconds * guess / batch) * batch)
         history = timed(loss_fn, params, model, available, n // per_sample, batch, lr, name)
         rate = history.samples_per_second * per_sample
-        results[name] = (rate, fl, history.seconds)
-        print(f"{name}: {rate:.1f} img/s, {fl / 1e9:.3f} GFLOP/img, {rate * fl / 1e9:.1f} GFLOP/s")
+        samples.append(matmul_gflops(repeats=30))
+        # the machine's attainable rate around this phase: the better of its two samples. One
+        # low sample (a core still busy, a clock not yet up) would otherwise pass for high
+        # utilisation: an idle run measured 119.8 GFLOP/s before and read 0.81; the next,
+        # 176.6 and 0.61.
+        yardstick = max(samples[-2], samples[-1])
+        results[name] = (rate, fl, history.seconds, yardstick)
+        print(
+            f"{name}: {rate:.1f} img/s, {fl / 1e9:.3f} GFLOP/img, {rate * fl / 1e9:.1f} GFLOP/s "
+            f"(matmul around it {samples[-2]:.1f} / {samples[-1]:.1f} GFLOP/s)"
+        )
 
     data = synthetic(4096, size)
     run(
@@ -161,16 +177,18 @@ def main() -> None:
         stage.steps,
         50,
     )
-    after = matmul_gflops(repeats=30)
-    # The machine's attainable rate: the better of the two samples. One low sample (a core
-    # still busy, a clock not yet up) would otherwise pass for high utilisation: an idle run
-    # measured 119.8 GFLOP/s before and read 0.81; the next, 176.6 and 0.61.
-    gflops = max(before, after)
-    print(f"matmul after the phases: {after:.1f} GFLOP/s; yardstick {gflops:.1f}")
-    # all three timed runs together: FLOPs done over the time taken
-    seconds = sum(t for _, _, t in results.values())
-    flops = sum(r * f * t for r, f, t in results.values())
-    utilisation = flops / seconds / 1e9 / gflops
+    after = samples[-1]
+    gflops = max(samples)
+    spread = (max(samples) - min(samples)) / max(samples)
+    print(
+        f"matmul samples {', '.join(f'{g:.1f}' for g in samples)} GFLOP/s "
+        f"(spread {spread:.0%} of the best)"
+    )
+    # the timed runs together: FLOPs done over what the machine could have done meanwhile,
+    # each phase at the rate measured around it
+    flops = sum(r * f * t for r, f, t, _ in results.values())
+    attainable = sum(t * g * 1e9 for _, _, t, g in results.values())
+    utilisation = flops / attainable
     print(
         json.dumps(
             {
@@ -193,9 +211,11 @@ def main() -> None:
                 "matmul_gflops": round(gflops, 1),
                 "matmul_gflops_before": round(before, 1),
                 "matmul_gflops_after": round(after, 1),
+                "matmul_gflops_samples": [round(g, 1) for g in samples],
+                "matmul_spread": round(spread, 3),
                 "utilisation": round(utilisation, 3),
                 "utilisation_per_phase": {
-                    name: round(r * f / 1e9 / gflops, 3) for name, (r, f, _) in results.items()
+                    name: round(r * f / 1e9 / g, 3) for name, (r, f, _, g) in results.items()
                 },
                 "threads": args.threads,
             }
