@@ -25,6 +25,9 @@ under ``--out`` (models as safetensors checkpoints), so a rerun resumes. Writes
 ``scaling.png`` (mean ± std over seeds) and ends with one JSON line. ``--seen N`` also scores N
 of the family's own drawn looks (group ``seen``): whether the core aligns the looks it trained
 on, which tells a failure to learn invariance from a failure to carry it to new looks.
+``--localise`` adds, per look and for the source, how far the pose of a test frame's nearest
+D_T frame (by latent; by pixels for reference) is from its own: whether the latent locates a
+new pose within one look at all.
 
     flock /tmp/tem-cpu.lock python benchmarks/family.py protocols/quick-family.yaml \\
         --looks 1,4,16,64 --seeds 0,1,2 --unseen 8 --out /root/tem-runs/family-scaling
@@ -104,7 +107,7 @@ CORE_SETTINGS = (
     "protocol", "per_look", "budget", "images", "light", "start", "align", "align_weight",
     "translate_weight", "look_film", "pose_weight",
 )  # fmt: skip
-ROW_SETTINGS = (*CORE_SETTINGS, "method", "unseen", "oh_full", "seen")
+ROW_SETTINGS = (*CORE_SETTINGS, "method", "unseen", "oh_full", "seen", "localise")
 
 
 class Rows:
@@ -170,17 +173,19 @@ def source_oh(p: Protocol, family: EnvironmentFamily, out: Path, seed: int) -> O
     return checkpoint.load(path, OhModel)
 
 
+def own_transitions(p: Protocol, spec: EnvSpec, index: int) -> Transitions:
+    """The look's own D_T (``data.transitions``, the runner's seed for its position)."""
+    return load_or_collect_transitions(
+        spec, p.data.transitions, seed_for("explore", p.seed, env=index), p.data.explore,
+        progress=False,
+    )  # fmt: skip
+
+
 def oh_full(p: Protocol, spec: EnvSpec, index: int, out: Path, seed: int) -> OhModel:
     """Oh trained from scratch on the look's own ``data.transitions`` (baseline.oh_full)."""
     path = out / "oh" / f"full-{spec.name}-s{seed}.safetensors"
     if not path.exists():
-        transitions = load_or_collect_transitions(
-            spec,
-            p.data.transitions,
-            seed_for("explore", p.seed, env=index),
-            p.data.explore,
-            progress=False,
-        )
+        transitions = own_transitions(p, spec, index)
         model = OhTrainer(p, progress=False).train(transitions, seed_for("oh_full", seed))
         checkpoint.save(model, path)
     return checkpoint.load(path, OhModel)
@@ -221,7 +226,8 @@ def run_cell(
     cell["source"] = score(model, src_test.frames, src_test.actions).mean_kstep
     cell["envs"] = {}
     names = [s.name for s in p.sequence]
-    looks: list[tuple[EnvSpec, Trajectories, torch.nn.Module, bool]] = []
+    # (spec, test set, head, seen, the look's own D_T for --localise)
+    looks: list[tuple[EnvSpec, Trajectories, torch.nn.Module, bool, Any]] = []
     for i, spec in enumerate(eval_looks(base, args.unseen)):
         # a target's first observation is the runner's (its D_T's first); unseen looks follow
         index = names.index(spec.name) if spec.name in names else len(names) + i
@@ -233,15 +239,23 @@ def run_cell(
             p.data.explore,
             progress=False,
         )
-        looks.append((spec, test, head_for(p, model, family, spec, index, args.method), False))
+        head = head_for(p, model, family, spec, index, args.method)
+        looks.append(
+            (spec, test, head, False, lambda spec=spec, i=index: own_transitions(p, spec, i))
+        )
     for name in family.look_names[: args.seen or 0]:
         # a look the core trained on: the source's test trajectories replayed in it, its head
         # from its own first D_T frame (a training frame: nothing new is asked of the encoder)
         spec = family.spec(name)
         test = replay(spec, list(src_test.seeds), src_test.actions)
         first = to_float(family.look_transitions(name).obs[:1])
-        looks.append((spec, test, model.look_head(first), True))
-    for spec, test, head, seen in looks:
+        looks.append(
+            (spec, test, model.look_head(first), True, lambda n=name: family.look_transitions(n))
+        )
+    if args.localise:  # the source itself, in its own latent: what the core keeps of the pose
+        d_t = family.transitions(p.source.name)
+        cell["source_localisation"] = localisation(model, src_test, d_t)
+    for spec, test, head, seen, d_t_of in looks:
         tem = model.with_head(head)
         s = score(tem, test.frames, test.actions)
         row = {
@@ -257,12 +271,23 @@ def run_cell(
             ).mean_kstep
         row["seen"] = seen
         row.update(latent_use(tem, test.frames))
+        if args.localise:
+            row["localisation"] = localisation(tem, test, d_t_of())
         paired = replay(p.source, list(test.seeds), test.actions)
         a = alignment(model, tem, paired.frames, test.frames, seed=seed)
         row["latent"] = a["latent"] / max(a["latent_chance"], 1e-12)
         row["retrieval"] = a["retrieval"]
         row["retrieval_chance"] = a["retrieval_chance"]
         cell["envs"][spec.name] = row
+        if args.localise:
+            loc = row["localisation"]
+            print(
+                f"{key} {spec.name}: nearest own D_T frame off by {loc['latent_position']:.0f} "
+                f"map units, {loc['latent_angle']:.0f} degrees by latent; "
+                f"{loc['pixels_position']:.0f}, {loc['pixels_angle']:.0f} by pixels; "
+                f"{loc['chance_position']:.0f}, {loc['chance_angle']:.0f} at random",
+                flush=True,
+            )
         print(
             f"{key} {spec.name}: TEM {row['tem']:.5f} copy-last {row['copy_last']:.5f} "
             f"Oh unadapted {row['oh_unadapted']:.5f} alignment {row['latent']:.2f} "
@@ -270,6 +295,40 @@ def run_cell(
             flush=True,
         )
     rows.add(key, cell)
+
+
+@torch.no_grad()
+def localisation(model: TEM, test: Trajectories, d_t: Transitions) -> dict[str, float]:
+    """Does a look's latent locate a new pose within that look? Each scored test frame
+    (o_1..o_K) is matched to its nearest D_T frame of the same look, by latent (the look's
+    head) and, for reference, by raw pixels; the medians of the position error (map units) and
+    of the angle error (degrees) to the matched frame's pose, and those of a random D_T frame
+    (chance)."""
+    frames = torch.as_tensor(test.frames)[:, 1:].flatten(0, 1)
+    poses = torch.as_tensor(test.poses, dtype=torch.float64)[:, 1:].flatten(0, 1)
+    map_obs = torch.as_tensor(d_t.obs)
+    map_poses = torch.as_tensor(d_t.poses, dtype=torch.float64)
+
+    def encode(x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([model.encode(to_float(x[i : i + 256])) for i in range(0, len(x), 256)])
+
+    def errors(match: torch.Tensor) -> tuple[float, float]:
+        got = map_poses[match]
+        position = (poses[:, :2] - got[:, :2]).norm(dim=1)
+        turn = (poses[:, 2] - got[:, 2]).remainder(360.0)
+        angle = torch.minimum(turn, 360.0 - turn)
+        return float(position.median()), float(angle.median())
+
+    by_latent = torch.cdist(encode(frames), encode(map_obs)).argmin(dim=1)
+    pixels = frames.flatten(1).float()
+    by_pixels = torch.cdist(pixels, map_obs.flatten(1).float()).argmin(dim=1)
+    drawn = torch.randint(
+        0, len(map_obs), (len(frames),), generator=torch.Generator().manual_seed(0)
+    )
+    out: dict[str, float] = {}
+    for name, match in (("latent", by_latent), ("pixels", by_pixels), ("chance", drawn)):
+        out[f"{name}_position"], out[f"{name}_angle"] = errors(match)
+    return out
 
 
 @torch.no_grad()
@@ -404,6 +463,13 @@ def main() -> None:
     ap.add_argument("--align-weight", type=float, default=None)
     ap.add_argument("--translate-weight", type=float, default=None)
     ap.add_argument("--pose-weight", type=float, default=None, help="phase1.pose_weight")
+    ap.add_argument(
+        "--localise",
+        action="store_true",
+        default=None,
+        help="also match each look's test frames to its own D_T by latent and by pixels: does "
+        "the latent locate a new pose within a look? (collects the unseen looks' D_T)",
+    )
     ap.add_argument(
         "--seen",
         type=int,

@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from tem_continual import HeadStore, load_protocol
 from tem_continual.cli import main
 from tem_continual.data import (
+    Trajectories,
     Transitions,
     collect_transitions,
     episode_bounds,
@@ -358,6 +359,7 @@ def test_the_scaling_benchmark_ends_with_its_figures(tmp_path: Path) -> None:
         "32",
         "--seen",
         "1",
+        "--localise",
         "--out",
         str(tmp_path),
     ]
@@ -371,9 +373,44 @@ def test_the_scaling_benchmark_ends_with_its_figures(tmp_path: Path) -> None:
     # M = 2 has one drawn look to score as seen; M = 1 has none
     assert "seen_alignment" in figures["figures"]["2"]
     assert "seen_alignment" not in figures["figures"]["1"]
+    rows = json.loads((tmp_path / "rows.json").read_text())
+    for cell in ("M1-s0", "M2-s0"):
+        for env in (
+            rows[cell]["source_localisation"],
+            *(e["localisation"] for e in rows[cell]["envs"].values()),
+        ):
+            assert set(env) == {
+                f"{w}_{q}" for w in ("latent", "pixels", "chance") for q in ("position", "angle")
+            }
+            assert 0.0 <= env["latent_angle"] <= 180.0 and env["pixels_position"] >= 0.0
     assert (tmp_path / "scaling.png").stat().st_size > 0
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=root)
     assert json.loads(again.stdout.strip().splitlines()[-1])["figures"] == figures["figures"]
+
+
+def test_localisation_finds_a_frame_of_the_map_exactly_and_chance_does_not() -> None:
+    """benchmarks/family.py --localise: a test frame that is a D_T frame is matched to itself
+    by latent and by pixels (error 0); a random D_T frame is not."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "family_bench", HERE.parent / "benchmarks" / "family.py"
+    )
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randint(0, 256, (12, 32, 32, 3), dtype=torch.uint8, generator=g)
+    poses = torch.rand(12, 3, generator=g, dtype=torch.float64) * torch.tensor(
+        [500.0, 500.0, 360.0]
+    )
+    d_t = Transitions(obs, torch.zeros(12, dtype=torch.int64), obs, poses)
+    test = Trajectories(obs[None], torch.zeros(1, 11, dtype=torch.int64), poses[None], [0])
+    torch.manual_seed(0)
+    loc = bench.localisation(TEM.build(SMALL, 3, 32).eval(), test, d_t)
+    assert loc["latent_position"] == 0.0 and loc["latent_angle"] == 0.0
+    assert loc["pixels_position"] == 0.0 and loc["pixels_angle"] == 0.0
+    assert loc["chance_position"] > 0.0
 
 
 def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tmp_path) -> None:
