@@ -273,7 +273,8 @@ def run_cell(
         row.update(latent_use(tem, test.frames))
         if args.localise:
             row["localisation"] = localisation(tem, test, d_t_of())
-        paired = replay(p.source, list(test.seeds), test.actions)
+        # a seen look's test set is the source's replayed: its pairs are the source's own frames
+        paired = src_test if seen else replay(p.source, list(test.seeds), test.actions)
         a = alignment(model, tem, paired.frames, test.frames, seed=seed)
         row["latent"] = a["latent"] / max(a["latent_chance"], 1e-12)
         row["retrieval"] = a["retrieval"]

@@ -627,9 +627,8 @@ class Protocol:
             d["data"].pop("source_transitions", None)
         if d["model"].get("look_film") == "head":  # the default: every core as before it
             d["model"].pop("look_film", None)
-        phase1 = d.get("training", {}).get("phase1", {})
-        if phase1.get("pose_weight") == 0.0:  # off, the default: every core as before it
-            phase1.pop("pose_weight", None)
+        if d["training"]["phase1"].get("pose_weight") == 0.0:  # off, the default: as before it
+            d["training"]["phase1"].pop("pose_weight", None)
         for section, keys in (omit or {}).items():
             for key in keys:
                 d[section].pop(key, None)

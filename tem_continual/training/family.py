@@ -151,12 +151,8 @@ def family_loss_fn(
             terms["align"] = align.detach()
         if readout is not None and targets is not None:
             want = targets[pose.to(device)]
-            pose_err = (
-                0.5
-                * (
-                    (readout(mean) - want).pow(2).sum(dim=1) + (readout(mean2) - want).pow(2).sum(1)
-                ).mean()
-            )
+            err, err2 = (readout(mean) - want).pow(2).sum(1), (readout(mean2) - want).pow(2).sum(1)
+            pose_err = 0.5 * (err + err2).mean()
             loss = loss + cfg.pose_weight * pose_err
             terms["pose"] = pose_err.detach()
         pixels = x[0].numel()
