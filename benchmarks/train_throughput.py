@@ -4,12 +4,13 @@ Each phase runs through the project's own training loop (``tem_continual.trainin
 synthetic uint8 frames of the protocol's size (throughput does not depend on pixel values), at
 the protocol's model widths and batch sizes. FLOPs per image are counted with
 ``torch.utils.flop_counter`` over one minibatch's forward and backward pass (the optimiser step
-is not counted). In the same run, the float32 2048x2048 matmul rate is measured before the first
-phase and after every phase; each phase is judged against the better of the two samples around it
-(the rate of a shared machine drifts within a run), and utilisation = the training FLOPs of all
-timed runs over what the machine could do in their time at those rates. ``matmul_spread`` (the
-samples' range over the best) says how far the machine moved: a run with a large spread says
-little.
+is not counted). Each phase is timed in ``--slices`` short slices, and the float32 2048x2048
+matmul rate is sampled before the first slice and after every one: each slice is judged against
+the better of the two samples around it (the rate of a shared machine moves by up to 3x within a
+run, measured here, so a reference taken minutes away says little), and utilisation = the
+training FLOPs of all slices over what the machine could do in their time at those rates.
+``matmul_spread`` (the samples' range over the best) says how far the machine moved;
+``slice_ratio_spread`` how far the slices' own ratios did, which is what the interleaving is for.
 
     python benchmarks/train_throughput.py [--protocol protocols/paper.yaml] [--seconds 20]
 
@@ -88,6 +89,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0, help="rough time per phase")
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--context", type=int, default=None, help="phase II warm-up latents")
+    ap.add_argument("--slices", type=int, default=6, help="timed slices per phase")
+    ap.add_argument("--matmul-repeats", type=int, default=10, help="matmuls per sample")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     protocol = load_protocol(args.protocol)
@@ -109,24 +112,34 @@ def main() -> None:
     results = {}
 
     # The matmul rate of a shared machine drifts (measured here: 34 to 116 GFLOP/s within one
-    # run), so each phase is bracketed by its own samples and judged against them.
+    # run), so every slice of every phase is bracketed by its own samples and judged by them.
     samples = [before]
+    ratios: list[float] = []
 
     def run(name, loss_fn, params, model, available, batch, lr, per_sample: int, guess: float):
         fl = flops_per_sample(loss_fn, model, params, batch) / per_sample
         n = max(2 * batch, math.ceil(args.seconds * guess / batch) * batch)
-        history = timed(loss_fn, params, model, available, n // per_sample, batch, lr, name)
-        rate = history.samples_per_second * per_sample
-        samples.append(matmul_gflops(repeats=30))
-        # the machine's attainable rate around this phase: the better of its two samples. One
-        # low sample (a core still busy, a clock not yet up) would otherwise pass for high
-        # utilisation: an idle run measured 119.8 GFLOP/s before and read 0.81; the next,
-        # 176.6 and 0.61.
-        yardstick = max(samples[-2], samples[-1])
-        results[name] = (rate, fl, history.seconds, yardstick)
+        per_slice = max(batch, math.ceil(n / per_sample / args.slices))
+        done = seconds = attainable = 0.0
+        for _ in range(args.slices):
+            history = timed(loss_fn, params, model, available, per_slice, batch, lr, name)
+            samples.append(matmul_gflops(repeats=args.matmul_repeats))
+            # the machine's attainable rate around this slice: the better of its two samples.
+            # One low sample (a core still busy, a clock not yet up) would otherwise pass for
+            # high utilisation: an idle run measured 119.8 GFLOP/s before and read 0.81; the
+            # next, 176.6 and 0.61.
+            yardstick = max(samples[-2], samples[-1])
+            images = history.samples * per_sample
+            done += images
+            seconds += history.seconds
+            attainable += history.seconds * yardstick
+            ratios.append(images * fl / history.seconds / 1e9 / yardstick)
+        rate = done / seconds
+        results[name] = (rate, fl, seconds, attainable / seconds)
         print(
             f"{name}: {rate:.1f} img/s, {fl / 1e9:.3f} GFLOP/img, {rate * fl / 1e9:.1f} GFLOP/s "
-            f"(matmul around it {samples[-2]:.1f} / {samples[-1]:.1f} GFLOP/s)"
+            f"over {args.slices} slices (matmul around them {attainable / seconds:.1f} GFLOP/s on "
+            f"average; slice ratios {', '.join(f'{r:.2f}' for r in ratios[-args.slices :])})"
         )
 
     data = synthetic(4096, size)
@@ -180,9 +193,10 @@ def main() -> None:
     after = samples[-1]
     gflops = max(samples)
     spread = (max(samples) - min(samples)) / max(samples)
+    ratio_spread = (max(ratios) - min(ratios)) / max(ratios)
     print(
         f"matmul samples {', '.join(f'{g:.1f}' for g in samples)} GFLOP/s "
-        f"(spread {spread:.0%} of the best)"
+        f"(spread {spread:.0%} of the best); slice ratios spread {ratio_spread:.0%}"
     )
     # the timed runs together: FLOPs done over what the machine could have done meanwhile,
     # each phase at the rate measured around it
@@ -213,6 +227,8 @@ def main() -> None:
                 "matmul_gflops_after": round(after, 1),
                 "matmul_gflops_samples": [round(g, 1) for g in samples],
                 "matmul_spread": round(spread, 3),
+                "slices": args.slices,
+                "slice_ratio_spread": round(ratio_spread, 3),
                 "utilisation": round(utilisation, 3),
                 "utilisation_per_phase": {
                     name: round(r * f / 1e9 / g, 3) for name, (r, f, _, g) in results.items()

@@ -631,3 +631,25 @@ def test_the_pose_oracle_benchmark_scores_true_poses_through_the_ablations_abstr
     assert row["cuts_mean_mse"] > 0 and row["ceiling_over_mean_image"] > 0
     missing = subprocess.run([*cmd, "--seeds", "3"], capture_output=True, text=True, timeout=300)
     assert missing.returncode != 0 and "T64-s3.safetensors: no abstractor" in missing.stderr
+
+
+def test_throughput_benchmark_judges_every_slice_by_its_own_samples():
+    """benchmarks/train_throughput.py samples the matmul rate around every slice of every phase,
+    and its utilisation is the slices' FLOPs over their time at those rates."""
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).parents[1]
+    cmd = [sys.executable, str(root / "benchmarks" / "train_throughput.py")]
+    cmd += ["--protocol", str(root / "tests" / "protocols" / "tiny_run.yaml"), "--threads", "1"]
+    cmd += ["--seconds", "0.3", "--slices", "2", "--matmul-repeats", "1"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    line = json.loads(done.stdout.strip().splitlines()[-1])
+    phases = line["utilisation_per_phase"]
+    assert set(phases) == {"phase1", "phase2", "phase2_recurrent", "oh"}
+    assert line["slices"] == 2 and len(line["matmul_gflops_samples"]) == 1 + 2 * len(phases)
+    assert line["utilisation"] > 0 and 0 <= line["slice_ratio_spread"] < 1
+    # the whole-run figure lies between the phases' own
+    assert min(phases.values()) - 1e-3 <= line["utilisation"] <= max(phases.values()) + 1e-3
