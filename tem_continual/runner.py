@@ -691,7 +691,8 @@ class ContinualRunner:
             oh_full, oh_unadapted = finetuned, finetuned
         else:
             oh_full, oh_unadapted = self.baselines.oh_full(i, env), self.baselines.source()
-        refs = references(test.frames, test.actions, oh_full, oh_unadapted, context)
+        d_t = self.family.transitions(env).obs
+        refs = references(test.frames, test.actions, oh_full, oh_unadapted, context, d_t)
         found = None if i == 0 else self.align(env, record, steps.get(0))
         scores = StepScores(tem=tem_scores, finetuned=oh_scores, references=refs)
         record = record.with_scores(scores, found)

@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 from tem_continual import HeadStore, load_protocol
 from tem_continual.cli import main
 from tem_continual.evaluation.continual import score
+from tem_continual.evaluation.metrics import MeanImage
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM
 from tem_continual.protocol import protocol_from_mapping
@@ -54,9 +55,15 @@ def test_report_has_the_documented_schema(finished_run) -> None:
         m = report["one_step"][model]
         assert len(m) == 2 and m[0][1] is None and all(isinstance(v, float) for v in m[1])
     horizons = {"source": 4, "target1": 3}
-    for key in ("tem", "finetuned", "oh_full", "oh_unadapted", "copy_last"):
+    for key in ("tem", "finetuned", "oh_full", "oh_unadapted", "copy_last", "mean_image"):
         for env in envs:
             assert len(report["kstep"][key][env]) == horizons[env]
+    # the mean image is the mean of the environment's own D_T frames, on its test frames
+    family = EnvironmentFamily(load_protocol(TINY), progress=False)
+    for env in envs:
+        test = family.test(env)
+        mean = score(MeanImage(family.transitions(env).obs), test.frames, test.actions)
+        assert report["kstep"]["mean_image"][env] == mean.kstep
     assert set(report["forgetting"]["tem"]) == set(envs)
     assert set(report["alignment"]["target1"]) >= {"latent", "translation", "retrieval"}
     assert report["heads"]["target1"]["version"] == 1
@@ -68,8 +75,12 @@ def test_report_has_the_documented_schema(finished_run) -> None:
         "transfer-target1.png",
         "trajectories-source.png",
         "alignment-target1.png",
+        "source-source.png",
     ):
         assert fig in md and (out / "figures" / fig).stat().st_size > 0
+    tem, refs = np.array(report["kstep"]["tem"]["source"]), report["kstep"]
+    below = [int((tem < np.array(refs[r]["source"])).sum()) for r in ("copy_last", "mean_image")]
+    assert f"copy-last at {below[0]} of 4 steps" in md and f"mean image at {below[1]} of 4" in md
 
 
 def test_adaptation_benchmark_shares_a_run_and_adds_the_data_efficiency_curve(

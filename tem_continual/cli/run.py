@@ -29,6 +29,16 @@ def _summary(report: Report) -> list[str]:
             f"(bit-identical: {report.bit_identical['tem'][env]})   "
             f"Oh fine-tuned {report.forgetting['finetuned'][env]:+.6f}"
         )
+    from tem_continual.evaluation.report import source_below
+
+    below = source_below(report)
+    if below is not None:
+        k = len(report.kstep["tem"][envs[0]])
+        (n_copy, w_copy), (n_mean, w_mean) = below["copy_last"], below["mean_image"]
+        lines.append(
+            f"source: TEM below copy-last at {n_copy} of {k} steps (worst ratio {w_copy:.2f}), "
+            f"below the mean D_T image at {n_mean} of {k} (worst {w_mean:.2f})"
+        )
     ad = report.adaptation
     lines.append(
         f"transfer to the targets, adapt.method {ad.method!r} "

@@ -19,6 +19,7 @@ import numpy as np
 
 from tem_continual.evaluation.metrics import (
     CopyLastFrame,
+    MeanImage,
     Predicts,
     context_one_step_errors,
     frame_scores,
@@ -59,13 +60,23 @@ def score_copy_last(frames: Any, actions: Any, context: int = 1) -> EnvScore:
 
 
 def references(
-    frames: Any, actions: Any, oh_full: Predicts, oh_unadapted: Predicts, context: int = 1
+    frames: Any,
+    actions: Any,
+    oh_full: Predicts,
+    oh_unadapted: Predicts,
+    context: int = 1,
+    training_observations: Any = None,
 ) -> References:
-    """A target's references: copy-last, the Oh model trained on it, the unadapted source Oh."""
+    """A target's references: copy-last, the Oh model trained on it, the unadapted source Oh,
+    and, given the environment's D_T frames, their mean image."""
+    mean = None
+    if training_observations is not None:
+        mean = score(MeanImage(training_observations), frames, actions, context=context)
     return References(
         copy_last=score_copy_last(frames, actions, context),
         oh_full=score(oh_full, frames, actions, context=context),
         oh_unadapted=score(oh_unadapted, frames, actions, context=context),
+        mean_image=mean,
     )
 
 

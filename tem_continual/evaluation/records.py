@@ -43,6 +43,11 @@ class References:
     copy_last: EnvScore = field(help="the last observed frame, repeated")
     oh_full: EnvScore = field(help="Oh et al. trained on the target's D_T (baseline.oh_full)")
     oh_unadapted: EnvScore = field(help="the source Oh model, never shown the target")
+    mean_image: EnvScore | None = field(
+        None,
+        help="the mean of the environment's D_T frames at every step (the blur a squared "
+        "loss drifts to); absent from records written before it",
+    )
 
 
 @dataclass(frozen=True)

@@ -80,6 +80,8 @@ def build_report(
         kstep["oh_full"][env] = refs.oh_full.kstep
         kstep["oh_unadapted"][env] = refs.oh_unadapted.kstep
         kstep["copy_last"][env] = refs.copy_last.kstep
+    if all(s.scored.references.mean_image is not None for s in steps):
+        kstep["mean_image"] = {s.env: s.scored.references.mean_image.kstep for s in steps}
     seconds: dict[str, float] = {}
     for s in steps:
         for phase, value in s.seconds.items():
@@ -138,6 +140,60 @@ def _plot_transfer(report: Report, env: str, path: Path) -> Path:
     ax.legend(fontsize=7)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def source_below(report: Report) -> dict[str, tuple[int, float]] | None:
+    """Per reference (copy-last, the mean image): at how many of the source's K steps TEM is
+    below it, and its worst step ratio; None for a report without the mean image."""
+    if "mean_image" not in report.kstep:
+        return None
+    env = report.envs[0]
+    tem = np.asarray(report.kstep["tem"][env])
+    out = {}
+    for ref in ("copy_last", "mean_image"):
+        ratio = tem / np.maximum(np.asarray(report.kstep[ref][env]), 1e-12)
+        out[ref] = (int((ratio < 1).sum()), float(ratio.max()))
+    return out
+
+
+def _source_lines(report: Report, figs: Path) -> list[str]:
+    """The source's K-step curve against the trivial predictors: a core that does not beat
+    the mean image there cannot be carried anywhere."""
+    below = source_below(report)
+    if below is None:
+        return []
+    env = report.envs[0]
+    fig, ax = plt.subplots(figsize=(5.6, 3.6), dpi=110)
+    styles = {
+        "tem": {"label": "TEM", "linewidth": 2.2},
+        "oh_full": {"label": "Oh, trained on the source", "linewidth": 1.6},
+        "copy_last": {"label": "copy last frame", "linestyle": "--", "color": "grey"},
+        "mean_image": {"label": "mean D_T image", "linestyle": "-.", "color": "tab:purple"},
+    }
+    for key, style in styles.items():
+        values = report.kstep[key][env]
+        ax.plot(np.arange(1, len(values) + 1), values, **style)
+    ax.set_xlabel("prediction step k")
+    ax.set_ylabel("MSE per pixel")
+    ax.set_title(f"{env}: K-step error of the core's own look")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, figs / f"source-{env}.png")
+    k = len(report.kstep["tem"][env])
+    mean = {m: float(np.mean(report.kstep[m][env])) for m in styles}
+    (n_copy, w_copy), (n_mean, w_mean) = below["copy_last"], below["mean_image"]
+    return [
+        f"## The source ({env})",
+        "",
+        f"![source](figures/source-{env}.png)",
+        "",
+        f"Mean K-step error: TEM {mean['tem']:.5f}, Oh {mean['oh_full']:.5f}, copy last "
+        f"{mean['copy_last']:.5f}, mean D_T image {mean['mean_image']:.5f}. TEM is below "
+        f"copy-last at {n_copy} of {k} steps (worst step ratio {w_copy:.2f}) and below the mean "
+        f"image at {n_mean} of {k} (worst {w_mean:.2f}).",
+        "",
+    ]
 
 
 def _plot_continual(report: Report, path: Path) -> Path:
@@ -258,6 +314,7 @@ def write_report(report: Report, out: Path) -> tuple[Path, Path]:
     ]
     _plot_continual(report, figs / "continual.png")
     lines += ["## Continual prediction (Fig. 11)", "", "![continual](figures/continual.png)", ""]
+    lines += _source_lines(report, figs)
     for key, title in (("tem", "TEM"), ("finetuned", "Oh fine-tuned")):
         lines += [
             f"One-step error, {title} (row: after step; column: environment)",
