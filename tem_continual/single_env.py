@@ -55,14 +55,32 @@ def load_trained(out: Path, name: str, expected: Any = None) -> TEM | OhModel:
             ) from None
         raise
     if expected is not None:
-        where = _first_difference(model.arch.to_dict(), expected.to_dict())
+        where = _first_difference(_learnt(model.arch.to_dict()), _learnt(expected.to_dict()))
         if where is not None:
             key, had, wants = where
             raise TemContinualError(
                 f"{path}: trained for other settings ({key}: {had!r} there, {wants!r} in this "
                 "protocol); run train without --reuse, or give another --out"
             )
+        if isinstance(model, TEM) and model.arch != expected:
+            model.arch = expected  # only how it is used differs: see USE_ONLY
+            predictor = model.core.predictor
+            if hasattr(predictor, "candidates"):
+                predictor.candidates = expected.model.pose_candidates
     return model
+
+
+#: ModelConfig keys that say how a trained core is used, not what it learnt: a pose core's
+#: localisation candidates. ``--reuse`` re-scores a core with another value of them.
+USE_ONLY = ("pose_candidates",)
+
+
+def _learnt(arch: JsonObject) -> JsonObject:
+    """An architecture record without the :data:`USE_ONLY` keys."""
+    model = arch.get("model")
+    if not isinstance(model, dict):
+        return arch
+    return {**arch, "model": {k: v for k, v in model.items() if k not in USE_ONLY}}
 
 
 def trained_with(protocol: Protocol, spec: EnvSpec, name: str) -> JsonObject:

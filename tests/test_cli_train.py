@@ -194,3 +194,31 @@ def test_train_on_cuda_where_there_is_none_is_a_one_line_error(tmp_path, fake_da
     assert result.exit_code == 1
     assert "error: device: 'cuda' was asked for" in result.output
     assert "Traceback" not in result.output
+
+
+@pytest.mark.slow
+def test_reuse_rescores_a_pose_core_with_other_candidates_only(tmp_path, fake_data) -> None:
+    """pose_candidates decides how a pose core localises, not what it learnt: --reuse scores
+    the same weights with another value; a setting it learnt from (pose_map) is refused."""
+    pose = json.loads(json.dumps(TINY))
+    pose["model"].update(dynamics="pose", pose_map=40)
+    pose["evaluation"]["context"] = 2
+    out = tmp_path / "pose"
+
+    def train(changes: dict, *extra: str):
+        d = json.loads(json.dumps(pose))
+        d["model"].update(changes)
+        f = tmp_path / "pose.yaml"
+        f.write_text(yaml.safe_dump(d))
+        args = ["train", str(f), "--out", str(out), "--quiet", "--models", "tem", *extra]
+        return CliRunner().invoke(main, args)
+
+    assert train({}).exit_code == 0
+    first = json.loads((out / "metrics.json").read_text())["models"]["tem"]["k_step"]["mse"]
+    again = train({"pose_candidates": 1}, "--reuse")
+    assert again.exit_code == 0, again.output
+    assert "reusing" in again.output
+    one = json.loads((out / "metrics.json").read_text())["models"]["tem"]["k_step"]["mse"]
+    assert one != first  # one candidate per context frame localises differently
+    refused = train({"pose_map": 20}, "--reuse")
+    assert refused.exit_code == 1 and "model.pose_map: 40 there, 20" in refused.output

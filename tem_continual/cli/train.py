@@ -23,7 +23,12 @@ def register(main: click.Group) -> None:
         "--models", type=click.Choice(["both", "tem", "oh"]), default="both", show_default=True
     )
     @click.option("--cache", "cache_dir", default=None, help="dataset cache folder")
-    @click.option("--reuse", is_flag=True, help="load models already in --out, do not retrain")
+    @click.option(
+        "--reuse",
+        is_flag=True,
+        help="load models already in --out, do not retrain (a pose core may be re-scored with "
+        "another model.pose_candidates)",
+    )
     @click.option(
         "--device",
         type=click.Choice(["auto", "cpu", "cuda"]),
