@@ -117,8 +117,22 @@ def build_report(
     )
 
 
-def _plot_transfer(report: Report, env: str, path: Path) -> Path:
+def _plot_kstep(report: Report, env: str, styles: dict, title: str, path: Path) -> Path:
+    """K-step curves of ``report.kstep[key][env]``, one line per key of ``styles``."""
     fig, ax = plt.subplots(figsize=(5.6, 3.6), dpi=110)
+    for key, style in styles.items():
+        values = report.kstep[key][env]
+        ax.plot(np.arange(1, len(values) + 1), values, **style)
+    ax.set_xlabel("prediction step k")
+    ax.set_ylabel("MSE per pixel")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _plot_transfer(report: Report, env: str, path: Path) -> Path:
     styles = {
         "tem": {"label": "TEM (adapted head)", "linewidth": 2.2},
         "oh_full": {"label": "Oh, trained on the target's D_T", "linewidth": 1.6},
@@ -130,16 +144,7 @@ def _plot_transfer(report: Report, env: str, path: Path) -> Path:
         },
         "copy_last": {"label": "copy last frame", "linestyle": "--", "color": "grey"},
     }
-    for key, style in styles.items():
-        values = report.kstep[key][env]
-        ax.plot(np.arange(1, len(values) + 1), values, **style)
-    ax.set_xlabel("prediction step k")
-    ax.set_ylabel("MSE per pixel")
-    ax.set_title(f"{env}: K-step error (Fig. 9)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    return save_figure(fig, path)
+    return _plot_kstep(report, env, styles, f"{env}: K-step error (Fig. 9)", path)
 
 
 def source_below(report: Report) -> dict[str, tuple[int, float]] | None:
@@ -163,23 +168,14 @@ def _source_lines(report: Report, figs: Path) -> list[str]:
     if below is None:
         return []
     env = report.envs[0]
-    fig, ax = plt.subplots(figsize=(5.6, 3.6), dpi=110)
     styles = {
         "tem": {"label": "TEM", "linewidth": 2.2},
         "oh_full": {"label": "Oh, trained on the source", "linewidth": 1.6},
         "copy_last": {"label": "copy last frame", "linestyle": "--", "color": "grey"},
         "mean_image": {"label": "mean D_T image", "linestyle": "-.", "color": "tab:purple"},
     }
-    for key, style in styles.items():
-        values = report.kstep[key][env]
-        ax.plot(np.arange(1, len(values) + 1), values, **style)
-    ax.set_xlabel("prediction step k")
-    ax.set_ylabel("MSE per pixel")
-    ax.set_title(f"{env}: K-step error of the core's own look")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    save_figure(fig, figs / f"source-{env}.png")
+    title = f"{env}: K-step error of the core's own look"
+    _plot_kstep(report, env, styles, title, figs / f"source-{env}.png")
     k = len(report.kstep["tem"][env])
     mean = {m: float(np.mean(report.kstep[m][env])) for m in styles}
     (n_copy, w_copy), (n_mean, w_mean) = below["copy_last"], below["mean_image"]
