@@ -66,10 +66,14 @@ def flops_per_sample(loss_fn, model, params, batch: int) -> float:
     return counter.get_total_flops() / batch
 
 
-def timed(loss_fn, params, model, available: int, n: int, batch: int, lr: float, desc: str):
-    """The loop's History over about n of ``available`` samples (after a short warm-up run)."""
+def timed(
+    loss_fn, params, model, available: int, n: int, batch: int, lr: float, desc: str, warm: bool
+):
+    """The loop's History over about n of ``available`` samples (after a short warm-up run
+    when ``warm``: a phase's first slice)."""
     kw = dict(batch_size=batch, lr=lr, schedule="constant", model=model, desc=desc)
-    train(loss_fn, params, min(available, 4 * batch), epochs=1, progress=False, **kw)
+    if warm:
+        train(loss_fn, params, min(available, 4 * batch), epochs=1, progress=False, **kw)
     if n <= available:
         return train(loss_fn, params, n, epochs=1, progress=False, **kw)
     epochs = math.ceil(n / available)
@@ -121,8 +125,8 @@ def main() -> None:
         n = max(2 * batch, math.ceil(args.seconds * guess / batch) * batch)
         per_slice = max(batch, math.ceil(n / per_sample / args.slices))
         done = seconds = attainable = 0.0
-        for _ in range(args.slices):
-            history = timed(loss_fn, params, model, available, per_slice, batch, lr, name)
+        for i in range(args.slices):
+            history = timed(loss_fn, params, model, available, per_slice, batch, lr, name, i == 0)
             samples.append(matmul_gflops(repeats=args.matmul_repeats))
             # the machine's attainable rate around this slice: the better of its two samples.
             # One low sample (a core still busy, a clock not yet up) would otherwise pass for

@@ -30,6 +30,7 @@ from tem_continual.evaluation.metrics import (
 from tem_continual.evaluation.plots import error_curves_png, trajectory_strip_png
 from tem_continual.models import TEM, OhModel, checkpoint
 from tem_continual.models.oh import OhArchitecture
+from tem_continual.models.pose import PosePredictor
 from tem_continual.models.tem import TEMArchitecture
 from tem_continual.protocol import EnvSpec, Protocol
 from tem_continual.seeds import seed_for, seed_torch
@@ -64,9 +65,8 @@ def load_trained(out: Path, name: str, expected: Any = None) -> TEM | OhModel:
             )
         if isinstance(model, TEM) and model.arch != expected:
             model.arch = expected  # only how it is used differs: see USE_ONLY
-            predictor = model.core.predictor
-            if hasattr(predictor, "candidates"):
-                predictor.candidates = expected.model.pose_candidates
+            if isinstance(model.core.predictor, PosePredictor):
+                model.core.predictor.candidates = expected.model.pose_candidates
     return model
 
 
