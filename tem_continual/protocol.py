@@ -166,6 +166,14 @@ class ModelConfig:
         limit=4096,
         help="pose: poses each context frame proposes (its nearest map latents) when localising",
     )
+    pose_hypotheses: int = field(
+        1,
+        min=1,
+        limit=256,
+        help="pose: localisations kept apart from the context (the best-scoring paths whose "
+        "last poses differ); the predicted frame is the mean of their decoded frames. 1: the "
+        "single best path",
+    )
     pose_map: int = field(
         5000,
         min=1,
@@ -190,7 +198,7 @@ class ModelConfig:
 
 
 #: ModelConfig keys only a pose core reads (left out of other cores' settings hashes)
-POSE_KEYS = ("pose_frequencies", "pose_candidates", "pose_map")
+POSE_KEYS = ("pose_frequencies", "pose_candidates", "pose_hypotheses", "pose_map")
 
 
 @dataclass(frozen=True)

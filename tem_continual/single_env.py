@@ -67,12 +67,13 @@ def load_trained(out: Path, name: str, expected: Any = None) -> TEM | OhModel:
             model.arch = expected  # only how it is used differs: see USE_ONLY
             if isinstance(model.core.predictor, PosePredictor):
                 model.core.predictor.candidates = expected.model.pose_candidates
+                model.core.predictor.hypotheses = expected.model.pose_hypotheses
     return model
 
 
 #: ModelConfig keys that say how a trained core is used, not what it learnt: a pose core's
-#: localisation candidates. ``--reuse`` re-scores a core with another value of them.
-USE_ONLY = ("pose_candidates",)
+#: localisation candidates and hypotheses. ``--reuse`` re-scores a core with other values.
+USE_ONLY = ("pose_candidates", "pose_hypotheses")
 
 
 def _learnt(arch: JsonObject) -> JsonObject:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -198,8 +200,9 @@ def test_train_on_cuda_where_there_is_none_is_a_one_line_error(tmp_path, fake_da
 
 @pytest.mark.slow
 def test_reuse_rescores_a_pose_core_with_other_candidates_only(tmp_path, fake_data) -> None:
-    """pose_candidates decides how a pose core localises, not what it learnt: --reuse scores
-    the same weights with another value; a setting it learnt from (pose_map) is refused."""
+    """pose_candidates and pose_hypotheses decide how a pose core localises, not what it
+    learnt: --reuse scores the same weights with other values; a setting it learnt from
+    (pose_map) is refused."""
     pose = json.loads(json.dumps(TINY))
     pose["model"].update(dynamics="pose", pose_map=40)
     pose["evaluation"]["context"] = 2
@@ -214,11 +217,28 @@ def test_reuse_rescores_a_pose_core_with_other_candidates_only(tmp_path, fake_da
         return CliRunner().invoke(main, args)
 
     assert train({}).exit_code == 0
-    first = json.loads((out / "metrics.json").read_text())["models"]["tem"]["k_step"]["mse"]
+    metrics = json.loads((out / "metrics.json").read_text())["models"]
+    first = metrics["tem"]["k_step"]["mse"]
+    # the error budget's last stage is the core's own prediction, as train scored it
+    root = Path(__file__).parents[1]
+    cmd = [sys.executable, str(root / "benchmarks" / "pose_error_budget.py")]
+    cmd += [str(tmp_path / "pose.yaml"), str(out), "--hypotheses", "1", "2", "--threads", "1"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    budget = json.loads(done.stdout.strip().splitlines()[-1])
+    assert list(budget["stages"]) == ["reconstruction", "render", "move", "localised_h1",
+                                      "localised_h2"]  # fmt: skip
+    own = np.mean(metrics["tem_latent"]["k_step"]["mse"])
+    assert abs(budget["stages"]["localised_h1"]["mse"] - own) <= 1e-6 + 1e-4 * own
+    assert 0 <= budget["lost_where_the_wrong_path_scores_better"] <= budget["lost"] <= 2
     again = train({"pose_candidates": 1}, "--reuse")
     assert again.exit_code == 0, again.output
     assert "reusing" in again.output
     one = json.loads((out / "metrics.json").read_text())["models"]["tem"]["k_step"]["mse"]
     assert one != first  # one candidate per context frame localises differently
+    # 40 map frames near the start hold one hypothesis, so the scores need not move here;
+    # tests/test_pose.py shows what H > 1 predicts
+    mixed = train({"pose_hypotheses": 3}, "--reuse")
+    assert mixed.exit_code == 0 and "reusing" in mixed.output, mixed.output
     refused = train({"pose_map": 20}, "--reuse")
     assert refused.exit_code == 1 and "model.pose_map: 40 there, 20" in refused.output

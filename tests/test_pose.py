@@ -149,6 +149,59 @@ def test_localising_carries_proposals_back_and_forward_along_each_samples_action
     assert torch.allclose(pred.localise(z, actions), paths[:, -1], atol=1e-3)
 
 
+def test_hypotheses_are_the_best_poses_that_lie_apart_with_equal_weights() -> None:
+    """A pose joins the kept ones in score order unless a kept one is within two mean position
+    steps and 20 degrees of it (headings compared across 0/360); empty slots weigh nothing."""
+    pred = PosePredictor(
+        latent_dim=4, n_actions=3, hidden=8, frequencies=2, candidates=4, map_size=8,
+        hypotheses=3,
+    )  # fmt: skip
+    pred.step_scale.copy_(torch.tensor([5.0, 5.0, 20.0]))  # same position: within 10 units
+    ends = torch.tensor([
+        [[0, 0, 0], [3, 0, 10], [0, 0, 180], [50, 0, 0], [100, 0, 0]],  # 2 near 1; 4 left out
+        [[0, 0, 350], [1, 1, 5], [2, 0, 0], [0, 2, 355], [9, 0, 20]],  # all one hypothesis
+    ], dtype=torch.float32)  # fmt: skip
+    score = torch.tensor([[1.0, 2, 3, 4, 5], [2.0, 1, 3, 4, 5]])
+    poses, weights = pred.distinct(ends, score)
+    assert torch.equal(poses[0], ends[0, [0, 2, 3]])
+    assert torch.allclose(weights[0], torch.full((3,), 1 / 3))
+    assert torch.equal(poses[1], ends[1, [1, 1, 1]])  # the best, at weight 1
+    assert torch.equal(weights[1], torch.tensor([1.0, 0, 0]))
+
+
+def test_a_pose_core_with_hypotheses_predicts_the_mean_of_their_frames(source) -> None:
+    """With H > 1 the first hypothesis is the single best localisation, and the rollout is
+    the weighted mean of the rollouts each hypothesis' pose gives alone."""
+    model, data = source.model, source.data
+    pred = model.core.predictor
+    steps, c = 8, 4
+    starts = windows_from_transitions(data, steps).index[::60, 0][:4]
+    idx = starts[:, None] + torch.arange(steps + 1)[None]
+    frames = data.obs[idx].permute(0, 1, 4, 2, 3).float() / 255
+    actions = data.actions[idx[:, :-1]]
+    z = encode_frames(model, data.obs[idx[:, :c].flatten()]).view(len(idx), c, -1)
+    try:
+        pred.hypotheses = 3
+        hyp = pred.localise_hypotheses(z, actions[:, : c - 1])
+        with torch.no_grad():
+            mixed = model.rollout(frames[:, :c], actions[:, c - 1 :], "latent", actions[:, : c - 1])
+    finally:
+        pred.hypotheses = 1
+    assert hyp.poses.shape == (4, 3, 3) and torch.allclose(hyp.weights.sum(1), torch.ones(4))
+    assert torch.allclose(hyp.poses[:, 0], pred.localise(z, actions[:, : c - 1]), atol=1e-4)
+    assert (hyp.weights[:, 1] > 0).any()  # some context fits a second pose
+    each = []
+    with torch.no_grad():
+        for i in range(3):
+            state, out = hyp.poses[:, i], []
+            for k in range(steps - c + 1):
+                zk, state = model.step(z[:, -1], actions[:, c - 1 + k], state)
+                out.append(model.decode(zk))
+            each.append(torch.stack(out, dim=1))
+    want = sum(hyp.weights[:, i, None, None, None, None] * each[i] for i in range(3))
+    assert torch.allclose(mixed, want, atol=1e-5)
+
+
 def test_one_step_scoring_warms_all_windows_of_a_trajectory_at_once_with_the_same_answer(
     source,
 ) -> None:
@@ -187,6 +240,18 @@ def test_one_step_scoring_warms_all_windows_of_a_trajectory_at_once_with_the_sam
     slow = one_step_errors(model, ctx, acts, nxt, context_actions=past)
     assert fast.keys() == slow.keys()
     assert all(abs(fast[k] - slow[k]) <= 1e-3 * max(abs(slow[k]), 1e-6) for k in slow)
+    try:  # the same with hypotheses: each window's, and the mean of their frames
+        pred.hypotheses = 3
+        _, hyp = pred.warm_windows(z[:, :steps], a[:, : steps - 1], c)
+        for w in range(steps - c + 1):
+            alone_h = pred.localise_hypotheses(z[:, w : w + c], a[:, w : w + c - 1])
+            assert torch.allclose(hyp.poses[:, w], alone_h.poses, atol=1e-4)
+            assert torch.equal(hyp.weights[:, w], alone_h.weights)
+        each = model.predict(ctx, acts[:, None], context_actions=past)[:, 0]
+        shared = model.one_step_windows(frames, actions, c)
+    finally:
+        pred.hypotheses = 1
+    assert np.abs(shared.astype(int) - each.astype(int)).max() <= 1
     with pytest.raises(TemContinualError, match="1 <= context <= 9"):
         model.one_step_windows(frames, actions, steps + 1)
     with pytest.raises(TemContinualError, match="windows of 4 frames"):
@@ -215,6 +280,24 @@ def test_a_pose_core_is_stored_with_its_map_and_predicts_the_same_loaded(
         a = torch.tensor([0, 1])
         first = loaded.rollout(torch.as_tensor(one).permute(0, 3, 1, 2).float() / 255, a[:, None])
         assert torch.equal(loaded.decode(loaded.step_latent(z, a)), first[:, 0])
+
+
+def test_a_pose_core_keeps_its_hypotheses_through_the_store(source, tmp_path: Path) -> None:
+    three = TEM.build(dataclasses.replace(POSE_TEM, pose_hypotheses=3), len(ACTIONS), SIZE)
+    three.load_state_dict(source.model.state_dict())
+    three.eval()
+    store = HeadStore(tmp_path / "store", create=True)
+    try:
+        store.save_core(three)
+        loaded = store.load("source", store.save_head("source", three))
+    finally:
+        store.close()
+    assert loaded.core.predictor.hypotheses == 3
+    obs = source.data.obs[:8].numpy().reshape(2, 4, SIZE, SIZE, 3)
+    past, actions = [[0, 1, 0], [2, 0, 0]], [[0, 0, 1], [1, 2, 0]]
+    want = three.predict(obs, actions, context_actions=past)
+    assert np.array_equal(loaded.predict(obs, actions, context_actions=past), want)
+    assert not np.array_equal(source.model.predict(obs, actions, context_actions=past), want)
 
 
 def test_an_untrained_pose_core_refuses_to_predict() -> None:

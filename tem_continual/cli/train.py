@@ -27,7 +27,7 @@ def register(main: click.Group) -> None:
         "--reuse",
         is_flag=True,
         help="load models already in --out, do not retrain (a pose core may be re-scored with "
-        "another model.pose_candidates)",
+        "another model.pose_candidates or model.pose_hypotheses)",
     )
     @click.option(
         "--device",

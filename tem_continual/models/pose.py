@@ -16,11 +16,18 @@ m⁻¹ along the context's actions, kept by how well r explains every context la
 carries the pose along the actions and r gives each ẑ. Like the other predictors it exposes
 ``step(z, a, state)`` (the state is the pose) and ``warm(z (B, C, d), a (B, C - 1))``, so the
 heads, the store and zero forgetting are unchanged.
+
+Where the context fits several poses about equally (look-alike rooms, a corridor seen from
+either end), one pose is a gamble a squared error punishes hard. With ``hypotheses`` H > 1
+the state keeps the H best-scoring paths whose poses at the last context frame lie apart
+(:class:`Hypotheses`), and the predicted frame is the mean of their decoded frames: the
+squared-error answer when each is as likely as the others.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
@@ -30,6 +37,22 @@ from tem_continual.errors import TemContinualError
 
 #: Units of a pose's heading: degrees, as ViZDoom's ANGLE gives them.
 FULL_TURN = 360.0
+#: Two localisations are the same hypothesis unless their positions lie more than this many
+#: mean position steps apart or their headings more than SAME_HEADING degrees.
+SAME_POSITION_STEPS = 2.0
+SAME_HEADING = 20.0
+
+
+class Hypotheses(NamedTuple):
+    """A pose core's state when it keeps H localisations: poses (..., H, 3) and their weights
+    (..., H), summing to 1 over H; a prediction is the weighted mean of their decoded frames."""
+
+    poses: torch.Tensor
+    weights: torch.Tensor
+
+    def flat(self) -> Hypotheses:
+        """The first two batch dimensions merged (windows of trajectories -> one batch)."""
+        return Hypotheses(self.poses.flatten(0, 1), self.weights.flatten(0, 1))
 
 
 def wrap_degrees(d: torch.Tensor) -> torch.Tensor:
@@ -91,10 +114,12 @@ class PosePredictor(nn.Module):
         frequencies: int,
         candidates: int,
         map_size: int,
+        hypotheses: int = 1,
     ) -> None:
         super().__init__()
         self.n_actions = n_actions
         self.candidates = candidates
+        self.hypotheses = hypotheses
         self.features = PoseFeatures(frequencies)
         self.render = pose_mlp(self.features.size, hidden, latent_dim)
         self.move = pose_mlp(self.features.size + n_actions, hidden, 3)
@@ -147,10 +172,15 @@ class PosePredictor(nn.Module):
 
     # The predictor interface -----------------------------------------------------------------
     def step(
-        self, z: torch.Tensor, action: torch.Tensor, state: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self, z: torch.Tensor, action: torch.Tensor, state: torch.Tensor | Hypotheses | None
+    ) -> tuple[torch.Tensor, torch.Tensor | Hypotheses]:
         """(z_t, a_t, pose_t) -> (r(m(pose_t, a_t)), m(pose_t, a_t)); with no state the pose is
-        localised from z_t alone."""
+        localised from z_t alone (one hypothesis). From :class:`Hypotheses` each pose moves and
+        renders: ẑ is (B, H, d)."""
+        if isinstance(state, Hypotheses):
+            b, h = state.weights.shape
+            pose = self.moved(state.poses.flatten(0, 1), action.repeat_interleave(h))
+            return self.rendered(pose).view(b, h, -1), Hypotheses(pose.view(b, h, 3), state.weights)
         if state is None:
             state = self.localise(z[:, None], action.new_zeros((len(z), 0)))
         pose = self.moved(state, action)
@@ -159,8 +189,13 @@ class PosePredictor(nn.Module):
     def forward(self, z: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.step(z, action, None)[0]
 
-    def warm(self, z: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Context latents (B, C, d) and their C - 1 actions -> (last latent, its pose)."""
+    def warm(
+        self, z: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | Hypotheses]:
+        """Context latents (B, C, d) and their C - 1 actions -> (last latent, its pose), or its
+        :class:`Hypotheses` when the core keeps more than one."""
+        if self.hypotheses > 1:
+            return z[:, -1], self.localise_hypotheses(z, actions)
         return z[:, -1], self.localise(z, actions)
 
     @torch.no_grad()
@@ -179,6 +214,29 @@ class PosePredictor(nn.Module):
         path whose rendered latents are nearest the context latents, summed over the context,
         is the answer.
         """
+
+        def best(path: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
+            return path[torch.arange(len(path), device=path.device), score.argmin(dim=1)]
+
+        return self._over_chunks(z, actions, best)
+
+    @torch.no_grad()
+    def localise_hypotheses(self, z: torch.Tensor, actions: torch.Tensor) -> Hypotheses:
+        """The ``hypotheses`` best paths of :meth:`localise_path`'s search whose poses at the
+        last context frame are apart (:meth:`distinct`), as poses there (B, H, 3) with equal
+        weights; fewer than H apart leave the rest at weight 0."""
+        h = self.hypotheses
+
+        def keep(path: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
+            poses, weights = self.distinct(path[:, :, -1], score)
+            return torch.cat([poses.flatten(1), weights], dim=1)
+
+        found = self._over_chunks(z, actions, keep)
+        return Hypotheses(found[:, : 3 * h].view(len(z), h, 3), found[:, 3 * h :])
+
+    def _over_chunks(self, z: torch.Tensor, actions: torch.Tensor, keep: Any) -> torch.Tensor:
+        """Propose, carry and score every context path (:meth:`_scored_paths`), in chunks of
+        samples; ``keep(paths (b, P, C, 3), scores (b, P))`` says what of them to return."""
         self._check_mapped()
         b, c, _ = z.shape
         m = min(self.candidates, self.map_z.shape[0])
@@ -187,14 +245,42 @@ class PosePredictor(nn.Module):
         per_chunk = max(1, 65_536 // (c * m * c))  # samples whose paths are rendered at once
         out = []
         for i in range(0, b, per_chunk):
-            out.append(self._best_paths(z[i : i + per_chunk], actions[i : i + per_chunk],
-                                        proposals[i : i + per_chunk], origin))  # fmt: skip
+            out.append(keep(*self._scored_paths(z[i : i + per_chunk], actions[i : i + per_chunk],
+                                                proposals[i : i + per_chunk], origin)))  # fmt: skip
         return torch.cat(out)
+
+    @torch.no_grad()
+    def distinct(self, ends: torch.Tensor, score: torch.Tensor) -> Hypotheses:
+        """Of candidate poses ``ends`` (B, P, 3) scored ``score`` (B, P) (lower is better), the
+        ``hypotheses`` best that lie apart: greedily by score, a pose joins unless a kept one
+        is within SAME_POSITION_STEPS mean position steps and SAME_HEADING degrees of it.
+        Weights are equal over the kept (B, H); slots left empty hold the best pose at weight 0."""
+        b, p, _ = ends.shape
+        h = self.hypotheses
+        order = score.argsort(dim=1, stable=True)
+        ranked = ends.gather(1, order[..., None].expand(b, p, 3))
+        kept = ranked[:, :1].repeat(1, h, 1)
+        count = torch.ones(b, dtype=torch.long, device=ends.device)
+        slot = torch.arange(h, device=ends.device)
+        radius = SAME_POSITION_STEPS * self.step_scale[:2].mean()
+        rows = torch.arange(b, device=ends.device)
+        for j in range(1, p):
+            if h == 1 or bool((count == h).all()):
+                break
+            pose = ranked[:, j]
+            near = ((kept[..., :2] - pose[:, None, :2]).norm(dim=-1) <= radius) & (
+                wrap_degrees(kept[..., 2] - pose[:, None, 2]).abs() <= SAME_HEADING
+            )
+            new = ~(near & (slot < count[:, None])).any(dim=1) & (count < h)
+            kept[rows[new], count[new]] = pose[new]
+            count = count + new.long()
+        weights = (slot < count[:, None]).to(ends.dtype) / count[:, None].to(ends.dtype)
+        return Hypotheses(kept, weights)
 
     @torch.no_grad()
     def warm_windows(
         self, z: torch.Tensor, actions: torch.Tensor, c: int
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor | Hypotheses]:
         """:meth:`warm` on every window of ``c`` consecutive latents of trajectories z (N, L, d)
         with the L - 1 actions between them: (last latents, poses), each (N, L - c + 1, ...),
         window w holding frames w .. w + c - 1.
@@ -204,7 +290,8 @@ class PosePredictor(nn.Module):
         on the window they are scored in, so each frame's proposals are carried c - 1 steps
         each way and rendered once, and a window's score of a proposal sums the render errors
         at the window's positions. One-step scoring after c frames costs about c / 2 times
-        less than localising every window alone.
+        less than localising every window alone. With ``hypotheses`` > 1 the poses are the
+        windows' :class:`Hypotheses` (N, L - c + 1, H, ...).
         """
         self._check_mapped()
         n, length, _ = z.shape
@@ -247,9 +334,19 @@ class PosePredictor(nn.Module):
             [error[:, i : i + windows, :, c - 1 - i : 2 * c - 1 - i].sum(dim=-1) for i in range(c)],
             dim=2,
         ).view(n, windows, c * m)  # ordered as localise_path's proposals: frame-major
+        w = torch.arange(windows, device=z.device)
+        if self.hypotheses > 1:  # every proposal's pose at frame w + c - 1, then the distinct
+            j = torch.arange(c * m, device=z.device)
+            frame, cand = j // m, j % m
+            ends = carried[torch.arange(n, device=z.device)[:, None, None],
+                           (w[:, None] + frame[None])[None], cand, 2 * c - 2 - frame]  # fmt: skip
+            found = self.distinct(ends.flatten(0, 1), score.flatten(0, 1))
+            h = self.hypotheses
+            return z[:, c - 1 :], Hypotheses(
+                found.poses.view(n, windows, h, 3), found.weights.view(n, windows, h)
+            )
         best = score.argmin(dim=2)
         frame, cand = best // m, best % m
-        w = torch.arange(windows, device=z.device)
         rows = torch.arange(n, device=z.device)[:, None]
         poses = carried[rows, w[None] + frame, cand, 2 * c - 2 - frame]  # at frame w + c - 1
         return z[:, c - 1 :], poses
@@ -270,11 +367,12 @@ class PosePredictor(nn.Module):
         )
         return self.map_pose[near]
 
-    def _best_paths(
+    def _scored_paths(
         self, z: torch.Tensor, actions: torch.Tensor, proposals: torch.Tensor, origin: torch.Tensor
-    ) -> torch.Tensor:
-        """Carry proposals (B, P, 3) from their frames ``origin`` (P,) over the context and keep
-        each sample's path (B, C, 3) that best explains its latents z (B, C, d)."""
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Carry proposals (B, P, 3) from their frames ``origin`` (P,) over the context: every
+        path (B, P, C, 3) and how far its rendered latents lie from the latents z (B, C, d),
+        summed over the context (B, P)."""
         b, c, _ = z.shape
         p = len(origin)
         path = z.new_zeros((b, p, c, 3))
@@ -292,5 +390,4 @@ class PosePredictor(nn.Module):
                                actions[:, t].repeat_interleave(n), inverse=True)  # fmt: skip
             path[:, earlier, t] = moved.view(b, n, 3)
         r = self.rendered(path.reshape(-1, 3)).view(b, p, c, -1)
-        score = (r - z[:, None]).pow(2).sum(dim=-1).sum(dim=-1)  # (B, P)
-        return path[torch.arange(b, device=z.device), score.argmin(dim=1)]
+        return path, (r - z[:, None]).pow(2).sum(dim=-1).sum(dim=-1)

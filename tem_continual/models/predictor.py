@@ -17,11 +17,15 @@ and returns the last latent with the state reached, so every caller unrolls each
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-State = torch.Tensor | None
+#: A predictor's state: None (Markov), a tensor (the GRU's h, a pose), or a pose core's
+#: :class:`~tem_continual.models.pose.Hypotheses`.
+State = Any
 
 
 class _Aggregate(nn.Module):
@@ -118,14 +122,16 @@ def build_predictor(
     pose_frequencies: int = 6,
     pose_candidates: int = 64,
     pose_map: int = 5000,
+    pose_hypotheses: int = 1,
 ) -> nn.Module:
     """The core's predictor for ``model.dynamics`` (``pose``: :mod:`tem_continual.models.pose`)."""
     if dynamics == "pose":
         from tem_continual.models.pose import PosePredictor
 
         return PosePredictor(
-            latent_dim, n_actions, hidden, pose_frequencies, pose_candidates, pose_map
-        )
+            latent_dim, n_actions, hidden, pose_frequencies, pose_candidates, pose_map,
+            pose_hypotheses,
+        )  # fmt: skip
     if dynamics == "recurrent":
         return RecurrentPredictor(latent_dim, n_actions, factors, hidden, state_dim)
     return Predictor(latent_dim, n_actions, factors, hidden)

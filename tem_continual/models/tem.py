@@ -34,6 +34,7 @@ from tem_continual.models.base import (
     to_uint8,
 )
 from tem_continual.models.looks import LookConditioner
+from tem_continual.models.pose import Hypotheses
 from tem_continual.models.predictor import State, build_predictor
 from tem_continual.protocol import ModelConfig
 from tem_continual.typed import JsonObject, from_mapping, to_mapping
@@ -105,6 +106,7 @@ class Core(nn.Module):
             m.pose_frequencies,
             m.pose_candidates,
             m.pose_map,
+            m.pose_hypotheses,
         )
         # A family core (model.look_dim > 0) also makes a look's head from one of its frames.
         self.looks = (
@@ -144,6 +146,15 @@ class TEM(EnvironmentModel):
         """G_X(z) = g_X(g_S(z))."""
         return (head or self.head).decoder(self.core.decoder(z))
 
+    def decode_prediction(self, z: torch.Tensor, state: State) -> torch.Tensor:
+        """The frame of a predicted ẑ: G_X(ẑ), or, for a pose core's :class:`Hypotheses` (ẑ of
+        shape (B, H, d)), the weighted mean of the H decoded frames."""
+        if not isinstance(state, Hypotheses):
+            return self.decode(z)
+        b, h = state.weights.shape
+        frames = self.decode(z.flatten(0, 1))
+        return torch.einsum("bh,bh...->b...", state.weights, frames.view(b, h, *frames.shape[1:]))
+
     def step_latent(self, z: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """p_ω(z, a) from one latent (a recurrent core starts from its zero state)."""
         return self.core.predictor(z, action)
@@ -181,7 +192,7 @@ class TEM(EnvironmentModel):
         frames = []
         for k in range(actions.shape[1]):
             z, state = self.step(z, actions[:, k], state)
-            frame = self.decode(z)
+            frame = self.decode_prediction(z, state)
             frames.append(frame)
             if unroll == "pixel" and k + 1 < actions.shape[1]:
                 z = self.encode(quantize(frame))
@@ -237,9 +248,9 @@ class TEM(EnvironmentModel):
                                for j in range(0, b * steps, 256)]).view(b, steps, -1)  # fmt: skip
                 last, state = self.core.predictor.warm_windows(z, acts[:, : steps - 1], context)
                 w = last.shape[1]
-                nxt, _ = self.step(last.flatten(0, 1), acts[:, context - 1 :].flatten(),
-                                   state.flatten(0, 1))  # fmt: skip
-                out.append(to_uint8(self.decode(nxt)).view(b * w, s, s, 3))
+                flat = state.flat() if isinstance(state, Hypotheses) else state.flatten(0, 1)
+                nxt, flat = self.step(last.flatten(0, 1), acts[:, context - 1 :].flatten(), flat)
+                out.append(to_uint8(self.decode_prediction(nxt, flat)).view(b * w, s, s, 3))
         finally:
             self.train(was_training)
         return torch.cat(out).cpu().numpy()
