@@ -37,6 +37,23 @@ def test_three_seed_protocols_are_their_one_seed_protocol_over_seeds_0_1_2(name:
     assert same == one
 
 
+def test_quick_pose_is_quick_with_the_pose_core_and_its_data() -> None:
+    """So docs/results.md's comparison of the two runs is of the core and what it needs only:
+    the family, the baseline and the seed are quick.yaml's."""
+    quick = load_protocol(ROOT / "protocols" / "quick.yaml")
+    pose = load_protocol(ROOT / "protocols" / "quick-pose.yaml")
+    m = pose.model
+    assert (m.dynamics, m.pose_map, m.pose_hypotheses) == ("pose", 5000, 8)
+    assert pose.data.source_transitions == 5000 and pose.evaluation.context == 8
+    assert dataclasses.replace(m, dynamics="markov", pose_hypotheses=1) == quick.model
+    differs = ("data", "model", "training", "adapt", "evaluation")
+    same = dataclasses.replace(
+        pose, name=quick.name, source_file=quick.source_file,
+        **{key: getattr(quick, key) for key in differs},
+    )  # fmt: skip
+    assert same == quick
+
+
 def test_paper_protocol_has_the_papers_data_sizes() -> None:
     p = load_protocol(ROOT / "protocols" / "paper.yaml")
     assert p.data.transitions == 5000
