@@ -37,11 +37,12 @@ def test_three_seed_protocols_are_their_one_seed_protocol_over_seeds_0_1_2(name:
     assert same == one
 
 
-def test_quick_pose_is_quick_with_the_pose_core_and_its_data() -> None:
+@pytest.mark.parametrize("name", ["quick", "quick-family"])
+def test_the_pose_protocols_are_their_markov_one_with_the_pose_core_and_its_data(name) -> None:
     """So docs/results.md's comparison of the two runs is of the core and what it needs only:
-    the family, the baseline and the seed are quick.yaml's."""
-    quick = load_protocol(ROOT / "protocols" / "quick.yaml")
-    pose = load_protocol(ROOT / "protocols" / "quick-pose.yaml")
+    the family, the baseline and the seed are the Markov protocol's."""
+    quick = load_protocol(ROOT / "protocols" / f"{name}.yaml")
+    pose = load_protocol(ROOT / "protocols" / f"{name}-pose.yaml")
     m = pose.model
     assert (m.dynamics, m.pose_map, m.pose_hypotheses) == ("pose", 5000, 8)
     assert pose.data.source_transitions == 5000 and pose.evaluation.context == 8
