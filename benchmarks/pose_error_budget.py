@@ -144,8 +144,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for name, e in stages.items():
         figures[name] = ratios(e, mean)
         print(f"{name:<16} {figures[name]['mean']:>12.3f} {figures[name]['worst_k']:>8.3f}")
-    print("per context: localised pose off by (units, degrees), true-path / chosen-path score,")
-    print("single-hypothesis error / mean image")
+    print("per context: the single best localisation's pose off by (units, degrees), true-path /")
+    print(f"chosen-path score, error with H = {args.hypotheses[0]} / mean image")
     single = stages[f"localised_h{args.hypotheses[0]}"]
     lost = []
     for i in range(n):

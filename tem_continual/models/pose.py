@@ -27,7 +27,8 @@ squared-error answer when each is as likely as the others.
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -234,7 +235,12 @@ class PosePredictor(nn.Module):
         found = self._over_chunks(z, actions, keep)
         return Hypotheses(found[:, : 3 * h].view(len(z), h, 3), found[:, 3 * h :])
 
-    def _over_chunks(self, z: torch.Tensor, actions: torch.Tensor, keep: Any) -> torch.Tensor:
+    def _over_chunks(
+        self,
+        z: torch.Tensor,
+        actions: torch.Tensor,
+        keep: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    ) -> torch.Tensor:
         """Propose, carry and score every context path (:meth:`_scored_paths`), in chunks of
         samples; ``keep(paths (b, P, C, 3), scores (b, P))`` says what of them to return."""
         self._check_mapped()
