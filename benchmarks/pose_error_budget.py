@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from tem_continual.evaluation.metrics import MeanImage
+from tem_continual.evaluation.metrics import MeanImage, mse_per_frame
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM, checkpoint
 from tem_continual.models.base import to_float, to_uint8
@@ -43,8 +43,7 @@ from tem_continual.protocol import load_protocol
 
 def errors(frames: torch.Tensor, truth: np.ndarray) -> np.ndarray:
     """Per-pixel MSE (N, K) of uint8 frames against uint8 truth, both (N, K, S, S, 3)."""
-    f = frames.numpy().astype(np.float64) / 255
-    return ((f - truth.astype(np.float64) / 255) ** 2).mean(axis=(2, 3, 4))
+    return mse_per_frame(frames, truth).view(truth.shape[:2]).numpy()
 
 
 @torch.no_grad()
