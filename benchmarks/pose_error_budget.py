@@ -16,9 +16,13 @@ path's render error (summed over the context, the search's own score) is lower t
 path's: where it is not, the objective prefers the wrong pose and more candidates cannot help.
 
     python benchmarks/pose_error_budget.py PROTOCOL OUT [--env source] [--hypotheses 1 2 4 8]
+    python benchmarks/pose_error_budget.py PROTOCOL --store STORE --env target2
 
 ``OUT`` is a ``tem-continual train PROTOCOL --out OUT`` folder holding a pose core's
-``tem.safetensors``; the test trajectories are the protocol's (``data.test_trajectories``),
+``tem.safetensors``; ``--store`` instead loads ``--env``'s newest head on its stored core from a
+``tem-continual run`` store, so a target's error splits the same way (its head's
+reconstruction, the core's render through that head, localising from that head's latents). The
+test trajectories are the protocol's (``data.test_trajectories``),
 scored after ``evaluation.context`` frames with the latent unroll (a pose core's pose does not
 depend on re-encoded frames). Ends with one JSON line.
 """
@@ -39,6 +43,7 @@ from tem_continual.models import TEM, checkpoint
 from tem_continual.models.base import to_float, to_uint8
 from tem_continual.models.pose import PosePredictor, wrap_degrees
 from tem_continual.protocol import load_protocol
+from tem_continual.store import HeadStore
 
 
 def errors(frames: torch.Tensor, truth: np.ndarray) -> np.ndarray:
@@ -86,18 +91,28 @@ def ratios(e: np.ndarray, mean: np.ndarray) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("protocol")
-    ap.add_argument("out", help="a train --out folder with a pose core's tem.safetensors")
+    ap.add_argument(
+        "out", nargs="?", help="a train --out folder with a pose core's tem.safetensors"
+    )
+    ap.add_argument("--store", help="a run's store: score --env's stored model instead")
     ap.add_argument("--env", default="source")
     ap.add_argument("--hypotheses", type=int, nargs="+", default=[1, 2, 4, 8])
     ap.add_argument("--threads", type=int, default=None)
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if (args.out is None) == (args.store is None):
+        ap.error("give either OUT (a train folder) or --store STORE, not both")
     protocol = load_protocol(args.protocol)
-    model = checkpoint.load(f"{args.out}/tem.safetensors", TEM).eval()
+    if args.store:
+        where = f"{args.store}: {args.env}"
+        model = HeadStore(args.store).load(args.env)
+    else:
+        where = f"{args.out}/tem.safetensors"
+        model = checkpoint.load(where, TEM).eval()
     pred = model.core.predictor
     if not isinstance(pred, PosePredictor):
-        raise SystemExit(f"{args.out}/tem.safetensors: not a pose core ({type(pred).__name__})")
+        raise SystemExit(f"{where}: not a pose core ({type(pred).__name__})")
     c = protocol.evaluation.context
     family = EnvironmentFamily(protocol, progress=False)
     test, d_t = family.test(args.env), family.transitions(args.env)
@@ -160,6 +175,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "benchmark": "pose_error_budget",
         "protocol": args.protocol,
         "out": args.out,
+        "store": args.store,
         "env": args.env,
         "trajectories": n,
         "context": c,

@@ -195,6 +195,19 @@ def test_a_pose_core_runs_algorithm_2_with_context_and_forgets_nothing(tmp_path:
     loaded = HeadStore(store).load("target1")
     assert loaded.arch.model.dynamics == "pose"
     assert loaded.core.predictor.map_z.shape == (64, 8) and bool(loaded.core.predictor.mapped)
+    # the error budget of a stored target: its last stage is what the run scored there (a pose
+    # core's frames do not depend on re-encoding, so the latent unroll gives the pixel one's)
+    root = Path(__file__).parents[1]
+    cmd = [sys.executable, str(root / "benchmarks" / "pose_error_budget.py"), str(f)]
+    cmd += ["--store", str(store), "--env", "target1", "--hypotheses", "1", "--threads", "1"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    budget = json.loads(done.stdout.strip().splitlines()[-1])
+    scored = report["transfer"]["target1"]["mean_kstep"]["tem"]
+    assert abs(budget["stages"]["localised_h1"]["mse"] - scored) <= 1e-6 + 1e-4 * scored
+    two = [*cmd[:3], str(out), *cmd[3:]]  # a train folder and a store: which one is meant?
+    both = subprocess.run(two, capture_output=True, text=True, timeout=300, cwd=root)
+    assert both.returncode == 2 and "not both" in both.stderr
 
 
 def test_several_seeds_give_a_report_per_seed_and_their_mean_and_std(
