@@ -4,7 +4,7 @@ A thin command over :class:`tem_continual.sweep.AdaptationSweep` (the module doc
 what a row measures). Budget 0 runs the zero-interaction methods from one observation, N > 0
 runs `dynamics` from N target transitions, beside the source Oh model fine-tuned on the same N.
 
-    flock /tmp/tem-cpu.lock python benchmarks/adaptation.py protocols/quick.yaml \\
+    flock /tmp/tem-cpu.lock python benchmarks/adaptation.py protocols/quick-markov.yaml \\
         [--targets target1,target3] [--budgets 0,10,50,200,1000] \\
         [--methods paper,colour,adversarial,dynamics,dynamics:colour] \\
         [--seeds 0,1,2] [--executor serial|ray] [--ray-address ADDR] [--workers 2] \\

@@ -10,7 +10,7 @@ scored frames is what any model that tracked the pose exactly, and rendered the 
 network can from 5000 frames, would get. Near the VAE ceiling: the pose is what is missing.
 Near the mean image: rendering a new view of the maze from this data is.
 
-    python benchmarks/pose_oracle.py protocols/quick.yaml --abstractors OUT/abstractors
+    python benchmarks/pose_oracle.py protocols/quick-markov.yaml --abstractors OUT/abstractors
 
 ``--abstractors`` is a folder of ``benchmarks/source_quality.py``'s phase-I abstractors
 (``T<n>-s<seed>.safetensors``), so the frames and the latents are those of its ablation; the

@@ -11,7 +11,7 @@ cluster (``ray_start_s``) and warming its workers (one task each importing torch
 project, ``ray_warmup_s``) come before and are reported apart; ``speedup_with_start`` counts
 them in.
 
-    flock /tmp/tem-cpu.lock python benchmarks/scale.py protocols/quick.yaml \\
+    flock /tmp/tem-cpu.lock python benchmarks/scale.py protocols/quick-markov.yaml \\
         [--seeds 2] [--phases adapt,oh_full] [--workers 2] [--threads 2] [--repeats 1] [--out DIR]
 
 Setup (not timed): the protocol's datasets (cached) and a source TEM trained with its settings,
@@ -134,7 +134,7 @@ def prepare(protocol_path: str, out: Path) -> tuple[Any, str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("protocol", nargs="?", default="protocols/quick.yaml")
+    ap.add_argument("protocol", nargs="?", default="protocols/quick-markov.yaml")
     ap.add_argument("--seeds", type=int, default=2, help="pieces per target in each phase")
     ap.add_argument("--phases", default=",".join(PHASES))
     ap.add_argument("--workers", type=int, default=2, help="Ray workers, one thread each")

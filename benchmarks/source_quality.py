@@ -28,7 +28,7 @@ reconstruction of the true frames (the ceiling any unroll through this abstracto
 ``--oh 1,4`` also trains the Oh et al. baseline with that many stacked frames on the first data
 size (seed 0) and scores it on the same frames.
 
-    flock /tmp/tem-cpu.lock python benchmarks/source_quality.py protocols/quick.yaml \\
+    flock /tmp/tem-cpu.lock python benchmarks/source_quality.py protocols/quick-markov.yaml \\
         --horizon 50 --dynamics markov,recurrent --context 1,4,16 --training teacher,own \\
         --transitions 5000,20000 --seeds 0,1,2 --out /root/tem-runs/core/source-quality
 

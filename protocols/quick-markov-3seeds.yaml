@@ -1,5 +1,5 @@
-# protocols/quick.yaml run with three seeds (about three times its time).
-name: quick-3seeds
+# protocols/quick-markov.yaml run with three seeds (about three times its time).
+name: quick-markov-3seeds
 seed: 0
 # Three seeds of the whole run: report.json gives every headline number per seed and as mean ± std.
 seeds: [0, 1, 2]

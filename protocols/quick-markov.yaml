@@ -1,5 +1,7 @@
-# The same family as protocols/paper.yaml, small enough for a full run in minutes on 2 cores.
-name: quick
+# The same family as protocols/paper.yaml, small enough for a full run in minutes on 2 cores, with
+# the paper's Markov core (protocols/quick.yaml until the pose core replaced it there: its source
+# curve is above copy-last from step 7 on, docs/results.md section 11).
+name: quick-markov
 seed: 0
 scenario: my_way_home
 sequence:

@@ -1,6 +1,6 @@
-# protocols/quick.yaml with the pose core (model.dynamics: pose) on 5000 source transitions,
+# protocols/quick-markov.yaml with the pose core (model.dynamics: pose) on 5000 source transitions,
 # keeping 8 localisations from 8 context frames: its source curve is below copy-last and the
-# mean D_T image at every step on the three seeds measured, in 1.8-1.9x quick.yaml's time
+# mean D_T image at every step on the three seeds measured, in 1.8-1.9x quick-markov.yaml's time
 # (docs/results.md section 9, "Eight hypotheses: the source bar met").
 name: quick-pose
 seed: 0

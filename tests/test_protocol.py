@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 MINIMAL = {"name": "t", "sequence": [{"name": "source"}]}
 
 
-@pytest.mark.parametrize("name", ["paper", "quick"])
+@pytest.mark.parametrize("name", ["paper", "quick", "quick-markov"])
 def test_shipped_protocols_load_with_the_four_named_environments(name: str) -> None:
     p = load_protocol(ROOT / "protocols" / f"{name}.yaml")
     assert [s.name for s in p.sequence] == ["source", "target1", "target2", "target3"]
@@ -27,7 +27,7 @@ def test_shipped_protocols_load_with_the_four_named_environments(name: str) -> N
     assert p.env("target2").appearance.textures
 
 
-@pytest.mark.parametrize("name", ["paper", "quick"])
+@pytest.mark.parametrize("name", ["paper", "quick", "quick-markov"])
 def test_three_seed_protocols_are_their_one_seed_protocol_over_seeds_0_1_2(name: str) -> None:
     """So a three-seed table measures the same settings as the one-seed rows beside it."""
     one = load_protocol(ROOT / "protocols" / f"{name}.yaml")
@@ -37,12 +37,16 @@ def test_three_seed_protocols_are_their_one_seed_protocol_over_seeds_0_1_2(name:
     assert same == one
 
 
-@pytest.mark.parametrize("name", ["quick", "quick-family"])
-def test_the_pose_protocols_are_their_markov_one_with_the_pose_core_and_its_data(name) -> None:
+@pytest.mark.parametrize(
+    ("markov", "name"), [("quick-markov", "quick-pose"), ("quick-family", "quick-family-pose")]
+)
+def test_the_pose_protocols_are_their_markov_one_with_the_pose_core_and_its_data(
+    markov: str, name: str
+) -> None:
     """So docs/results.md's comparison of the two runs is of the core and what it needs only:
     the family, the baseline and the seed are the Markov protocol's."""
-    quick = load_protocol(ROOT / "protocols" / f"{name}.yaml")
-    pose = load_protocol(ROOT / "protocols" / f"{name}-pose.yaml")
+    quick = load_protocol(ROOT / "protocols" / f"{markov}.yaml")
+    pose = load_protocol(ROOT / "protocols" / f"{name}.yaml")
     m = pose.model
     assert (m.dynamics, m.pose_map, m.pose_hypotheses) == ("pose", 5000, 8)
     assert pose.data.source_transitions == 5000 and pose.evaluation.context == 8
@@ -52,6 +56,21 @@ def test_the_pose_protocols_are_their_markov_one_with_the_pose_core_and_its_data
         pose, name=quick.name, source_file=quick.source_file,
         **{key: getattr(quick, key) for key in differs},
     )  # fmt: skip
+    assert same == quick
+
+
+def test_quick_is_quick_pose_with_the_fine_tuned_chain_as_oh_full() -> None:
+    """So quick-pose.yaml's measured source curve and TEM figures are quick.yaml's: only the
+    oh_full reference (one Oh training fewer per target) differs."""
+    quick = load_protocol(ROOT / "protocols" / "quick.yaml")
+    pose = load_protocol(ROOT / "protocols" / "quick-pose.yaml")
+    assert quick.baseline.oh_full == "finetuned" and pose.baseline.oh_full == "scratch"
+    same = dataclasses.replace(
+        pose,
+        name=quick.name,
+        source_file=quick.source_file,
+        baseline=dataclasses.replace(pose.baseline, oh_full="finetuned"),
+    )
     assert same == quick
 
 

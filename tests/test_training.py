@@ -413,7 +413,7 @@ def test_baseline_kernels_must_be_even_and_one_per_layer() -> None:
 
 
 def test_shipped_protocols_build_both_models() -> None:
-    for name in ("paper", "quick"):
+    for name in ("paper", "quick", "quick-markov"):
         p = load_protocol(ROOT / "protocols" / f"{name}.yaml")
         tem = TEM.build(p.model, 3, p.data.frame_size)
         assert tem.parameter_split()["head"] <= 0.1 * tem.parameter_split()["total"]

@@ -404,7 +404,9 @@ METHODS = {
 
 # What `adapt.method: auto` runs is read from measured rows: `python benchmarks/adaptation.py
 # PROTOCOL --auto-table tem_continual/training/auto_methods.json` writes them (with the protocol
-# and the commit they came from); docs/results.md section 7 shows the sweep behind them.
+# and the commit they came from); docs/results.md section 7 shows the sweep behind them. The
+# shipped rows were measured on the quick Markov core (the file's "quick" at its commit, now
+# protocols/quick-markov.yaml); the pose core's quick.yaml reads the same table.
 AUTO_TABLE = Path(__file__).with_name("auto_methods.json")
 
 

@@ -1,5 +1,5 @@
 # protocols/quick-family.yaml with another phase II unroll (docs/results.md section 12, "Does the core align the looks it trained on?")
-# protocols/quick.yaml with a core trained over a family of 16 random looks (issue 12): the main job.
+# protocols/quick-markov.yaml with a core trained over a family of 16 random looks (issue 12): the main job.
 # The core holds a look encoder, so each target's head is made from its first observation with no
 # gradient step (adapt.method: zero-shot); four further looks nobody trained on are scored too.
 name: quick-family-u15

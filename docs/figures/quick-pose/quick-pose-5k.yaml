@@ -1,4 +1,4 @@
-# protocols/quick.yaml with the pose core (docs/results.md section 9, "The quick bar with a pose core
+# protocols/quick-markov.yaml with the pose core (docs/results.md section 9, "The quick bar with a pose core
 # at 5000 source transitions"): seed 0 here; seeds 1 and 2 were the same file with `seed:` changed.
 name: quick-pose-5k
 seed: 0
@@ -50,6 +50,6 @@ baseline:
     - {steps: 1, epochs: 4, lr: 0.001, batch_size: 32, schedule: onecycle}
     - {steps: 3, epochs: 1, lr: 0.0003, batch_size: 16}
 adapt:
-  epochs: 1   # one pass over the 5000 source frames: the steps of quick.yaml's 5 over 1000
+  epochs: 1   # one pass over the 5000 source frames: the steps of quick-markov.yaml's 5 over 1000
 evaluation:
   context: 16
