@@ -14,7 +14,8 @@ machine's matmul throughput).
     flock /tmp/tem-cpu.lock python benchmarks/source_training.py protocols/paper.yaml \\
         [--dynamics markov|recurrent|pose] [--transitions N] [--phase1-epochs E] \\
         [--phase2-epochs E] [--unroll 10] [--unroll-max 30] [--seed 0] [--threads 2] \\
-        [--context C] [--model tem|oh] [--history H] [--limit-min 45] [--references-only] \\
+        [--context C] [--hypotheses H] [--model tem|oh] [--history H] [--limit-min 45] \\
+        [--references-only] \\
         [--strip PNG] [--strip-steps 30] [--save MODEL.safetensors | --load MODEL.safetensors]
 
 ``--model oh`` trains the protocol's Oh et al. baseline on the source instead, as the runner
@@ -24,9 +25,12 @@ al.'s published input is 4); ``--context C`` scores every predictor after C obse
 ``--strip PNG`` draws three test trajectories, the truth over the model's prediction and the
 mean image, for k = 1..``--strip-steps``: where corridors, corners and openings stay visible.
 
+``--hypotheses H`` sets a pose core's ``model.pose_hypotheses`` (the localisations it keeps).
+
 ``--save`` writes the trained model (one safetensors checkpoint); ``--load`` scores such a
-model instead of training one (with the flags it was trained with, any ``--context``; the
-time then is the load's, and the JSON line says ``loaded``).
+model instead of training one (with the flags it was trained with, any ``--context``, and any
+``--hypotheses``, which says how a pose core localises, not what it learnt; the time then is
+the load's, and the JSON line says ``loaded``).
 
 ``--references-only`` scores the two trivial predictors on that seed's test trajectories and
 trains nothing, to put beside an earlier run of the same protocol and seed.
@@ -54,8 +58,10 @@ from tem_continual.evaluation.records import EnvScore
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM, checkpoint
 from tem_continual.models.oh import OhModel
+from tem_continual.models.pose import PosePredictor
 from tem_continual.protocol import Protocol, load_protocol
 from tem_continual.seeds import seed_for
+from tem_continual.single_env import USE_ONLY
 from tem_continual.trainers import OhTrainer, TEMTrainer
 
 STEPS = (1, 10, 30, 50)
@@ -92,11 +98,17 @@ def loaded(path: Path, p: Protocol, kind: str) -> TEM | OhModel:
     model = checkpoint.load(path, TEM if kind == "tem" else OhModel)
     section = "model" if isinstance(model, TEM) else "baseline"
     saved, wanted = getattr(model.arch, section), getattr(p, section)
+    if isinstance(model, TEM):  # how a pose core localises may differ (single_env.USE_ONLY)
+        saved = dataclasses.replace(saved, **{k: getattr(wanted, k) for k in USE_ONLY})
     if saved != wanted:
         raise SystemExit(
             f"--load {path}: its {section} section {saved} is not the protocol's with these "
             f"flags, {wanted}"
         )
+    if isinstance(model, TEM) and isinstance(model.core.predictor, PosePredictor):
+        model.arch = dataclasses.replace(model.arch, model=wanted)
+        model.core.predictor.candidates = wanted.pose_candidates
+        model.core.predictor.hypotheses = wanted.pose_hypotheses
     return model
 
 
@@ -113,6 +125,7 @@ def main() -> None:
     ap.add_argument("--model", choices=("tem", "oh"), default="tem", help="which model trains")
     ap.add_argument("--history", type=int, default=None, help="baseline.history (--model oh)")
     ap.add_argument("--context", type=int, default=None, help="evaluation.context")
+    ap.add_argument("--hypotheses", type=int, default=None, help="model.pose_hypotheses")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit-min", type=float, default=45.0, help="the time it should stay in")
     ap.add_argument("--strip", type=Path, default=None, help="PNG of predicted trajectories")
@@ -134,7 +147,7 @@ def main() -> None:
     p = load_protocol(args.protocol)
     if args.seed is not None:
         p = p.for_seed(args.seed)
-    for flag in ("transitions", "history", "context"):
+    for flag in ("transitions", "history", "context", "hypotheses"):
         value = getattr(args, flag)
         if value is not None and value < 1:
             ap.error(f"--{flag} must be >= 1, got {value}")
@@ -145,6 +158,8 @@ def main() -> None:
         model = dataclasses.replace(model, dynamics=args.dynamics)
         if args.dynamics == "pose":  # the map: every frame of the source's D_T
             model = dataclasses.replace(model, pose_map=data.source_transitions or data.transitions)
+    if args.hypotheses is not None:
+        model = dataclasses.replace(model, pose_hypotheses=args.hypotheses)
     phase1, phase2 = p.training.phase1, p.training.phase2
     if args.phase1_epochs is not None:
         phase1 = dataclasses.replace(phase1, epochs=max(1, args.phase1_epochs))
@@ -240,7 +255,11 @@ def main() -> None:
             **(
                 {"history": p.baseline.history}
                 if args.model == "oh"
-                else {"dynamics": p.model.dynamics, "unroll": [phase2.unroll, phase2.unroll_max]}
+                else {
+                    "dynamics": p.model.dynamics,
+                    "unroll": [phase2.unroll, phase2.unroll_max],
+                    "hypotheses": p.model.pose_hypotheses,
+                }
             ),
             "threads": args.threads,
             "tem_source_s": round(train_s, 1),

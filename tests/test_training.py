@@ -567,6 +567,38 @@ def test_source_training_benchmark_puts_the_trivial_predictors_beside_tem(tmp_pa
     assert bad.returncode == 2 and "--history must be >= 1" in bad.stderr
 
 
+@pytest.mark.slow
+def test_source_training_rescores_a_saved_pose_core_with_other_hypotheses(tmp_path: Path) -> None:
+    """--load with --hypotheses scores the same weights with another number of localisations
+    (how a pose core is used, not what it learnt); a flag it learnt from is refused."""
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).parents[1]
+    saved = tmp_path / "pose.safetensors"
+    cmd = [sys.executable, str(root / "benchmarks" / "source_training.py")]
+    cmd += [str(root / "tests" / "protocols" / "tiny_run.yaml"), "--quiet", "--threads", "1"]
+    cmd += ["--dynamics", "pose", "--context", "2"]
+
+    def run(*extra: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([*cmd, *extra], capture_output=True, text=True, timeout=300)
+
+    trained = run("--save", str(saved))
+    assert trained.returncode == 0, trained.stderr[-2000:]
+    first = json.loads(trained.stdout.strip().splitlines()[-1])
+    assert first["hypotheses"] == 1
+    same = json.loads(run("--load", str(saved)).stdout.strip().splitlines()[-1])
+    assert same["source"] == first["source"] and same["loaded"] == str(saved)
+    three = run("--load", str(saved), "--hypotheses", "3")
+    assert three.returncode == 0, three.stderr[-2000:]
+    assert json.loads(three.stdout.strip().splitlines()[-1])["hypotheses"] == 3
+    other = run("--load", str(saved), "--phase2-epochs", "1", "--transitions", "48")
+    assert other.returncode != 0 and "is not the protocol's with these flags" in other.stderr
+    bad = run("--hypotheses", "0")
+    assert bad.returncode == 2 and "--hypotheses must be >= 1" in bad.stderr
+
+
 def test_training_trajectories_for_the_fit_check_are_cut_from_whole_episodes() -> None:
     """benchmarks/source_quality.py --score-train scores a cell on the starts of its D_T's own
     exploring episodes: each cut is consecutive frames of one episode, none crosses a spawn."""
