@@ -58,10 +58,9 @@ from tem_continual.evaluation.records import EnvScore
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM, checkpoint
 from tem_continual.models.oh import OhModel
-from tem_continual.models.pose import PosePredictor
 from tem_continual.protocol import Protocol, load_protocol
 from tem_continual.seeds import seed_for
-from tem_continual.single_env import USE_ONLY
+from tem_continual.single_env import USE_ONLY, use_as
 from tem_continual.trainers import OhTrainer, TEMTrainer
 
 STEPS = (1, 10, 30, 50)
@@ -105,10 +104,8 @@ def loaded(path: Path, p: Protocol, kind: str) -> TEM | OhModel:
             f"--load {path}: its {section} section {saved} is not the protocol's with these "
             f"flags, {wanted}"
         )
-    if isinstance(model, TEM) and isinstance(model.core.predictor, PosePredictor):
-        model.arch = dataclasses.replace(model.arch, model=wanted)
-        model.core.predictor.candidates = wanted.pose_candidates
-        model.core.predictor.hypotheses = wanted.pose_hypotheses
+    if isinstance(model, TEM):
+        use_as(model, wanted)
     return model
 
 

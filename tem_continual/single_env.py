@@ -11,6 +11,7 @@ architecture inside (:mod:`tem_continual.models.checkpoint`), so it can be rebui
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -32,7 +33,7 @@ from tem_continual.models import TEM, OhModel, checkpoint
 from tem_continual.models.oh import OhArchitecture
 from tem_continual.models.pose import PosePredictor
 from tem_continual.models.tem import TEMArchitecture
-from tem_continual.protocol import EnvSpec, Protocol
+from tem_continual.protocol import EnvSpec, ModelConfig, Protocol
 from tem_continual.seeds import seed_for, seed_torch
 from tem_continual.training.baseline import train_oh
 from tem_continual.training.phases import train_phase1, train_phase2
@@ -64,16 +65,23 @@ def load_trained(out: Path, name: str, expected: Any = None) -> TEM | OhModel:
                 "protocol); run train without --reuse, or give another --out"
             )
         if isinstance(model, TEM) and model.arch != expected:
-            model.arch = expected  # only how it is used differs: see USE_ONLY
-            if isinstance(model.core.predictor, PosePredictor):
-                model.core.predictor.candidates = expected.model.pose_candidates
-                model.core.predictor.hypotheses = expected.model.pose_hypotheses
+            use_as(model, expected.model)  # only how it is used differs: see USE_ONLY
     return model
 
 
 #: ModelConfig keys that say how a trained core is used, not what it learnt: a pose core's
 #: localisation candidates and hypotheses. ``--reuse`` re-scores a core with other values.
 USE_ONLY = ("pose_candidates", "pose_hypotheses")
+
+
+def use_as(model: TEM, wanted: ModelConfig) -> None:
+    """Give a trained TEM the :data:`USE_ONLY` settings of ``wanted``, in its architecture
+    record and in its pose core, so it is scored (and recorded) as ``wanted`` says. The caller
+    has checked that everything it learnt from is the same."""
+    model.arch = dataclasses.replace(model.arch, model=wanted)
+    if isinstance(model.core.predictor, PosePredictor):
+        model.core.predictor.candidates = wanted.pose_candidates
+        model.core.predictor.hypotheses = wanted.pose_hypotheses
 
 
 def _learnt(arch: JsonObject) -> JsonObject:
