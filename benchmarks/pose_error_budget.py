@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tem_continual.errors import TemContinualError
 from tem_continual.evaluation.metrics import MeanImage, mse_per_frame
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM, checkpoint
@@ -104,12 +105,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if (args.out is None) == (args.store is None):
         ap.error("give either OUT (a train folder) or --store STORE, not both")
     protocol = load_protocol(args.protocol)
-    if args.store:
-        where = f"{args.store}: {args.env}"
-        model = HeadStore(args.store).load(args.env)
-    else:
-        where = f"{args.out}/tem.safetensors"
-        model = checkpoint.load(where, TEM).eval()
+    where = f"{args.store}: {args.env}" if args.store else f"{args.out}/tem.safetensors"
+    try:
+        if args.store:
+            model = HeadStore(args.store).load(args.env)
+        else:
+            model = checkpoint.load(where, TEM).eval()
+    except TemContinualError as exc:  # a missing store, environment or file: one line
+        raise SystemExit(f"error: {exc}") from None
     pred = model.core.predictor
     if not isinstance(pred, PosePredictor):
         raise SystemExit(f"{where}: not a pose core ({type(pred).__name__})")
