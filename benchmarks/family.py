@@ -19,12 +19,13 @@ one) and is scored on its test trajectories:
 (``--cores DIR`` reuses another run's cores and Oh models, trained with the same settings).
 ``--budget T`` splits a fixed T frames between the M looks instead (T // M per look): the split
 of one transition budget between looks. ``--align``, ``--align-weight``, ``--translate-weight``,
-``--pose-weight`` and ``--start`` change the family pass (training.phase1's keys of those
-names), ``--look-film`` the core (model.look_film). Finished cells are kept in ``rows.json``
-under ``--out`` (models as safetensors checkpoints), so a rerun resumes. Writes
-``scaling.png`` (mean ± std over seeds) and ends with one JSON line. ``--seen N`` also scores N
-of the family's own drawn looks (group ``seen``): whether the core aligns the looks it trained
-on, which tells a failure to learn invariance from a failure to carry it to new looks.
+``--pose-weight``, ``--partner`` and ``--start`` change the family pass (training.phase1's keys
+of those names; ``--partner`` is family_partner), ``--look-film`` the core (model.look_film).
+Finished cells are kept in ``rows.json`` under ``--out`` (models as safetensors checkpoints), so
+a rerun resumes. Writes ``scaling.png`` (mean ± std over seeds) and ends with one JSON line.
+``--seen N`` also scores N of the family's own drawn looks (group ``seen``): whether the core
+aligns the looks it trained on, which tells a failure to learn invariance from a failure to
+carry it to new looks.
 ``--localise`` adds, per look and for the source, how far the pose of a test frame's nearest
 D_T frame (by latent; by pixels for reference) is from its own: whether the latent locates a
 new pose within one look at all.
@@ -91,6 +92,7 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
         if args.translate_weight is None
         else args.translate_weight,
         pose_weight=p.training.phase1.pose_weight if args.pose_weight is None else args.pose_weight,
+        family_partner=args.partner or p.training.phase1.family_partner,
     )
     training = dataclasses.replace(p.training, phase1=phase1)
     model = dataclasses.replace(
@@ -105,7 +107,7 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
 #: looks scored, what makes a row: cells are keyed by M and seed only, so an --out keeps one
 CORE_SETTINGS = (
     "protocol", "per_look", "budget", "images", "light", "start", "align", "align_weight",
-    "translate_weight", "look_film", "pose_weight",
+    "translate_weight", "look_film", "pose_weight", "partner",
 )  # fmt: skip
 ROW_SETTINGS = (*CORE_SETTINGS, "method", "unseen", "oh_full", "seen", "localise")
 
@@ -464,6 +466,12 @@ def main() -> None:
     ap.add_argument("--align-weight", type=float, default=None)
     ap.add_argument("--translate-weight", type=float, default=None)
     ap.add_argument("--pose-weight", type=float, default=None, help="phase1.pose_weight")
+    ap.add_argument(
+        "--partner",
+        choices=("any", "source"),
+        default=None,
+        help="training.phase1.family_partner: pair each look with any other or with the source",
+    )
     ap.add_argument(
         "--localise",
         action="store_true",

@@ -249,6 +249,14 @@ class Phase1Config:
         help="family cores: the alignment term: mse (their squared distance) or contrastive "
         "(InfoNCE: nearer than the batch's other poses, both ways)",
     )
+    family_partner: Literal["any", "source"] = field(
+        "any",
+        help="family cores: the second look of a pose pair: any other look of the family, or "
+        "always the source (look 0), whose latent is then the anchor: the alignment term pulls "
+        "the other look's latent onto it and not it onto the other, and the translation terms "
+        "decode the source's latent in every look, which is what the pose core's render asks "
+        "of a target's head",
+    )
 
 
 @dataclass(frozen=True)
@@ -637,6 +645,8 @@ class Protocol:
             d["model"].pop("look_film", None)
         if d["training"]["phase1"].get("pose_weight") == 0.0:  # off, the default: as before it
             d["training"]["phase1"].pop("pose_weight", None)
+        if d["training"]["phase1"].get("family_partner") == "any":  # the default: as before it
+            d["training"]["phase1"].pop("family_partner", None)
         for section, keys in (omit or {}).items():
             for key in keys:
                 d[section].pop(key, None)

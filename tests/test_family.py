@@ -39,7 +39,12 @@ from tem_continual.protocol import (
 )
 from tem_continual.runner import run_key
 from tem_continual.training.adapt import adapt
-from tem_continual.training.family import pose_features, start_family, train_family_phase1
+from tem_continual.training.family import (
+    family_loss_fn,
+    pose_features,
+    start_family,
+    train_family_phase1,
+)
 
 HERE = Path(__file__).parent
 TINY = HERE / "protocols" / "tiny_family.yaml"
@@ -203,6 +208,35 @@ def test_the_pose_term_trains_a_readout_and_needs_the_poses() -> None:
     assert zero.settings_hash("training") == replace(
         p, training=replace(p.training, phase1=replace(p.training.phase1, epochs=3))
     ).settings_hash("training")
+
+
+@pytest.mark.parametrize("partner", ["any", "source"])
+def test_the_family_partner_is_another_look_or_always_the_source(partner: str) -> None:
+    """The second frame of a pair (the partner's encoder input) is another look's frame of
+    the same pose; with family_partner source it is the source's (look 0) for every sample."""
+    p = load_protocol(TINY)
+    cfg = replace(p.training.phase1, family_partner=partner)
+    frames = torch.randint(0, 256, (4, 6, 32, 32, 3), dtype=torch.uint8)
+    model = TEM.build(SMALL, 3, 32)
+    seen: list[torch.Tensor] = []
+    first_conv = model.core.looks.template_encoder.net[0]
+    hook = first_conv.register_forward_pre_hook(lambda _, args: seen.append(args[0].detach()))
+    idx = torch.arange(6, 24)  # every pose of looks 1, 2 and 3
+    torch.manual_seed(0)
+    loss, terms = family_loss_fn(model, frames, cfg)(idx)
+    hook.remove()
+    assert torch.isfinite(loss) and "align" in terms and "translate_mse" in terms
+    x, x2 = seen  # f's first convolution: the sample's frames, then its partner's
+    assert torch.equal(x, to_float(frames.flatten(0, 1)[idx]))
+    for i, pose in enumerate((idx % 6).tolist()):
+        look = int(idx[i]) // 6
+        matches = [m for m in range(4) if torch.equal(x2[i], to_float(frames[m, pose][None])[0])]
+        if partner == "source":
+            assert matches == [0]
+        else:
+            assert len(matches) == 1 and matches[0] != look
+    on = p.with_changes(training=replace(p.training, phase1=cfg))
+    assert (on.settings_hash("training") == p.settings_hash("training")) == (partner == "any")
 
 
 def test_look_film_decoder_is_another_core() -> None:

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 MINIMAL = {"name": "t", "sequence": [{"name": "source"}]}
 
 
-@pytest.mark.parametrize("name", ["paper", "quick", "quick-markov"])
+@pytest.mark.parametrize("name", ["paper", "paper-pose", "quick", "quick-markov"])
 def test_shipped_protocols_load_with_the_four_named_environments(name: str) -> None:
     p = load_protocol(ROOT / "protocols" / f"{name}.yaml")
     assert [s.name for s in p.sequence] == ["source", "target1", "target2", "target3"]
@@ -72,6 +72,37 @@ def test_quick_is_quick_pose_with_the_fine_tuned_chain_as_oh_full() -> None:
         baseline=dataclasses.replace(pose.baseline, oh_full="finetuned"),
     )
     assert same == quick
+
+
+def test_paper_pose_is_paper_with_the_measured_pose_core_and_oh_on_the_same_data() -> None:
+    """So the run measures the recipe of docs/results.md section 9 (benchmarks/source_training.py
+    --dynamics pose --transitions 50000 --phase1-epochs 2 --phase2-epochs 16 --context 16) and
+    the paper's targets, Oh widths and fine-tuning; nothing else moves."""
+    paper = load_protocol(ROOT / "protocols" / "paper.yaml")
+    pose = load_protocol(ROOT / "protocols" / "paper-pose.yaml")
+    m, t, b = pose.model, pose.training, pose.baseline
+    assert (m.dynamics, m.pose_map, m.pose_hypotheses) == ("pose", 50_000, 1)
+    assert (pose.data.source_transitions, pose.data.transitions) == (50_000, 5000)
+    assert (t.phase1.epochs, t.phase2.epochs, pose.evaluation.context) == (2, 16, 16)
+    assert b.history == 4 and [s.epochs for s in b.curriculum] == [1, 1, 1]
+    assert [dataclasses.replace(s, epochs=0) for s in b.curriculum] == [
+        dataclasses.replace(s, epochs=0) for s in paper.baseline.curriculum
+    ]
+    same = dataclasses.replace(
+        pose,
+        name=paper.name,
+        source_file=paper.source_file,
+        data=dataclasses.replace(pose.data, source_transitions=None),
+        model=dataclasses.replace(m, dynamics="markov", pose_map=paper.model.pose_map),
+        training=dataclasses.replace(
+            t,
+            phase1=dataclasses.replace(t.phase1, epochs=paper.training.phase1.epochs),
+            phase2=dataclasses.replace(t.phase2, epochs=paper.training.phase2.epochs),
+        ),
+        baseline=dataclasses.replace(b, history=1, curriculum=paper.baseline.curriculum),
+        evaluation=dataclasses.replace(pose.evaluation, context=1),
+    )
+    assert same == paper
 
 
 def test_paper_protocol_has_the_papers_data_sizes() -> None:

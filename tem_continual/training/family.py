@@ -20,6 +20,12 @@ linear readout R, shared by every look and trained with the pass (not stored), t
 pose's features π(p) (x and y standardised over D_T, cos and sin of the angle) from each look's
 latent mean: unlike the alignment term its target is absolute, so pulling two looks together
 cannot be met by one latent for every frame.
+
+With ``family_partner: source`` the second look m' is always the source (look 0) and its latent
+is the anchor (no alignment gradient through μ_0): the source's latent space, the one the pose
+core's render r(p) and map live in, is what every look's encoder is pulled onto, and
+G_m(z_0) - x_m(p) trains every look's decoder on source latents, as a target's head is used.
+A source sample is then paired with itself (its terms are plain eq. 4).
 """
 
 from __future__ import annotations
@@ -111,6 +117,7 @@ def family_loss_fn(
     if (readout is None) != (poses is None):
         raise TemContinualError("family_loss_fn: the pose term needs both readout and poses")
     targets = poses.to(device) if poses is not None else None
+    anchored = cfg.family_partner == "source"
 
     def frames(look: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         return to_float(flat[look * n + pose].to(device))
@@ -118,9 +125,10 @@ def family_loss_fn(
     def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
         b = idx.shape[0]
         pose, look = idx % n, idx // n
-        # the partner: another look when there is one (a family of one is plain phase I)
+        # the partner: another look when there is one (a family of one is plain phase I);
+        # with family_partner "source", the source (look 0), the anchor of the pair
         shift = torch.randint(1, max(2, m_looks), (b,)) if m_looks > 1 else torch.zeros_like(look)
-        other = (look + shift) % m_looks
+        other = (look + shift) % m_looks if not anchored else torch.zeros_like(look)
         x, x2 = frames(look, pose), frames(other, pose)
         s = conditioner.look(frames(look, torch.randint(0, n, (b,))))
         s2 = conditioner.look(frames(other, torch.randint(0, n, (b,))))
@@ -143,10 +151,11 @@ def family_loss_fn(
             loss = loss + cfg.translate_weight * translate
             terms["translate_mse"] = translate.detach() / x[0].numel()
         if m_looks > 1 and cfg.align_weight > 0:
+            anchor = mean2.detach() if anchored else mean2
             if cfg.align == "contrastive":
-                align = contrastive_alignment(mean, mean2)
+                align = contrastive_alignment(mean, anchor)
             else:
-                align = (mean - mean2).pow(2).sum(dim=1).mean()
+                align = (mean - anchor).pow(2).sum(dim=1).mean()
             loss = loss + cfg.align_weight * align
             terms["align"] = align.detach()
         if readout is not None and targets is not None:
