@@ -16,6 +16,7 @@ one) and is scored on its test trajectories:
 - the price on the source: the family core's source error against M = 1's.
 
 ``--method`` makes each head with an adapt.method started from the zero-shot head instead
+(``--look-steps`` and ``--adapt-lr`` set its adapt.look_steps and adapt.lr)
 (``--cores DIR`` reuses another run's cores and Oh models, trained with the same settings).
 ``--budget T`` splits a fixed T frames between the M looks instead (T // M per look): the split
 of one transition budget between looks. ``--align``, ``--align-weight``, ``--translate-weight``,
@@ -98,9 +99,15 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
     model = dataclasses.replace(
         p.model, look_dim=p.model.look_dim or 32, look_film=args.look_film or p.model.look_film
     )
-    return dataclasses.replace(
-        p.for_seed(seed), family=fam, training=training, model=model, device=args.device
+    adapt = dataclasses.replace(
+        p.adapt,
+        look_steps=args.look_steps or p.adapt.look_steps,
+        lr=p.adapt.lr if args.adapt_lr is None else args.adapt_lr,
     )
+    return dataclasses.replace(
+        p.for_seed(seed), family=fam, training=training, model=model, adapt=adapt,
+        device=args.device,
+    )  # fmt: skip
 
 
 #: what makes a core (a --cores folder must share them) and, with the head's method and the
@@ -109,7 +116,9 @@ CORE_SETTINGS = (
     "protocol", "per_look", "budget", "images", "light", "start", "align", "align_weight",
     "translate_weight", "look_film", "pose_weight", "partner",
 )  # fmt: skip
-ROW_SETTINGS = (*CORE_SETTINGS, "method", "unseen", "oh_full", "seen", "localise")
+ROW_SETTINGS = (
+    *CORE_SETTINGS, "method", "unseen", "oh_full", "seen", "localise", "look_steps", "adapt_lr",
+)  # fmt: skip
 
 
 class Rows:
@@ -494,11 +503,13 @@ def main() -> None:
     )
     ap.add_argument(
         "--method",
-        choices=("zero-shot", "paper", "colour", "adversarial"),
+        choices=("zero-shot", "look-fit", "paper", "colour", "adversarial"),
         default="zero-shot",
         help="each look's head from its first observation: no gradient step, or this "
         "adapt.method started from that head",
     )
+    ap.add_argument("--look-steps", type=int, default=None, help="adapt.look_steps (look-fit)")
+    ap.add_argument("--adapt-lr", type=float, default=None, help="adapt.lr of --method")
     ap.add_argument("--cores", default=None, help="reuse the cores (and Oh models) of this --out")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="runs/family-scaling")

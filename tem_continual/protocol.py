@@ -392,13 +392,14 @@ class AdaptConfig:
 
     method: str = field(
         "auto",
-        choices=("auto", "paper", "colour", "adversarial", "dynamics", "zero-shot"),
+        choices=("auto", "paper", "colour", "adversarial", "dynamics", "zero-shot", "look-fit"),
         help="auto: the best method measured for the budget `transitions` (docs/results.md); "
         "paper: Algorithm 1 as published; colour: colour-map head, same loss; "
         "adversarial: the same loss plus CycleGAN's image discriminators; "
         "dynamics: a head taught by `transitions` target transitions; "
         "zero-shot: no training, the head a look-conditioned core makes from the target "
-        "observation(s) (model.look_dim > 0)",
+        "observation(s) (model.look_dim > 0); look-fit: that head with its look vector fitted "
+        "to the target observation(s) by look_steps gradient steps (only the look vector trains)",
     )
     init: Literal["clone", "random"] = field("clone", help="Θ_Y starts as a copy of Θ_X or random")
     target_observations: int = field(
@@ -437,6 +438,12 @@ class AdaptConfig:
     )
     latent_weight: float = field(
         1.0, min=0.0, help="dynamics: weight of the latent consistency term"
+    )
+    look_steps: int = field(
+        200,
+        min=1,
+        limit=1_000_000,
+        help="look-fit: Adam steps on the look vector (peak rate `lr`, one-cycle)",
     )
     adversarial_weight: float = field(
         100.0,
@@ -647,6 +654,8 @@ class Protocol:
             d["training"]["phase1"].pop("pose_weight", None)
         if d["training"]["phase1"].get("family_partner") == "any":  # the default: as before it
             d["training"]["phase1"].pop("family_partner", None)
+        if d["adapt"].get("look_steps") == 200:  # the default: every head as before it
+            d["adapt"].pop("look_steps", None)
         for section, keys in (omit or {}).items():
             for key in keys:
                 d[section].pop(key, None)
@@ -680,9 +689,10 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
                 f"{source}: sequence[{i}].family: only the source (the first entry) has a family"
             )
     family = raw.sequence[0].family
-    if raw.adapt.method == "zero-shot" and not raw.model.look_dim:
+    if raw.adapt.method in ("zero-shot", "look-fit") and not raw.model.look_dim:
         raise ProtocolError(
-            f"{source}: adapt.method: zero-shot needs a look-conditioned core (model.look_dim > 0)"
+            f"{source}: adapt.method: {raw.adapt.method} needs a look-conditioned core "
+            "(model.look_dim > 0)"
         )
     names = [e.name for e in raw.sequence]
     for i, n in enumerate(names):

@@ -176,6 +176,39 @@ def test_family_phase_one_trains_and_zero_shot_makes_a_head_without_training() -
         assert torch.equal(result.head.state_dict()[name], value)
 
 
+def test_look_fit_fits_only_the_look_vector_and_reconstructs_its_image_better() -> None:
+    """look-fit starts from the zero-shot head's look vector and moves only it: the core and
+    the conditioner are untouched, the head is still one the FiLM maps make (head_for of some
+    s), and the one target image comes back closer than through the zero-shot head."""
+    torch.manual_seed(0)
+    model = TEM.build(SMALL, 3, 32)
+    p = load_protocol(TINY)
+    frames = torch.randint(0, 256, (3, 24, 32, 32, 3), dtype=torch.uint8)
+    train_family_phase1(model, frames, p.training.phase1, seed=0, progress=False)
+    model.eval()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    cfg = replace(p.adapt, method="look-fit", look_steps=60, lr=0.05)
+    fit = adapt(model, frames[0], frames[1, :1], cfg, seed=0)
+    again = adapt(model, frames[0], frames[1, :1], cfg, seed=0)
+    assert fit.method == "look-fit" and fit.history.samples == 60
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in before.items())
+    for name, value in fit.head.state_dict().items():  # deterministic for a seed
+        assert torch.equal(again.head.state_dict()[name], value)
+    y = to_float(frames[1, :1])
+    zero = model.look_head(y)
+
+    def recon(head: torch.nn.Module) -> float:
+        with torch.no_grad():
+            return float((model.decode(model.encode(y, head), head) - y).pow(2).mean())
+
+    assert recon(fit.head) < recon(zero)
+    # a head the FiLM maps make: the template's weights scaled per output channel
+    w_fit = fit.head.decoder.net[0].weight
+    w_tmp = model.core.looks.template_decoder.net[0].weight
+    ratio = (w_fit / w_tmp)[w_tmp.abs() > 1e-6]
+    assert ratio.numel() > 0 and torch.isfinite(ratio).all()
+
+
 def test_pose_features_standardise_the_position_and_wrap_the_angle() -> None:
     poses = torch.tensor([[0.0, 10.0, 0.0], [2.0, 30.0, 90.0], [4.0, 50.0, 360.0]])
     f = pose_features(poses)

@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from tem_continual.errors import TemContinualError
-from tem_continual.models.abstractor import reconstruction_error
+from tem_continual.models.abstractor import kl_to_standard_normal, reconstruction_error
 from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM, Head
 from tem_continual.protocol import AdaptConfig
@@ -393,12 +393,73 @@ def adapt_zero_shot(
     return Adaptation(head, History(desc), "zero-shot", len(y_frames), 0)
 
 
+def adapt_look_fit(
+    model: TEM,
+    source_observations: Any,
+    target_observations: Any,
+    cfg: AdaptConfig,
+    *,
+    kl_weight: float = 1.0,
+    free_nats: float = 0.0,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "adapt (look fit)",
+    target_transitions: Any = None,
+) -> Adaptation:
+    """The zero-shot head with its look vector fitted to the target observations: s starts at
+    their mean E(y) and ``look_steps`` Adam steps minimise eq. 9 (L_abs of y through the head
+    of s); only the L numbers of s train, the core and the look conditioner stay frozen.
+
+    Why: E is an amortised guess learnt from the family's M looks, and a new look's guess can
+    be off where a search over s is not; yet every s gives a head the family's FiLM maps can
+    make, so one image cannot re-draw the head as a free one would (``paper`` over-fits)."""
+    looks = model.core.looks
+    if looks is None:
+        raise TemContinualError(
+            "adapt.method: look-fit needs a look-conditioned core (model.look_dim > 0)"
+        )
+    y_frames = _target_frames(target_observations, model)
+    y = to_float(y_frames)
+    with torch.no_grad():
+        s = nn.Parameter(looks.look(y).mean(dim=0).clone())
+    n = len(y)
+
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
+        batch = y[idx % n]
+        code = s.expand(len(batch), -1)
+        mean, logvar = model.core.encoder(looks.encode(batch, code))
+        z = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
+        rec = reconstruction_error(looks.decode(model.core.decoder(z), code), batch)
+        kl = kl_to_standard_normal(mean, logvar).clamp(min=free_nats)
+        loss = (rec + kl_weight * kl).mean()
+        return loss, {"recon_mse": rec.detach().mean() / batch[0].numel()}
+
+    # one pass of look_steps samples (each the target observations again), one step each
+    history = train(
+        loss_fn,
+        [s],
+        cfg.look_steps,
+        epochs=1,
+        batch_size=1,
+        lr=cfg.lr,
+        schedule="onecycle",
+        seed=seed,
+        model=model,
+        desc=desc,
+        progress=progress,
+    )
+    head = looks.head_for(s.detach(), Head(model.arch).to(y.device))
+    head.eval()
+    return Adaptation(head, history, "look-fit", len(y_frames), 0)
+
+
 METHODS = {
     "paper": adapt_paper,
     "colour": adapt_colour,
     "adversarial": adapt_adversarial,
     "dynamics": adapt_dynamics,
     "zero-shot": adapt_zero_shot,
+    "look-fit": adapt_look_fit,
 }
 
 
