@@ -15,9 +15,9 @@ one) and is scored on its test trajectories:
 - latent alignment (0 = perfect, 1 = chance) and pose retrieval over pose-paired test frames;
 - the price on the source: the family core's source error against M = 1's.
 
-``--method`` makes each head with an adapt.method started from the zero-shot head instead
-(``--look-steps`` and ``--adapt-lr`` set its adapt.look_steps and adapt.lr)
-(``--cores DIR`` reuses another run's cores and Oh models, trained with the same settings).
+``--method`` makes each head with an adapt.method started from the zero-shot head instead;
+``--look-steps`` and ``--adapt-lr`` set its adapt.look_steps and adapt.lr, and ``--cores DIR``
+reuses another run's cores and Oh models, trained with the same settings.
 ``--budget T`` splits a fixed T frames between the M looks instead (T // M per look): the split
 of one transition budget between looks. ``--align``, ``--align-weight``, ``--translate-weight``,
 ``--pose-weight``, ``--partner`` and ``--start`` change the family pass (training.phase1's keys

@@ -25,7 +25,8 @@ With ``family_partner: source`` the second look m' is always the source (look 0)
 is the anchor (no alignment gradient through μ_0): the source's latent space, the one the pose
 core's render r(p) and map live in, is what every look's encoder is pulled onto, and
 G_m(z_0) - x_m(p) trains every look's decoder on source latents, as a target's head is used.
-A source sample is then paired with itself (its terms are plain eq. 4).
+A source sample is then paired with the source: its cross-look terms compare two encodings of
+one frame (with look vectors from two frames of the source).
 """
 
 from __future__ import annotations
