@@ -21,7 +21,8 @@ reuses another run's cores and Oh models, trained with the same settings.
 ``--budget T`` splits a fixed T frames between the M looks instead (T // M per look): the split
 of one transition budget between looks. ``--align``, ``--align-weight``, ``--translate-weight``,
 ``--pose-weight``, ``--partner`` and ``--start`` change the family pass (training.phase1's keys
-of those names; ``--partner`` is family_partner), ``--look-film`` the core (model.look_film).
+of those names; ``--partner`` is family_partner), ``--look-film`` and ``--head-input`` the core
+(model.look_film, model.head_input).
 Finished cells are kept in ``rows.json`` under ``--out`` (models as safetensors checkpoints), so
 a rerun resumes. Writes ``scaling.png`` (mean ± std over seeds) and ends with one JSON line.
 ``--seen N`` also scores N of the family's own drawn looks (group ``seen``): whether the core
@@ -97,7 +98,10 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
     )
     training = dataclasses.replace(p.training, phase1=phase1)
     model = dataclasses.replace(
-        p.model, look_dim=p.model.look_dim or 32, look_film=args.look_film or p.model.look_film
+        p.model,
+        look_dim=p.model.look_dim or 32,
+        look_film=args.look_film or p.model.look_film,
+        head_input=args.head_input or p.model.head_input,
     )
     adapt = dataclasses.replace(
         p.adapt,
@@ -114,7 +118,7 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
 #: looks scored, what makes a row: cells are keyed by M and seed only, so an --out keeps one
 CORE_SETTINGS = (
     "protocol", "per_look", "budget", "images", "light", "start", "align", "align_weight",
-    "translate_weight", "look_film", "pose_weight", "partner",
+    "translate_weight", "look_film", "pose_weight", "partner", "head_input",
 )  # fmt: skip
 ROW_SETTINGS = (
     *CORE_SETTINGS, "method", "unseen", "oh_full", "seen", "localise", "look_steps", "adapt_lr",
@@ -500,6 +504,12 @@ def main() -> None:
         choices=("head", "decoder"),
         default=None,
         help="model.look_film: which head convolutions the look conditions",
+    )
+    ap.add_argument(
+        "--head-input",
+        choices=("raw", "standardised"),
+        default=None,
+        help="model.head_input: what every head's encoder sees of a frame",
     )
     ap.add_argument(
         "--method",

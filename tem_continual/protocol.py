@@ -195,6 +195,12 @@ class ModelConfig:
         "and shifts: head (f and g: each look its own encoder) or decoder (g only: one encoder "
         "f for every look, so a pose's latent can only differ between looks through f_S)",
     )
+    head_input: Literal["raw", "standardised"] = field(
+        "raw",
+        help="what every head's encoder f_X sees: raw (the frame, the paper's) or standardised "
+        "(each frame's channels shifted to mean 0 and scaled to spread 1 first, taking out a "
+        "look's tint and light; the decoder g_X puts them back)",
+    )
 
 
 #: ModelConfig keys only a pose core reads (left out of other cores' settings hashes)
@@ -650,6 +656,8 @@ class Protocol:
             d["data"].pop("source_transitions", None)
         if d["model"].get("look_film") == "head":  # the default: every core as before it
             d["model"].pop("look_film", None)
+        if d["model"].get("head_input") == "raw":  # the default: every core as before it
+            d["model"].pop("head_input", None)
         if d["training"]["phase1"].get("pose_weight") == 0.0:  # off, the default: as before it
             d["training"]["phase1"].pop("pose_weight", None)
         if d["training"]["phase1"].get("family_partner") == "any":  # the default: as before it

@@ -137,10 +137,12 @@ def test_non_finite_predictions_are_refused_not_scored_as_black_frames() -> None
         model.predict(_frames(1, 2)[0], [0, 1])
 
 
-def test_colour_head_folds_into_a_plain_head_that_predicts_the_same() -> None:
+@pytest.mark.parametrize("head_input", ["raw", "standardised"])
+def test_colour_head_folds_into_a_plain_head_that_predicts_the_same(head_input: str) -> None:
     from tem_continual.training.heads import ColourMappedHead
 
-    model = _model()
+    torch.manual_seed(0)
+    model = TEM.build(dataclasses.replace(TINY, head_input=head_input), 3, 32)
     mapped = ColourMappedHead(model.head)
     with torch.no_grad():
         mapped.c_in.copy_(torch.tensor([[0.9, 0.1, 0.0], [0.0, 1.1, 0.2], [0.3, 0.0, 0.7]]))

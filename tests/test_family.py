@@ -128,10 +128,14 @@ def test_replayed_transitions_follow_the_source_poses_in_another_look() -> None:
         replay(look, [], torch.zeros((0, 3), dtype=torch.int64))
 
 
-@pytest.mark.parametrize("film", ["head", "decoder"])
-def test_a_look_head_is_a_plain_head_equal_to_the_conditioned_one(film: str) -> None:
+@pytest.mark.parametrize(
+    ("film", "head_input"), [("head", "raw"), ("decoder", "raw"), ("head", "standardised")]
+)
+def test_a_look_head_is_a_plain_head_equal_to_the_conditioned_one(
+    film: str, head_input: str
+) -> None:
     torch.manual_seed(0)
-    model = TEM.build(replace(SMALL, look_film=film), 3, 32)
+    model = TEM.build(replace(SMALL, look_film=film, head_input=head_input), 3, 32)
     looks = model.core.looks
     assert looks is not None
     torch.nn.init.normal_(looks.film.weight, std=0.5)
@@ -281,6 +285,27 @@ def test_look_film_decoder_is_another_core() -> None:
     head, dec = TEM.build(p.model, 3, 32).core.looks, TEM.build(decoder.model, 3, 32).core.looks
     assert head is not None and dec is not None
     assert dec.film.out_features < head.film.out_features
+
+
+def test_a_standardised_head_input_sees_one_frame_in_any_tint_and_light_alike() -> None:
+    """head_input: standardised takes a per-channel shift and scale of the frame out before
+    f_X (what a look's tint and light do), so such a frame gives the same features; raw does
+    not. It is another core (the default decides no hash) with the same parameter shapes."""
+    torch.manual_seed(0)
+    o = torch.rand(2, 3, 32, 32) * 0.5 + 0.2
+    tinted = o * torch.tensor([0.6, 0.9, 1.3])[None, :, None, None] + 0.1
+    raw = TEM.build(SMALL, 3, 32)
+    std = TEM.build(replace(SMALL, head_input="standardised"), 3, 32)
+    std.load_state_dict(raw.state_dict())
+    assert not torch.allclose(raw.head.encoder(o), raw.head.encoder(tinted), atol=1e-3)
+    # equal up to the floor added to each channel's spread
+    assert torch.allclose(std.head.encoder(o), std.head.encoder(tinted), atol=0.05)
+    flat = torch.full((1, 3, 32, 32), 0.4)
+    assert torch.isfinite(std.head.encoder(flat)).all()
+    p = load_protocol(TINY)
+    standardised = p.with_changes(model=replace(p.model, head_input="standardised"))
+    assert standardised.settings_hash("model") != p.settings_hash("model")
+    assert p.with_changes(model=replace(p.model)).settings_hash("model") == p.settings_hash("model")
 
 
 def test_zero_shot_needs_a_look_conditioned_core() -> None:

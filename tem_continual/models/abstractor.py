@@ -19,23 +19,49 @@ def _act() -> nn.Module:
     return nn.SiLU()
 
 
+#: what f_X sees of a frame (model.head_input)
+HEAD_INPUTS = ("raw", "standardised")
+
+#: floor added to a channel's spread before dividing by it, so a flat channel stays finite
+STANDARDISE_FLOOR = 0.05
+
+
+def standardise(o: torch.Tensor) -> torch.Tensor:
+    """Each frame's channels shifted to mean 0 and scaled to spread 1 over its pixels.
+
+    What a look changes most in a whole frame, its tint and its light, is a per-channel shift
+    and scale; taking them out before f_X leaves it the frame's layout and texture, which is
+    what two looks of one pose share (``model.head_input: standardised``)."""
+    mean = o.mean(dim=(2, 3), keepdim=True)
+    std = o.std(dim=(2, 3), keepdim=True)
+    return (o - mean) / (std + STANDARDISE_FLOOR)
+
+
 class IndividualEncoder(nn.Module):
     """f_X: pixels (3, S, S) -> individual features h (C_h, S/2, S/2).
 
     A 4x4 stride-2 convolution then a 3x3 one, both producing S/2 x S/2 maps: no layer works
     at full resolution, where a 3-channel convolution is memory-bound on a CPU (this layout
     trains phase I ~1.8x faster than a full-resolution first layer, at the same widths).
+    ``head_input="standardised"`` standardises each frame first (:func:`standardise`).
     """
 
-    def __init__(self, head_channels: int) -> None:
+    def __init__(self, head_channels: int, head_input: str = "raw") -> None:
         super().__init__()
+        if head_input not in HEAD_INPUTS:
+            raise ValueError(f"IndividualEncoder: head_input must be one of {HEAD_INPUTS}")
         c = head_channels
+        self.standardised = head_input == "standardised"
         self.net = nn.Sequential(
             nn.Conv2d(3, c, 4, stride=2, padding=1), _act(), nn.Conv2d(c, c, 3, padding=1), _act()
         )
 
+    def prepare(self, o: torch.Tensor) -> torch.Tensor:
+        """The frame as the first convolution sees it."""
+        return standardise(o) if self.standardised else o
+
     def forward(self, o: torch.Tensor) -> torch.Tensor:
-        return self.net(o)
+        return self.net(self.prepare(o))
 
 
 class IndividualDecoder(nn.Module):

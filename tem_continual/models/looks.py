@@ -67,14 +67,16 @@ def _film(x: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor) -> torch.Ten
 class LookConditioner(nn.Module):
     """E, the template head and the FiLM maps; ``head_for(s)`` gives the plain head of look s."""
 
-    def __init__(self, head_channels: int, look_dim: int, film: str = "head") -> None:
+    def __init__(
+        self, head_channels: int, look_dim: int, film: str = "head", head_input: str = "raw"
+    ) -> None:
         super().__init__()
         if film not in FILMS:
             raise ValueError(f"LookConditioner: film must be one of {FILMS}, got {film!r}")
         c = head_channels
         self.look_dim = look_dim
         self.look_encoder = LookEncoder(look_dim)
-        self.template_encoder = IndividualEncoder(c)
+        self.template_encoder = IndividualEncoder(c, head_input)
         self.template_decoder = IndividualDecoder(c)
         # output widths of f's two convs, g's conv and g's transposed conv; 0: not conditioned
         self.widths = (c, c, c, 3) if film == "head" else (0, 0, c, 3)
@@ -83,7 +85,7 @@ class LookConditioner(nn.Module):
         nn.init.zeros_(self.film.bias)
 
     def look(self, o: torch.Tensor) -> torch.Tensor:
-        """Look vectors of frames (B, 3, S, S) in [0, 1]."""
+        """Look vectors of frames (B, 3, S, S) in [0, 1] (raw: the look is in their colours)."""
         return self.look_encoder(o)
 
     def _params(self, s: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -99,7 +101,7 @@ class LookConditioner(nn.Module):
         """f for each sample's own look: o (B, 3, S, S), s (B, L) -> features h."""
         (g0, b0), (g1, b1), _, _ = self._params(s)
         net = self.template_encoder.net
-        x = F.silu(_film(net[0](o), g0, b0))
+        x = F.silu(_film(net[0](self.template_encoder.prepare(o)), g0, b0))
         return F.silu(_film(net[2](x), g1, b1))
 
     def decode(self, h: torch.Tensor, s: torch.Tensor) -> torch.Tensor:

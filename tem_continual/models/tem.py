@@ -79,7 +79,7 @@ class Head(nn.Module):
 
     def __init__(self, arch: TEMArchitecture) -> None:
         super().__init__()
-        self.encoder = IndividualEncoder(arch.model.head_channels)
+        self.encoder = IndividualEncoder(arch.model.head_channels, arch.model.head_input)
         self.decoder = IndividualDecoder(arch.model.head_channels)
 
 
@@ -110,7 +110,9 @@ class Core(nn.Module):
         )
         # A family core (model.look_dim > 0) also makes a look's head from one of its frames.
         self.looks = (
-            LookConditioner(m.head_channels, m.look_dim, m.look_film) if m.look_dim else None
+            LookConditioner(m.head_channels, m.look_dim, m.look_film, m.head_input)
+            if m.look_dim
+            else None
         )
 
 

@@ -36,6 +36,9 @@ class _MappedEncoder(nn.Module):
 
     def forward(self, o: torch.Tensor) -> torch.Tensor:
         first = self.base.net[0]
+        # the map acts on the frame as the first convolution sees it (a standardised frame
+        # under model.head_input: standardised), so it folds into that convolution exactly
+        o = self.base.prepare(o)
         x = F.conv2d(o, self.first_weight(), first.bias, first.stride, first.padding)
         for layer in list(self.base.net)[1:]:
             x = layer(x)
