@@ -290,7 +290,8 @@ def test_look_film_decoder_is_another_core() -> None:
 def test_a_standardised_head_input_sees_one_frame_in_any_tint_and_light_alike() -> None:
     """head_input: standardised takes a per-channel shift and scale of the frame out before
     f_X (what a look's tint and light do), so such a frame gives the same features; raw does
-    not. It is another core (the default decides no hash) with the same parameter shapes."""
+    not. It is another core with the same parameter shapes (that the default decides no hash is
+    what tests/test_runner.py's pinned run key checks)."""
     torch.manual_seed(0)
     o = torch.rand(2, 3, 32, 32) * 0.5 + 0.2
     tinted = o * torch.tensor([0.6, 0.9, 1.3])[None, :, None, None] + 0.1
@@ -305,7 +306,6 @@ def test_a_standardised_head_input_sees_one_frame_in_any_tint_and_light_alike() 
     p = load_protocol(TINY)
     standardised = p.with_changes(model=replace(p.model, head_input="standardised"))
     assert standardised.settings_hash("model") != p.settings_hash("model")
-    assert p.with_changes(model=replace(p.model)).settings_hash("model") == p.settings_hash("model")
 
 
 def test_zero_shot_needs_a_look_conditioned_core() -> None:
