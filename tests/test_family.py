@@ -483,14 +483,7 @@ def test_the_scaling_benchmark_ends_with_its_figures(tmp_path: Path) -> None:
 def test_localisation_finds_a_frame_of_the_map_exactly_and_chance_does_not() -> None:
     """benchmarks/family.py --localise: a test frame that is a D_T frame is matched to itself
     by latent and by pixels (error 0); a random D_T frame is not."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(
-        "family_bench", HERE.parent / "benchmarks" / "family.py"
-    )
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = _bench("family")
     g = torch.Generator().manual_seed(0)
     obs = torch.randint(0, 256, (12, 32, 32, 3), dtype=torch.uint8, generator=g)
     poses = torch.rand(12, 3, generator=g, dtype=torch.float64) * torch.tensor(
@@ -503,6 +496,52 @@ def test_localisation_finds_a_frame_of_the_map_exactly_and_chance_does_not() -> 
     assert loc["latent_position"] == 0.0 and loc["latent_angle"] == 0.0
     assert loc["pixels_position"] == 0.0 and loc["pixels_angle"] == 0.0
     assert loc["chance_position"] > 0.0
+
+
+def _bench(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, HERE.parent / "benchmarks" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cross_look_matches_a_map_frame_to_itself_by_every_matcher_and_chance_does_not() -> None:
+    """benchmarks/cross_look.py: frames that are map frames, in the same look, are matched to
+    themselves by latent and by every fixed feature (error 0, all found); a random match is not;
+    an unknown feature is a clear error."""
+    bench = _bench("cross_look")
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randint(0, 256, (12, 32, 32, 3), dtype=torch.uint8, generator=g)
+    poses = torch.rand(12, 3, generator=g, dtype=torch.float64) * torch.tensor(
+        [500.0, 500.0, 360.0]
+    )
+    torch.manual_seed(0)
+    model = TEM.build(SMALL, 3, 32).eval()
+    rows = bench.localise(model, model, obs, poses, obs, poses)
+    for name in ("latent", *bench.FEATURES):
+        assert rows[name] == {"position": 0.0, "angle": 0.0, "found": 1.0}, name
+    assert rows["chance"]["found"] < 1.0 and rows["chance"]["position"] > 0.0
+    with pytest.raises(ValueError, match="unknown kind 'sift'"):
+        bench.image_features(obs, "sift")
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.text(max_size=12), max_size=3))
+def test_cross_look_version_options_parse_or_raise_the_projects_error(items: list[str]) -> None:
+    """benchmarks/cross_look.py --version ENV=V: any text parses to {env: V >= 1} or raises
+    TemContinualError naming the option."""
+    bench = _bench("cross_look")
+    try:
+        got = bench.parse_versions(items)
+    except TemContinualError as exc:
+        assert "--version" in str(exc) and "ENV=V" in str(exc)
+    else:
+        assert all(isinstance(v, int) and v >= 1 for v in got.values())
+        assert set(got) <= {i.partition("=")[0] for i in items}
+    assert bench.parse_versions(["target1=2", "source=1"]) == {"target1": 2, "source": 1}
 
 
 def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tmp_path) -> None:

@@ -208,6 +208,29 @@ def test_a_pose_core_runs_algorithm_2_with_context_and_forgets_nothing(tmp_path:
     two = [*cmd[:3], str(out), *cmd[3:]]  # a train folder and a store: which one is meant?
     both = subprocess.run(two, capture_output=True, text=True, timeout=300, cwd=root)
     assert both.returncode == 2 and "not both" in both.stderr
+    # cross-look localisation on the same store: the source as its own control, then target1
+    cross = [sys.executable, str(root / "benchmarks" / "cross_look.py"), str(f)]
+    done = subprocess.run(
+        [*cross, "--store", str(store), "--map", "32"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=root,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    line = json.loads(done.stdout.strip().splitlines()[-1])
+    assert list(line["rows"]) == ["source", "target1"] and line["map"] == 32
+    matchers = {"latent", "pixels", "grey", "edges", "chance", "own look"}
+    assert set(line["rows"]["target1"]) == matchers
+    assert line["heads"]["target1"]["version"] == 1
+    missing = subprocess.run(
+        [*cross, "--store", str(tmp_path / "none")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=root,
+    )
+    assert missing.returncode != 0 and "error:" in missing.stderr
 
 
 def test_several_seeds_give_a_report_per_seed_and_their_mean_and_std(
