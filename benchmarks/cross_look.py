@@ -24,7 +24,9 @@ the look is the same. Ends with one JSON line.
 
     python benchmarks/cross_look.py PROTOCOL --store STORE [--envs target1,target2] [--map 5000]
 
-``STORE`` is a `tem-continual run` store holding a head for the source and for each env.
+``STORE`` is a `tem-continual run` store holding a head for the source and for each env. On a
+family core, ``--envs`` may name the family's own looks (``source.look01``: the looks the core
+trained on), whose own D_T is the source's replayed in them.
 """
 
 from __future__ import annotations
@@ -159,7 +161,8 @@ def main() -> None:
             frames = torch.as_tensor(test.frames)[:, 1:].flatten(0, 1)
             poses = torch.as_tensor(test.poses, dtype=torch.float64)[:, 1:].flatten(0, 1)
             rows[env] = localise(source, target, frames, poses, map_obs, map_poses)
-            own = family.transitions(env)
+            seen = env in family.look_names  # a family look: its D_T is the replayed one
+            own = family.look_transitions(env) if seen else family.transitions(env)
             own_obs = torch.as_tensor(own.obs)[:count]
             own_poses = torch.as_tensor(own.poses, dtype=torch.float64)[:count]
             near = torch.cdist(encode(target, frames), encode(target, own_obs)).argmin(1)
