@@ -250,10 +250,11 @@ class Phase1Config:
         "look: a target that is the same in every look of a pose and that a collapsed latent "
         "cannot meet (0: off)",
     )
-    align: Literal["mse", "contrastive"] = field(
+    align: Literal["mse", "contrastive", "cosine"] = field(
         "mse",
-        help="family cores: the alignment term: mse (their squared distance) or contrastive "
-        "(InfoNCE: nearer than the batch's other poses, both ways)",
+        help="family cores: the alignment term: mse (their squared distance), contrastive "
+        "(InfoNCE: nearer than the batch's other poses, both ways) or cosine (InfoNCE on the "
+        "cosine similarity at temperature 0.1: scale-free, so shrinking the latent cannot meet it)",
     )
     family_partner: Literal["any", "source"] = field(
         "any",

@@ -40,6 +40,8 @@ from tem_continual.protocol import (
 from tem_continual.runner import run_key
 from tem_continual.training.adapt import adapt
 from tem_continual.training.family import (
+    contrastive_alignment,
+    cosine_alignment,
     family_loss_fn,
     pose_features,
     start_family,
@@ -274,6 +276,30 @@ def test_the_family_partner_is_another_look_or_always_the_source(partner: str) -
             assert len(matches) == 1 and matches[0] != look
     on = p.with_changes(training=replace(p.training, phase1=cfg))
     assert (on.settings_hash("training") == p.settings_hash("training")) == (partner == "any")
+
+
+def test_cosine_alignment_is_scale_free_and_prefers_the_pose_pairs() -> None:
+    """align: cosine (InfoNCE on cosine similarities): shrinking every latent leaves it where
+    it was, which the squared-distance InfoNCE does not (the KL's pull to 0 flattens it), and
+    pairs of one pose score lower than the same latents paired with other poses."""
+    torch.manual_seed(0)
+    mean = torch.randn(16, 8)
+    mean2 = mean + 0.1 * torch.randn(16, 8)
+    shuffled = mean2[torch.randperm(16)]
+    for scale in (1.0, 0.01):
+        assert cosine_alignment(scale * mean, scale * mean2) < cosine_alignment(mean, shuffled)
+    assert torch.allclose(
+        cosine_alignment(0.01 * mean, 0.01 * mean2), cosine_alignment(mean, mean2)
+    )
+    flat = contrastive_alignment(0.01 * mean, 0.01 * mean2)
+    assert abs(float(flat) - float(torch.log(torch.tensor(16.0)))) < 1e-3  # near uniform
+    p = load_protocol(TINY)
+    cfg = replace(p.training.phase1, align="cosine")
+    frames = torch.randint(0, 256, (3, 6, 32, 32, 3), dtype=torch.uint8)
+    loss, terms = family_loss_fn(TEM.build(SMALL, 3, 32), frames, cfg)(torch.arange(18))
+    assert torch.isfinite(loss) and "align" in terms
+    on = p.with_changes(training=replace(p.training, phase1=cfg))
+    assert on.settings_hash("training") != p.settings_hash("training")
 
 
 def test_look_film_decoder_is_another_core() -> None:
@@ -542,6 +568,40 @@ def test_cross_look_version_options_parse_or_raise_the_projects_error(items: lis
         assert all(isinstance(v, int) and v >= 1 for v in got.values())
         assert set(got) <= {i.partition("=")[0] for i in items}
     assert bench.parse_versions(["target1=2", "source=1"]) == {"target1": 2, "source": 1}
+
+
+def test_align_probe_scores_identical_looks_as_aligned_and_trains_a_stored_core(tmp_path) -> None:
+    """benchmarks/align_probe.py: looks that are one look are retrieved exactly (alignment 0);
+    on a stored family core of tiny_family.yaml (real ViZDoom frames) it trains the alignment
+    term alone and ends with its JSON line, before and after, on training and held-out poses."""
+    import subprocess
+    import sys
+
+    from tem_continual.models import checkpoint
+
+    bench = _bench("align_probe")
+    torch.manual_seed(0)
+    model = TEM.build(SMALL, 3, 32)
+    frames = torch.randint(0, 256, (1, 10, 32, 32, 3), dtype=torch.uint8).expand(3, -1, -1, -1, -1)
+    same = bench.pose_pairing(model, frames, slice(0, 10))
+    assert same["retrieval"] == 1.0 and same["alignment_to_chance"] == 0.0
+    p = load_protocol(TINY)
+    core = tmp_path / "core.safetensors"
+    checkpoint.save(TEM.build(p.model, 3, p.data.frame_size), core)
+    cmd = [sys.executable, str(HERE.parent / "benchmarks" / "align_probe.py"), str(TINY), str(core)]
+    done = subprocess.run(
+        [*cmd, "--steps", "4", "--every", "2", "--held", "8", "--batch", "8"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=HERE.parent,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    line = json.loads(done.stdout.strip().splitlines()[-1])
+    assert line["benchmark"] == "align_probe" and len(line["curve"]) == 2
+    assert set(line["after"]) == {"train", "held"} and line["poses"] == 32
+    bad = subprocess.run([*cmd, "--held", "40"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "--held" in bad.stderr
 
 
 def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tmp_path) -> None:

@@ -9,7 +9,7 @@ look will give at test time; drawing q != p always would change every published 
     s_m = E(x_m(q)),  z_m ~ F_m(x_m(p)),  z_m' ~ F_m'(x_m'(p))
     L = Σ_{m, m'} [ ||G_m(z_m) - x_m(p)||² + w_KL KL_m ]                       (eq. 4, per look)
         + w_T [ ||G_m'(z_m) - x_m'(p)||² + ||G_m(z_m') - x_m(p)||² ] / 2       (translation)
-        + w_A ||μ_m - μ_m'||²   (or w_A InfoNCE(μ_m, μ_m'), ``align: contrastive``)  (alignment)
+        + w_A ||μ_m - μ_m'||²   (or w_A InfoNCE(μ_m, μ_m'), ``align: contrastive | cosine``)
         + w_P [ ||R μ_m - π(p)||² + ||R μ_m' - π(p)||² ] / 2                         (pose)
 
 The translation term asks the shared latent to hold what two looks of one pose share (the
@@ -44,6 +44,7 @@ from tem_continual.training.loop import History, LossFn, Terms, train
 
 __all__ = [
     "contrastive_alignment",
+    "cosine_alignment",
     "family_loss_fn",
     "family_parameters",
     "pose_features",
@@ -86,6 +87,20 @@ def contrastive_alignment(mean: torch.Tensor, mean2: torch.Tensor) -> torch.Tens
     every frame (measured: weight 30 collapses z); the other poses push it apart."""
     d = mean.shape[1]
     logits = -torch.cdist(mean, mean2).pow(2) / d
+    target = torch.arange(len(mean), device=mean.device)
+    return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
+
+
+COSINE_TEMPERATURE = 0.1
+
+
+def cosine_alignment(mean: torch.Tensor, mean2: torch.Tensor) -> torch.Tensor:
+    """InfoNCE on cosine similarities at temperature 0.1 (SimCLR's form). The squared-distance
+    form above divides by the latent size, so with latent means of spread ~0.1 its logits span
+    a few hundredths and its softmax is near uniform; the cosine's span [-10, 10] whatever the
+    latent's scale, so neither the KL's pull towards 0 nor a collapse can meet it."""
+    a, b = F.normalize(mean, dim=1), F.normalize(mean2, dim=1)
+    logits = a @ b.T / COSINE_TEMPERATURE
     target = torch.arange(len(mean), device=mean.device)
     return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
 
@@ -155,6 +170,8 @@ def family_loss_fn(
             anchor = mean2.detach() if anchored else mean2
             if cfg.align == "contrastive":
                 align = contrastive_alignment(mean, anchor)
+            elif cfg.align == "cosine":
+                align = cosine_alignment(mean, anchor)
             else:
                 align = (mean - anchor).pow(2).sum(dim=1).mean()
             loss = loss + cfg.align_weight * align

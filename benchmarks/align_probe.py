@@ -1,0 +1,144 @@
+"""Can a family core's encoder learn to align its looks at all? The alignment objective alone.
+
+The family pass mixes the alignment term with every look's reconstruction, and its cores leave
+the looks at chance alignment even on the poses they trained on (docs/results.md section 12).
+This probe separates "cannot be learnt" from "is not learnt in that mix": it takes a stored
+family core and trains only its look conditioner and shared encoder f_S on the cosine InfoNCE
+between two looks of one pose (``align: cosine``'s term), on the first poses of the family's
+pose-paired frames, and holds the last ``--held`` poses out. It prints the loss as it goes and,
+before and after, the retrieval of the pose-paired frame (each look's frame of a pose against
+the source's frames of every pose of the split, by Euclidean latent distance as the pose core
+localises) and the alignment over chance, on the training poses and on the held-out ones.
+
+    python benchmarks/align_probe.py protocols/quick-family.yaml CORE.safetensors \\
+        [--steps 2000] [--lr 3e-4] [--batch 32] [--held 100] [--every 200]
+
+``CORE`` is a family core saved by `benchmarks/family.py` (its ``cores/`` folder) for that
+protocol's family. Ends with one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+
+from tem_continual.device import matmul_gflops
+from tem_continual.errors import TemContinualError
+from tem_continual.family import EnvironmentFamily
+from tem_continual.models import TEM, checkpoint
+from tem_continual.models.base import to_float
+from tem_continual.protocol import load_protocol
+from tem_continual.training.family import cosine_alignment, family_parameters
+
+
+@torch.no_grad()
+def pose_pairing(model: TEM, looks: torch.Tensor, poses: slice) -> dict[str, float]:
+    """Retrieval and alignment / chance of looks 1..M-1 against look 0 (the source) over the
+    frames ``looks[:, poses]``, each look's head from its first frame of the split."""
+    model.eval()
+    z = []
+    for m in range(looks.shape[0]):
+        frames = to_float(looks[m, poses])
+        z.append(model.encode(frames, model.look_head(frames[:1])))
+    n = len(z[0])
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(0))
+    retrieval, ratio = [], []
+    for zm in z[1:]:
+        retrieval.append(
+            float((torch.cdist(zm, z[0]).argmin(1) == torch.arange(n)).double().mean())
+        )
+        pair = (zm - z[0]).pow(2).sum(1).mean()
+        ratio.append(float(pair / (zm - z[0][perm]).pow(2).sum(1).mean().clamp_min(1e-12)))
+    return {
+        "retrieval": round(sum(retrieval) / len(retrieval), 4),
+        "retrieval_chance": round(1 / n, 4),
+        "alignment_to_chance": round(sum(ratio) / len(ratio), 3),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("protocol")
+    ap.add_argument("core", help="a family core saved by benchmarks/family.py")
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--held", type=int, default=100, help="last poses held out of training")
+    ap.add_argument("--every", type=int, default=200, help="print the loss every N steps")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    started = time.perf_counter()
+    rate = matmul_gflops()
+    try:
+        p = load_protocol(args.protocol)
+        model = checkpoint.load(args.core, TEM)
+        if model.core.looks is None:
+            raise TemContinualError(f"{args.core}: not a family core (model.look_dim is 0)")
+        looks = EnvironmentFamily(p, progress=False).look_frames()
+    except TemContinualError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    m_looks, n = looks.shape[:2]
+    if not 0 < args.held < n - 1 or m_looks < 2:
+        raise SystemExit(f"error: --held must leave training poses: {n} poses, {m_looks} looks")
+    train, held = slice(0, n - args.held), slice(n - args.held, n)
+    before = {"train": pose_pairing(model, looks, train), "held": pose_pairing(model, looks, held)}
+    print("before", json.dumps(before), flush=True)
+    torch.manual_seed(args.seed)
+    cond = model.core.looks
+    params = family_parameters(model)
+    opt = torch.optim.Adam(params, lr=args.lr)
+    curve = []
+    model.train()
+    for step in range(args.steps):
+        b = args.batch
+        pose = torch.randint(0, n - args.held, (b,))
+        look = torch.randint(0, m_looks, (b,))
+        other = (look + torch.randint(1, m_looks, (b,))) % m_looks
+        s = cond.look(to_float(looks[look, torch.randint(0, n - args.held, (b,))]))
+        s2 = cond.look(to_float(looks[other, torch.randint(0, n - args.held, (b,))]))
+        mean, _ = model.core.encoder(cond.encode(to_float(looks[look, pose]), s))
+        mean2, _ = model.core.encoder(cond.encode(to_float(looks[other, pose]), s2))
+        loss = cosine_alignment(mean, mean2)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        curve.append(float(loss))
+        if (step + 1) % args.every == 0:
+            recent = sum(curve[-args.every :]) / args.every
+            print(
+                f"step {step + 1}: InfoNCE {recent:.3f} (uniform {torch.log(torch.tensor(b)):.3f})",
+                flush=True,
+            )
+    after = {"train": pose_pairing(model, looks, train), "held": pose_pairing(model, looks, held)}
+    print("after", json.dumps(after))
+    every = max(1, args.every)
+    print(
+        json.dumps(
+            {
+                "benchmark": "align_probe",
+                "protocol": p.name,
+                "core": args.core,
+                "steps": args.steps,
+                "lr": args.lr,
+                "batch": args.batch,
+                "looks": m_looks,
+                "poses": n,
+                "held": args.held,
+                "before": before,
+                "after": after,
+                "curve": [
+                    round(sum(curve[i : i + every]) / len(curve[i : i + every]), 3)
+                    for i in range(0, len(curve), every)
+                ],
+                "seconds": round(time.perf_counter() - started, 1),
+                "matmul_gflops": round(rate, 1),
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
