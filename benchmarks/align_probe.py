@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 
 import torch
@@ -88,28 +89,37 @@ def main() -> None:
     print("before", json.dumps(before), flush=True)
     torch.manual_seed(args.seed)
     cond = model.core.looks
+    assert cond is not None
+    b, kept = args.batch, n - args.held
+
+    def batch_loss() -> torch.Tensor:
+        """The term on a batch of training pairs: two looks of one pose, as the family pass."""
+        pose = torch.randint(0, kept, (b,))
+        look = torch.randint(0, m_looks, (b,))
+        other = (look + torch.randint(1, m_looks, (b,))) % m_looks
+        s = cond.look(to_float(looks[look, torch.randint(0, kept, (b,))]))
+        s2 = cond.look(to_float(looks[other, torch.randint(0, kept, (b,))]))
+        mean, _ = model.core.encoder(cond.encode(to_float(looks[look, pose]), s))
+        mean2, _ = model.core.encoder(cond.encode(to_float(looks[other, pose]), s2))
+        return cosine_alignment(mean, mean2)
+
+    with torch.no_grad():  # where the stored core leaves the term: log(batch) is a guess
+        start = sum(float(batch_loss()) for _ in range(10)) / 10
+    print(f"InfoNCE on training pairs before: {start:.3f} (uniform {math.log(b):.3f})")
     params = family_parameters(model)
     opt = torch.optim.Adam(params, lr=args.lr)
     curve = []
     model.train()
     for step in range(args.steps):
-        b = args.batch
-        pose = torch.randint(0, n - args.held, (b,))
-        look = torch.randint(0, m_looks, (b,))
-        other = (look + torch.randint(1, m_looks, (b,))) % m_looks
-        s = cond.look(to_float(looks[look, torch.randint(0, n - args.held, (b,))]))
-        s2 = cond.look(to_float(looks[other, torch.randint(0, n - args.held, (b,))]))
-        mean, _ = model.core.encoder(cond.encode(to_float(looks[look, pose]), s))
-        mean2, _ = model.core.encoder(cond.encode(to_float(looks[other, pose]), s2))
-        loss = cosine_alignment(mean, mean2)
+        loss = batch_loss()
         opt.zero_grad()
         loss.backward()
         opt.step()
-        curve.append(float(loss))
+        curve.append(float(loss.detach()))
         if (step + 1) % args.every == 0:
             recent = sum(curve[-args.every :]) / args.every
             print(
-                f"step {step + 1}: InfoNCE {recent:.3f} (uniform {torch.log(torch.tensor(b)):.3f})",
+                f"step {step + 1}: InfoNCE {recent:.3f} (uniform {math.log(b):.3f})",
                 flush=True,
             )
     after = {"train": pose_pairing(model, looks, train), "held": pose_pairing(model, looks, held)}
@@ -127,6 +137,8 @@ def main() -> None:
                 "looks": m_looks,
                 "poses": n,
                 "held": args.held,
+                "infonce_before": round(start, 4),
+                "infonce_uniform": round(math.log(b), 4),
                 "before": before,
                 "after": after,
                 "curve": [
