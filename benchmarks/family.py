@@ -95,6 +95,9 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
         else args.translate_weight,
         pose_weight=p.training.phase1.pose_weight if args.pose_weight is None else args.pose_weight,
         family_partner=args.partner or p.training.phase1.family_partner,
+        align_epochs=p.training.phase1.align_epochs
+        if args.align_epochs is None
+        else args.align_epochs,
     )
     training = dataclasses.replace(p.training, phase1=phase1)
     model = dataclasses.replace(
@@ -118,7 +121,7 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
 #: looks scored, what makes a row: cells are keyed by M and seed only, so an --out keeps one
 CORE_SETTINGS = (
     "protocol", "per_look", "budget", "images", "light", "start", "align", "align_weight",
-    "translate_weight", "look_film", "pose_weight", "partner", "head_input",
+    "translate_weight", "look_film", "pose_weight", "partner", "head_input", "align_epochs",
 )  # fmt: skip
 ROW_SETTINGS = (
     *CORE_SETTINGS, "method", "unseen", "oh_full", "seen", "localise", "look_steps", "adapt_lr",
@@ -479,6 +482,10 @@ def main() -> None:
     ap.add_argument("--align-weight", type=float, default=None)
     ap.add_argument("--translate-weight", type=float, default=None)
     ap.add_argument("--pose-weight", type=float, default=None, help="phase1.pose_weight")
+    ap.add_argument(
+        "--align-epochs", type=int, default=None,
+        help="phase1.align_epochs: passes of the alignment term alone before the family pass",
+    )  # fmt: skip
     ap.add_argument(
         "--partner",
         choices=("any", "source"),

@@ -256,6 +256,20 @@ class Phase1Config:
         "(InfoNCE: nearer than the batch's other poses, both ways) or cosine (InfoNCE on the "
         "cosine similarity at temperature 0.1: scale-free, so shrinking the latent cannot meet it)",
     )
+    align_epochs: int = field(
+        0,
+        min=0,
+        limit=10_000,
+        help="family cores: passes over the family's (look, pose) pairs that train the look "
+        "conditioner and f_S on the alignment term alone, before the family pass (0: none); "
+        "needs align contrastive or cosine, since a plain pull alone collapses the latent",
+    )
+    align_lr: float = field(
+        3e-4,
+        min=0.0,
+        help="family cores: the alignment stage's constant learning rate (Adam); at 1e-3 the "
+        "term alone collapsed f_S in a probe",
+    )
     family_partner: Literal["any", "source"] = field(
         "any",
         help="family cores: the second look of a pose pair: any other look of the family, or "
@@ -663,6 +677,9 @@ class Protocol:
             d["training"]["phase1"].pop("pose_weight", None)
         if d["training"]["phase1"].get("family_partner") == "any":  # the default: as before it
             d["training"]["phase1"].pop("family_partner", None)
+        if d["training"]["phase1"].get("align_epochs") == 0:  # off, the default: as before it
+            d["training"]["phase1"].pop("align_epochs", None)
+            d["training"]["phase1"].pop("align_lr", None)
         if d["adapt"].get("look_steps") == 200:  # the default: every head as before it
             d["adapt"].pop("look_steps", None)
         for section, keys in (omit or {}).items():
@@ -755,8 +772,15 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
 
 
 def _check_shapes(raw: ProtocolFile | Protocol, source: str) -> None:
-    """Sizes that must agree with each other: the frame is halved exactly by every conv."""
+    """Sizes that must agree with each other: the frame is halved exactly by every conv
+    (and the alignment stage's term, which must not be one that collapses alone)."""
     where = f"{source}: " if source else ""
+    phase1 = raw.training.phase1
+    if phase1.align_epochs > 0 and phase1.align == "mse":
+        raise ProtocolError(
+            f"{where}training.phase1.align_epochs: an alignment stage needs align contrastive "
+            "or cosine (a squared-distance pull alone collapses the latent), got align mse"
+        )
     size = raw.data.frame_size
     n = len(raw.model.core_channels) + 1  # the head's stride-2 conv, then each shared one
     if size % 2**n:

@@ -22,7 +22,11 @@ from tem_continual.protocol import Protocol
 from tem_continual.seeds import seed_for, seed_torch
 from tem_continual.training.adapt import Adaptation, adapt
 from tem_continual.training.baseline import finetune, train_oh
-from tem_continual.training.family import start_family, train_family_phase1
+from tem_continual.training.family import (
+    start_family,
+    train_family_alignment,
+    train_family_phase1,
+)
 from tem_continual.training.phases import train_phase1, train_phase2
 
 #: Frames whose mean look vector makes a family look's stored head (its first ones).
@@ -63,6 +67,14 @@ class TEMTrainer:
             frames = looks if looks is not None else torch.as_tensor(observations)[None]
             if cfg1.family_start == "source":
                 start_family(model)
+            if cfg1.align_epochs > 0 and looks is not None:
+                train_family_alignment(
+                    model,
+                    frames,
+                    cfg1,
+                    seed=seed_for("phase1_align", p.seed),
+                    progress=self.progress,
+                )
             family_cfg = dataclasses.replace(
                 p.training.phase1, epochs=p.training.phase1.family_epochs
             )

@@ -45,6 +45,7 @@ from tem_continual.training.family import (
     family_loss_fn,
     pose_features,
     start_family,
+    train_family_alignment,
     train_family_phase1,
 )
 
@@ -300,6 +301,37 @@ def test_cosine_alignment_is_scale_free_and_prefers_the_pose_pairs() -> None:
     assert torch.isfinite(loss) and "align" in terms
     on = p.with_changes(training=replace(p.training, phase1=cfg))
     assert on.settings_hash("training") != p.settings_hash("training")
+
+
+def test_the_alignment_stage_trains_the_encoder_on_the_term_alone_and_is_another_core() -> None:
+    """training.phase1.align_epochs: passes of the alignment term alone before the family pass.
+    It moves the look conditioner and f_S, never g_S; off (0) it decides no hash, whatever
+    align_lr says; with align mse (a pull that collapses alone) the protocol is refused."""
+    p = load_protocol(TINY)
+    cfg = replace(p.training.phase1, align="cosine", align_epochs=2)
+    torch.manual_seed(0)
+    model = TEM.build(SMALL, 3, 32)
+    encoder = [t.clone() for t in model.core.encoder.parameters()]
+    decoder = [t.clone() for t in model.core.decoder.parameters()]
+    frames = torch.randint(0, 256, (3, 8, 32, 32, 3), dtype=torch.uint8)
+    history = train_family_alignment(model, frames, cfg, progress=False)
+    assert len(history.epochs) == 2 and "align" in history.epochs[-1]
+    now_encoder, now_decoder = (
+        list(model.core.encoder.parameters()),
+        model.core.decoder.parameters(),
+    )
+    assert any(not torch.equal(a, b) for a, b in zip(encoder, now_encoder, strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(decoder, list(now_decoder), strict=True))
+    with pytest.raises(TemContinualError, match="contrastive or cosine"):
+        train_family_alignment(model, frames, replace(cfg, align="mse"), progress=False)
+    on = p.with_changes(training=replace(p.training, phase1=cfg))
+    assert on.settings_hash("training") != p.settings_hash("training")
+    off = replace(p.training.phase1, align_epochs=0, align_lr=0.01)
+    assert p.with_changes(training=replace(p.training, phase1=off)).settings_hash(
+        "training"
+    ) == p.settings_hash("training")
+    with pytest.raises(ProtocolError, match="align_epochs: an alignment stage needs"):
+        p.with_changes(training=replace(p.training, phase1=replace(cfg, align="mse")))
 
 
 def test_look_film_decoder_is_another_core() -> None:

@@ -49,6 +49,7 @@ __all__ = [
     "family_parameters",
     "pose_features",
     "start_family",
+    "train_family_alignment",
     "train_family_phase1",
 ]
 
@@ -188,6 +189,63 @@ def family_loss_fn(
         return loss, terms
 
     return loss_fn
+
+
+def train_family_alignment(
+    model: TEM,
+    looks: torch.Tensor,
+    cfg: Phase1Config,
+    *,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "phase I (alignment stage over the family)",
+) -> History:
+    """``cfg.align_epochs`` passes of the alignment term alone (``align`` contrastive or
+    cosine) over the family's pose pairs, at the constant ``cfg.align_lr``: the look
+    conditioner and f_S learn a code of the pose that the looks share before the family pass
+    asks them to reconstruct. Alone the term stays near a uniform guess for about a thousand
+    steps before it falls (docs/results.md section 12, benchmarks/align_probe.py), longer than
+    a family pass of the quick protocols lasts."""
+    if cfg.align == "mse":
+        raise TemContinualError("the alignment stage needs align contrastive or cosine")
+    conditioner = model.core.looks
+    if conditioner is None:
+        raise TemContinualError("the alignment stage needs model.look_dim > 0")
+    m_looks, n = looks.shape[:2]
+    if m_looks < 2:
+        raise DatasetError("the alignment stage needs a family of at least two looks")
+    device = model_device(model)
+    flat = looks.flatten(0, 1)
+    term = cosine_alignment if cfg.align == "cosine" else contrastive_alignment
+
+    def frames(look: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+        return to_float(flat[look * n + pose].to(device))
+
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
+        b = idx.shape[0]
+        pose, look = idx % n, idx // n
+        other = (look + torch.randint(1, m_looks, (b,))) % m_looks
+        s = conditioner.look(frames(look, torch.randint(0, n, (b,))))
+        s2 = conditioner.look(frames(other, torch.randint(0, n, (b,))))
+        mean, _ = model.core.encoder(conditioner.encode(frames(look, pose), s))
+        mean2, _ = model.core.encoder(conditioner.encode(frames(other, pose), s2))
+        align = term(mean, mean2)
+        return align, {"align": align.detach()}
+
+    model.train()
+    return train(
+        loss_fn,
+        [*conditioner.parameters(), *model.core.encoder.parameters()],
+        m_looks * n,
+        epochs=cfg.align_epochs,
+        batch_size=cfg.batch_size,
+        lr=cfg.align_lr,
+        schedule="constant",
+        seed=seed,
+        model=model,
+        desc=desc,
+        progress=progress,
+    )
 
 
 def train_family_phase1(
