@@ -106,6 +106,10 @@ def cosine_alignment(mean: torch.Tensor, mean2: torch.Tensor) -> torch.Tensor:
     return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
 
 
+#: the alignment terms that push other poses apart, by ``align`` (``mse`` is a plain pull)
+INFONCE = {"contrastive": contrastive_alignment, "cosine": cosine_alignment}
+
+
 def pose_features(poses: torch.Tensor) -> torch.Tensor:
     """π(p) of poses (N, 3) = (x, y, angle in degrees): x and y standardised over these poses,
     then cos and sin of the angle, (N, 4) float32."""
@@ -169,10 +173,8 @@ def family_loss_fn(
             terms["translate_mse"] = translate.detach() / x[0].numel()
         if m_looks > 1 and cfg.align_weight > 0:
             anchor = mean2.detach() if anchored else mean2
-            if cfg.align == "contrastive":
-                align = contrastive_alignment(mean, anchor)
-            elif cfg.align == "cosine":
-                align = cosine_alignment(mean, anchor)
+            if cfg.align in INFONCE:
+                align = INFONCE[cfg.align](mean, anchor)
             else:
                 align = (mean - anchor).pow(2).sum(dim=1).mean()
             loss = loss + cfg.align_weight * align
@@ -206,7 +208,7 @@ def train_family_alignment(
     asks them to reconstruct. Alone the term stays near a uniform guess for about a thousand
     steps before it falls (docs/results.md section 12, benchmarks/align_probe.py), longer than
     a family pass of the quick protocols lasts."""
-    if cfg.align == "mse":
+    if cfg.align not in INFONCE:
         raise TemContinualError("the alignment stage needs align contrastive or cosine")
     conditioner = model.core.looks
     if conditioner is None:
@@ -216,7 +218,7 @@ def train_family_alignment(
         raise DatasetError("the alignment stage needs a family of at least two looks")
     device = model_device(model)
     flat = looks.flatten(0, 1)
-    term = cosine_alignment if cfg.align == "cosine" else contrastive_alignment
+    term = INFONCE[cfg.align]
 
     def frames(look: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         return to_float(flat[look * n + pose].to(device))
