@@ -32,7 +32,7 @@ from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM, checkpoint
 from tem_continual.models.base import to_float
 from tem_continual.protocol import load_protocol
-from tem_continual.training.family import cosine_alignment, family_parameters
+from tem_continual.training.family import cosine_alignment, family_parameters, pair_means
 
 
 @torch.no_grad()
@@ -88,8 +88,6 @@ def main() -> None:
     before = {"train": pose_pairing(model, looks, train), "held": pose_pairing(model, looks, held)}
     print("before", json.dumps(before), flush=True)
     torch.manual_seed(args.seed)
-    cond = model.core.looks
-    assert cond is not None
     b, kept = args.batch, n - args.held
 
     def batch_loss() -> torch.Tensor:
@@ -97,11 +95,7 @@ def main() -> None:
         pose = torch.randint(0, kept, (b,))
         look = torch.randint(0, m_looks, (b,))
         other = (look + torch.randint(1, m_looks, (b,))) % m_looks
-        s = cond.look(to_float(looks[look, torch.randint(0, kept, (b,))]))
-        s2 = cond.look(to_float(looks[other, torch.randint(0, kept, (b,))]))
-        mean, _ = model.core.encoder(cond.encode(to_float(looks[look, pose]), s))
-        mean2, _ = model.core.encoder(cond.encode(to_float(looks[other, pose]), s2))
-        return cosine_alignment(mean, mean2)
+        return cosine_alignment(*pair_means(model, looks, look, other, pose, kept))
 
     with torch.no_grad():  # where the stored core leaves the term: log(batch) is a guess
         start = sum(float(batch_loss()) for _ in range(10)) / 10

@@ -41,9 +41,9 @@ import torch
 
 from tem_continual.device import matmul_gflops
 from tem_continual.errors import TemContinualError
+from tem_continual.evaluation.alignment import encode_frames
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM
-from tem_continual.models.base import to_float
 from tem_continual.protocol import load_protocol
 from tem_continual.store import HeadStore
 
@@ -73,15 +73,6 @@ def image_features(frames: torch.Tensor, kind: str) -> torch.Tensor:
     return torch.from_numpy(np.stack(out))
 
 
-@torch.no_grad()
-def encode(model: TEM, frames: torch.Tensor, batch: int = 256) -> torch.Tensor:
-    """Posterior means of uint8 frames, in batches."""
-    model.eval()
-    return torch.cat(
-        [model.encode(to_float(frames[i : i + batch])) for i in range(0, len(frames), batch)]
-    )
-
-
 def pose_errors(want: torch.Tensor, got: torch.Tensor) -> dict[str, float]:
     """Median position and angle errors, and the share found, of matched poses (N, 3)."""
     position = (want[:, :2] - got[:, :2]).norm(dim=1)
@@ -104,7 +95,10 @@ def localise(
     map_poses: torch.Tensor,
 ) -> dict[str, dict[str, float]]:
     """Per matcher: the pose errors of each target frame's nearest source map frame."""
-    matches = {"latent": torch.cdist(encode(target, frames), encode(source, map_obs)).argmin(1)}
+    source.eval()
+    target.eval()
+    zy, zx = encode_frames(target, frames), encode_frames(source, map_obs)
+    matches = {"latent": torch.cdist(zy, zx).argmin(1)}
     for kind in FEATURES:
         fx, fy = image_features(map_obs, kind), image_features(frames, kind)
         matches[kind] = torch.cdist(fy, fx).argmin(1)
@@ -165,7 +159,8 @@ def main() -> None:
             own = family.look_transitions(env) if seen else family.transitions(env)
             own_obs = torch.as_tensor(own.obs)[:count]
             own_poses = torch.as_tensor(own.poses, dtype=torch.float64)[:count]
-            near = torch.cdist(encode(target, frames), encode(target, own_obs)).argmin(1)
+            own_z = encode_frames(target.eval(), own_obs)
+            near = torch.cdist(encode_frames(target, frames), own_z).argmin(1)
             rows[env]["own look"] = pose_errors(poses, own_poses[near])
     except TemContinualError as exc:
         raise SystemExit(f"error: {exc}") from None

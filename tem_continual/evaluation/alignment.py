@@ -28,7 +28,8 @@ from tem_continual.seeds import generator
 
 
 @torch.no_grad()
-def _encode(model: TEM, frames: torch.Tensor, batch: int = 256) -> torch.Tensor:
+def encode_frames(model: TEM, frames: torch.Tensor, batch: int = 256) -> torch.Tensor:
+    """Posterior means of uint8 frames (N, S, S, 3), in batches."""
     return torch.cat(
         [model.encode(to_float(frames[i : i + batch])) for i in range(0, len(frames), batch)]
     )
@@ -63,8 +64,8 @@ def alignment(
     n = len(x)
     source.eval()  # TEM has no dropout or batch statistics today; scoring never trains
     target.eval()
-    zx = _encode(source, x)
-    zy = _encode(target, y)
+    zx = encode_frames(source, x)
+    zy = encode_frames(target, y)
     norm = zx.pow(2).sum().clamp_min(1e-12)
     latent = float((zy - zx).pow(2).sum() / norm)
     perm = torch.randperm(n, generator=generator(seed))

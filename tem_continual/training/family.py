@@ -47,6 +47,7 @@ __all__ = [
     "cosine_alignment",
     "family_loss_fn",
     "family_parameters",
+    "pair_means",
     "pose_features",
     "start_family",
     "train_family_alignment",
@@ -193,6 +194,33 @@ def family_loss_fn(
     return loss_fn
 
 
+def pair_means(
+    model: TEM,
+    looks: torch.Tensor,
+    look: torch.Tensor,
+    other: torch.Tensor,
+    pose: torch.Tensor,
+    code_poses: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Posterior means of pose ``pose`` in looks ``look`` and ``other`` of pose-paired frames
+    (M, N, S, S, 3), each head made from the look vector of a frame drawn among the first
+    ``code_poses`` of its look, as the family pass makes them."""
+    conditioner = model.core.looks
+    if conditioner is None:
+        raise TemContinualError("pose pairs need a look-conditioned core (model.look_dim > 0)")
+    device = model_device(model)
+
+    def frames(which: torch.Tensor, at: torch.Tensor) -> torch.Tensor:
+        return to_float(looks[which, at].to(device))
+
+    b = pose.shape[0]
+    s = conditioner.look(frames(look, torch.randint(0, code_poses, (b,))))
+    s2 = conditioner.look(frames(other, torch.randint(0, code_poses, (b,))))
+    mean, _ = model.core.encoder(conditioner.encode(frames(look, pose), s))
+    mean2, _ = model.core.encoder(conditioner.encode(frames(other, pose), s2))
+    return mean, mean2
+
+
 def train_family_alignment(
     model: TEM,
     looks: torch.Tensor,
@@ -216,22 +244,12 @@ def train_family_alignment(
     m_looks, n = looks.shape[:2]
     if m_looks < 2:
         raise DatasetError("the alignment stage needs a family of at least two looks")
-    device = model_device(model)
-    flat = looks.flatten(0, 1)
     term = INFONCE[cfg.align]
 
-    def frames(look: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-        return to_float(flat[look * n + pose].to(device))
-
     def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
-        b = idx.shape[0]
         pose, look = idx % n, idx // n
-        other = (look + torch.randint(1, m_looks, (b,))) % m_looks
-        s = conditioner.look(frames(look, torch.randint(0, n, (b,))))
-        s2 = conditioner.look(frames(other, torch.randint(0, n, (b,))))
-        mean, _ = model.core.encoder(conditioner.encode(frames(look, pose), s))
-        mean2, _ = model.core.encoder(conditioner.encode(frames(other, pose), s2))
-        align = term(mean, mean2)
+        other = (look + torch.randint(1, m_looks, (idx.shape[0],))) % m_looks
+        align = term(*pair_means(model, looks, look, other, pose, n))
         return align, {"align": align.detach()}
 
     model.train()
