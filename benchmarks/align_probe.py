@@ -10,8 +10,14 @@ before and after, the retrieval of the pose-paired frame (each look's frame of a
 the source's frames of every pose of the split, by Euclidean latent distance as the pose core
 localises) and the alignment over chance, on the training poses and on the held-out ones.
 
+``--looks M`` trains on a family of M looks drawn with the protocol's family seed (the core's
+own looks first, since a family of 16 is the first 16 of a family of 64), and ``--unseen U``
+also scores U looks nobody trains on (the protocol's unseen stream, the source D_T replayed in
+each): whether more looks make the alignment reach looks the probe never saw.
+
     python benchmarks/align_probe.py protocols/quick-family.yaml CORE.safetensors \\
-        [--steps 2000] [--lr 3e-4] [--batch 32] [--held 100] [--every 200]
+        [--steps 2000] [--lr 3e-4] [--batch 32] [--held 100] [--every 200] [--looks M] \\
+        [--unseen U]
 
 ``CORE`` is a family core saved by `benchmarks/family.py` (its ``cores/`` folder) for that
 protocol's family. Ends with one JSON line.
@@ -20,6 +26,7 @@ protocol's family. Ends with one JSON line.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -31,7 +38,7 @@ from tem_continual.errors import TemContinualError
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM, checkpoint
 from tem_continual.models.base import to_float
-from tem_continual.protocol import load_protocol
+from tem_continual.protocol import Protocol, load_protocol
 from tem_continual.training.family import cosine_alignment, family_parameters, pair_means
 
 
@@ -60,6 +67,19 @@ def pose_pairing(model: TEM, looks: torch.Tensor, poses: slice) -> dict[str, flo
     }
 
 
+def probe_protocol(p: Protocol, looks: int | None, unseen: int) -> Protocol:
+    """``p`` with a family of ``looks`` looks (None: its own) and ``unseen`` unseen looks."""
+    if p.family is None:
+        raise TemContinualError(f"{p.name}: the protocol has no source family")
+    if looks is not None and looks < 2:
+        raise TemContinualError(f"--looks must be at least 2, got {looks}")
+    if unseen < 0:
+        raise TemContinualError(f"--unseen must be at least 0, got {unseen}")
+    fam = p.family if looks is None else dataclasses.replace(p.family, looks=looks)
+    ev = dataclasses.replace(p.evaluation, unseen_looks=unseen)
+    return dataclasses.replace(p, family=fam, evaluation=ev)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("protocol")
@@ -70,6 +90,8 @@ def main() -> None:
     ap.add_argument("--held", type=int, default=100, help="last poses held out of training")
     ap.add_argument("--every", type=int, default=200, help="print the loss every N steps")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--looks", type=int, default=None, help="train on M looks")
+    ap.add_argument("--unseen", type=int, default=0, help="also score U looks nobody trains on")
     args = ap.parse_args()
     started = time.perf_counter()
     rate = matmul_gflops()
@@ -78,14 +100,29 @@ def main() -> None:
         model = checkpoint.load(args.core, TEM)
         if model.core.looks is None:
             raise TemContinualError(f"{args.core}: not a family core (model.look_dim is 0)")
-        looks = EnvironmentFamily(p, progress=False).look_frames()
+        p = probe_protocol(p, args.looks, args.unseen)
+        family = EnvironmentFamily(p, progress=True)
+        looks = family.look_frames()
+        n = looks.shape[1]
+        # the unseen looks behind the source: pose_pairing scores looks 1.. against look 0
+        unseen = torch.stack(
+            [looks[0], *(family.look_transitions(u).obs[:n] for u in family.unseen_names)]
+        )
     except TemContinualError as exc:
         raise SystemExit(f"error: {exc}") from None
-    m_looks, n = looks.shape[:2]
+    m_looks = looks.shape[0]
     if not 0 < args.held < n - 1 or m_looks < 2:
         raise SystemExit(f"error: --held must leave training poses: {n} poses, {m_looks} looks")
     train, held = slice(0, n - args.held), slice(n - args.held, n)
-    before = {"train": pose_pairing(model, looks, train), "held": pose_pairing(model, looks, held)}
+
+    def pairing() -> dict[str, dict[str, float]]:
+        out = {"train": pose_pairing(model, looks, train), "held": pose_pairing(model, looks, held)}
+        if len(unseen) > 1:
+            out["unseen_train"] = pose_pairing(model, unseen, train)
+            out["unseen_held"] = pose_pairing(model, unseen, held)
+        return out
+
+    before = pairing()
     print("before", json.dumps(before), flush=True)
     torch.manual_seed(args.seed)
     b, kept = args.batch, n - args.held
@@ -116,7 +153,7 @@ def main() -> None:
                 f"step {step + 1}: InfoNCE {recent:.3f} (uniform {math.log(b):.3f})",
                 flush=True,
             )
-    after = {"train": pose_pairing(model, looks, train), "held": pose_pairing(model, looks, held)}
+    after = pairing()
     print("after", json.dumps(after))
     every = max(1, args.every)
     print(
@@ -129,6 +166,7 @@ def main() -> None:
                 "lr": args.lr,
                 "batch": args.batch,
                 "looks": m_looks,
+                "unseen": len(unseen) - 1,
                 "poses": n,
                 "held": args.held,
                 "infonce_before": round(start, 4),

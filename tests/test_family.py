@@ -634,6 +634,21 @@ def test_align_probe_scores_identical_looks_as_aligned_and_trains_a_stored_core(
     assert set(line["after"]) == {"train", "held"} and line["poses"] == 32
     bad = subprocess.run([*cmd, "--held", "40"], capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "--held" in bad.stderr
+    # a larger family than the protocol's and unseen looks scored beside it
+    grow = ["--looks", "4", "--unseen", "1"]
+    more = subprocess.run(
+        [*cmd, *grow, "--steps", "2", "--every", "2", "--held", "8", "--batch", "8"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=HERE.parent,
+    )
+    assert more.returncode == 0, more.stderr[-2000:]
+    line = json.loads(more.stdout.strip().splitlines()[-1])
+    assert line["looks"] == 4 and line["unseen"] == 1
+    assert set(line["after"]) == {"train", "held", "unseen_train", "unseen_held"}
+    bad = subprocess.run([*cmd, "--looks", "1"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "--looks" in bad.stderr
 
 
 def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tmp_path) -> None:
