@@ -98,6 +98,7 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
         align_epochs=p.training.phase1.align_epochs
         if args.align_epochs is None
         else args.align_epochs,
+        align_freeze=bool(args.align_freeze) or p.training.phase1.align_freeze,
     )
     training = dataclasses.replace(p.training, phase1=phase1)
     model = dataclasses.replace(
@@ -122,6 +123,7 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
 CORE_SETTINGS = (
     "protocol", "per_look", "budget", "images", "light", "start", "align", "align_weight",
     "translate_weight", "look_film", "pose_weight", "partner", "head_input", "align_epochs",
+    "align_freeze",
 )  # fmt: skip
 ROW_SETTINGS = (
     *CORE_SETTINGS, "method", "unseen", "oh_full", "seen", "localise", "look_steps", "adapt_lr",
@@ -485,6 +487,10 @@ def main() -> None:
     ap.add_argument(
         "--align-epochs", type=int, default=None,
         help="phase1.align_epochs: passes of the alignment term alone before the family pass",
+    )  # fmt: skip
+    ap.add_argument(
+        "--align-freeze", action="store_const", const=True, default=None,
+        help="phase1.align_freeze: keep the stage's encoding; the family pass trains decoders",
     )  # fmt: skip
     ap.add_argument(
         "--partner",

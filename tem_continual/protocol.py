@@ -270,6 +270,12 @@ class Phase1Config:
         help="family cores: the alignment stage's constant learning rate (Adam); at 1e-3 the "
         "term alone collapsed f_S in a probe",
     )
+    align_freeze: bool = field(
+        False,
+        help="family cores: after the alignment stage, keep what it trained frozen (f_S, the "
+        "look encoder, the template's encoder and its FiLM maps): the family pass then trains "
+        "only the decoders to render each look from the aligned latent (needs align_epochs > 0)",
+    )
     family_partner: Literal["any", "source"] = field(
         "any",
         help="family cores: the second look of a pose pair: any other look of the family, or "
@@ -680,6 +686,8 @@ class Protocol:
         if d["training"]["phase1"].get("align_epochs") == 0:  # off, the default: as before it
             d["training"]["phase1"].pop("align_epochs", None)
             d["training"]["phase1"].pop("align_lr", None)
+        if d["training"]["phase1"].get("align_freeze") is False:  # off, the default
+            d["training"]["phase1"].pop("align_freeze", None)
         if d["adapt"].get("look_steps") == 200:  # the default: every head as before it
             d["adapt"].pop("look_steps", None)
         for section, keys in (omit or {}).items():
@@ -780,6 +788,11 @@ def _check_shapes(raw: ProtocolFile | Protocol, source: str) -> None:
         raise ProtocolError(
             f"{where}training.phase1.align_epochs: an alignment stage needs align contrastive "
             "or cosine (a squared-distance pull alone collapses the latent), got align mse"
+        )
+    if phase1.align_freeze and phase1.align_epochs == 0:
+        raise ProtocolError(
+            f"{where}training.phase1.align_freeze: there is no alignment stage to keep "
+            "(align_epochs is 0)"
         )
     size = raw.data.frame_size
     n = len(raw.model.core_channels) + 1  # the head's stride-2 conv, then each shared one

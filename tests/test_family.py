@@ -334,6 +334,40 @@ def test_the_alignment_stage_trains_the_encoder_on_the_term_alone_and_is_another
         p.with_changes(training=replace(p.training, phase1=replace(cfg, align="mse")))
 
 
+def test_a_kept_alignment_stage_leaves_the_encoding_bit_identical_through_the_family_pass() -> None:
+    """training.phase1.align_freeze: the family pass after the stage trains g_S, the template's
+    decoder and the FiLM map only, so every pose's latent in every look is what the stage left
+    (the encoder's FiLM rows included); off it decides no hash, and without a stage it is
+    refused."""
+    p = load_protocol(TINY)
+    cfg = replace(p.training.phase1, align="cosine", align_epochs=1, align_freeze=True)
+    torch.manual_seed(0)
+    model = TEM.build(SMALL, 3, 32)
+    frames = torch.randint(0, 256, (3, 8, 32, 32, 3), dtype=torch.uint8)
+    train_family_alignment(model, frames, cfg, progress=False)
+    conditioner = model.core.looks
+    assert conditioner is not None
+    probe = to_float(frames[1, :4])
+
+    def latent() -> torch.Tensor:
+        with torch.no_grad():
+            s = conditioner.look(probe[:1]).expand(4, -1)
+            return model.core.encoder(conditioner.encode(probe, s))[0]
+
+    before, decoder = latent(), [t.clone() for t in model.core.decoder.parameters()]
+    history = train_family_phase1(model, frames, replace(cfg, epochs=1), progress=False)
+    assert "align" not in history.epochs[-1] and torch.equal(latent(), before)
+    assert any(
+        not torch.equal(a, b) for a, b in zip(decoder, model.core.decoder.parameters(), strict=True)
+    )
+    on = p.with_changes(training=replace(p.training, phase1=cfg))
+    stage = replace(cfg, align_freeze=False)
+    staged = p.with_changes(training=replace(p.training, phase1=stage))
+    assert on.settings_hash("training") != staged.settings_hash("training")
+    with pytest.raises(ProtocolError, match="align_freeze: there is no alignment stage"):
+        p.with_changes(training=replace(p.training, phase1=replace(cfg, align_epochs=0)))
+
+
 def test_look_film_decoder_is_another_core() -> None:
     """The default (head) decides no hash (tests/test_runner.py pins the run key); decoder
     is another core, and it folds fewer FiLM maps."""

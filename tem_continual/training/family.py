@@ -31,6 +31,8 @@ one frame (with look vectors from two frames of the source).
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from torch.nn import functional as F
 
@@ -62,6 +64,21 @@ def family_parameters(model: TEM) -> list[torch.nn.Parameter]:
     return [
         *model.core.looks.parameters(),
         *model.core.encoder.parameters(),
+        *model.core.decoder.parameters(),
+    ]
+
+
+def decoding_parameters(model: TEM) -> list[torch.nn.Parameter]:
+    """What the family pass trains after a kept alignment stage (``align_freeze``): g_S, the
+    template's decoder and the FiLM map. The FiLM rows of the encoder's convolutions get no
+    gradient (the encoding runs under no_grad), and Adam without weight decay leaves a
+    parameter with a zero gradient exactly where it is."""
+    looks = model.core.looks
+    if looks is None:
+        raise TemContinualError("phase I over a family needs model.look_dim > 0")
+    return [
+        *looks.template_decoder.parameters(),
+        *looks.film.parameters(),
         *model.core.decoder.parameters(),
     ]
 
@@ -144,6 +161,8 @@ def family_loss_fn(
     def frames(look: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         return to_float(flat[look * n + pose].to(device))
 
+    frozen = cfg.align_freeze  # the encoding side is the alignment stage's, kept as it is
+
     def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
         b = idx.shape[0]
         pose, look = idx % n, idx // n
@@ -152,10 +171,11 @@ def family_loss_fn(
         shift = torch.randint(1, max(2, m_looks), (b,)) if m_looks > 1 else torch.zeros_like(look)
         other = (look + shift) % m_looks if not anchored else torch.zeros_like(look)
         x, x2 = frames(look, pose), frames(other, pose)
-        s = conditioner.look(frames(look, torch.randint(0, n, (b,))))
-        s2 = conditioner.look(frames(other, torch.randint(0, n, (b,))))
-        mean, logvar = model.core.encoder(conditioner.encode(x, s))
-        mean2, logvar2 = model.core.encoder(conditioner.encode(x2, s2))
+        with torch.no_grad() if frozen else contextlib.nullcontext():
+            s = conditioner.look(frames(look, torch.randint(0, n, (b,))))
+            s2 = conditioner.look(frames(other, torch.randint(0, n, (b,))))
+            mean, logvar = model.core.encoder(conditioner.encode(x, s))
+            mean2, logvar2 = model.core.encoder(conditioner.encode(x2, s2))
         z = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
         z2 = mean2 + torch.randn_like(mean2) * (0.5 * logvar2).exp()
         h, h2 = model.core.decoder(z), model.core.decoder(z2)
@@ -172,7 +192,7 @@ def family_loss_fn(
             translate = 0.5 * (cross + cross2).mean()
             loss = loss + cfg.translate_weight * translate
             terms["translate_mse"] = translate.detach() / x[0].numel()
-        if m_looks > 1 and cfg.align_weight > 0:
+        if m_looks > 1 and cfg.align_weight > 0 and not frozen:
             anchor = mean2.detach() if anchored else mean2
             if cfg.align in INFONCE:
                 align = INFONCE[cfg.align](mean, anchor)
@@ -300,10 +320,11 @@ def train_family_phase1(
         torch.nn.init.zeros_(readout.weight)
         torch.nn.init.zeros_(readout.bias)
         readout.to(model_device(model))
+    params = decoding_parameters(model) if cfg.align_freeze else family_parameters(model)
     model.train()
     return train(
         family_loss_fn(model, looks, cfg, readout, features),
-        [*family_parameters(model), *(readout.parameters() if readout is not None else ())],
+        [*params, *(readout.parameters() if readout is not None else ())],
         looks.shape[0] * looks.shape[1],
         epochs=cfg.epochs,
         batch_size=cfg.batch_size,
