@@ -4,11 +4,12 @@ The family pass mixes the alignment term with every look's reconstruction, and i
 the looks at chance alignment even on the poses they trained on (docs/results.md section 12).
 This probe separates "cannot be learnt" from "is not learnt in that mix": it takes a stored
 family core and trains only its look conditioner and shared encoder f_S on the cosine InfoNCE
-between two looks of one pose (``align: cosine``'s term), on the first poses of the family's
-pose-paired frames, and holds the last ``--held`` poses out. It prints the loss as it goes and,
-before and after, the retrieval of the pose-paired frame (each look's frame of a pose against
-the source's frames of every pose of the split, by Euclidean latent distance as the pose core
-localises) and the alignment over chance, on the training poses and on the held-out ones.
+between two looks of one pose (``align: cosine``'s term, or ``--align centred``'s), on the
+first poses of the family's pose-paired frames, and holds the last ``--held`` poses out. It
+prints the loss as it goes and, before and after, the retrieval of the pose-paired frame (each
+look's frame of a pose against the source's frames of every pose of the split, by Euclidean
+latent distance as the pose core localises) and the alignment over chance, on the training
+poses and on the held-out ones.
 
 ``--looks M`` trains on a family of M looks drawn with the protocol's family seed (the core's
 own looks first, since a family of 16 is the first 16 of a family of 64), and ``--unseen U``
@@ -17,7 +18,7 @@ each): whether more looks make the alignment reach looks the probe never saw.
 
     python benchmarks/align_probe.py protocols/quick-family.yaml CORE.safetensors \\
         [--steps 2000] [--lr 3e-4] [--batch 32] [--held 100] [--every 200] [--looks M] \\
-        [--unseen U]
+        [--unseen U] [--align cosine|centred]
 
 ``CORE`` is a family core saved by `benchmarks/family.py` (its ``cores/`` folder) for that
 protocol's family. Ends with one JSON line.
@@ -39,7 +40,7 @@ from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM, checkpoint
 from tem_continual.models.base import to_float
 from tem_continual.protocol import Protocol, load_protocol
-from tem_continual.training.family import cosine_alignment, family_parameters, pair_means
+from tem_continual.training.family import INFONCE, family_parameters, pair_means
 
 
 @torch.no_grad()
@@ -92,6 +93,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--looks", type=int, default=None, help="train on M looks")
     ap.add_argument("--unseen", type=int, default=0, help="also score U looks nobody trains on")
+    ap.add_argument(
+        "--align", choices=("cosine", "centred"), default="cosine", help="phase1.align's term"
+    )
     args = ap.parse_args()
     started = time.perf_counter()
     rate = matmul_gflops()
@@ -126,13 +130,14 @@ def main() -> None:
     print("before", json.dumps(before), flush=True)
     torch.manual_seed(args.seed)
     b, kept = args.batch, n - args.held
+    term = INFONCE[args.align]
 
     def batch_loss() -> torch.Tensor:
         """The term on a batch of training pairs: two looks of one pose, as the family pass."""
         pose = torch.randint(0, kept, (b,))
         look = torch.randint(0, m_looks, (b,))
         other = (look + torch.randint(1, m_looks, (b,))) % m_looks
-        return cosine_alignment(*pair_means(model, looks, look, other, pose, kept))
+        return term(*pair_means(model, looks, look, other, pose, kept))
 
     with torch.no_grad():  # where the stored core leaves the term: log(batch) is a guess
         start = sum(float(batch_loss()) for _ in range(10)) / 10
@@ -164,6 +169,7 @@ def main() -> None:
                 "core": args.core,
                 "steps": args.steps,
                 "lr": args.lr,
+                "align": args.align,
                 "batch": args.batch,
                 "looks": m_looks,
                 "unseen": len(unseen) - 1,

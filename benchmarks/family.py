@@ -480,7 +480,7 @@ def main() -> None:
         default="source",
         help="the family pass starts from the source pass (training.phase1.family_start)",
     )
-    ap.add_argument("--align", choices=("mse", "contrastive", "cosine"), default=None)
+    ap.add_argument("--align", choices=("mse", "contrastive", "cosine", "centred"), default=None)
     ap.add_argument("--align-weight", type=float, default=None)
     ap.add_argument("--translate-weight", type=float, default=None)
     ap.add_argument("--pose-weight", type=float, default=None, help="phase1.pose_weight")

@@ -250,11 +250,13 @@ class Phase1Config:
         "look: a target that is the same in every look of a pose and that a collapsed latent "
         "cannot meet (0: off)",
     )
-    align: Literal["mse", "contrastive", "cosine"] = field(
+    align: Literal["mse", "contrastive", "cosine", "centred"] = field(
         "mse",
         help="family cores: the alignment term: mse (their squared distance), contrastive "
-        "(InfoNCE: nearer than the batch's other poses, both ways) or cosine (InfoNCE on the "
-        "cosine similarity at temperature 0.1: scale-free, so shrinking the latent cannot meet it)",
+        "(InfoNCE: nearer than the batch's other poses, both ways), cosine (InfoNCE on the "
+        "cosine similarity at temperature 0.1: scale-free, so shrinking the latent cannot meet "
+        "it) or centred (cosine on the latents less the batch's mean latent, so a part every "
+        "frame shares does not make every pair look alike)",
     )
     align_epochs: int = field(
         0,

@@ -40,6 +40,7 @@ from tem_continual.protocol import (
 from tem_continual.runner import run_key
 from tem_continual.training.adapt import adapt
 from tem_continual.training.family import (
+    centred_alignment,
     contrastive_alignment,
     cosine_alignment,
     family_loss_fn,
@@ -301,6 +302,32 @@ def test_cosine_alignment_is_scale_free_and_prefers_the_pose_pairs() -> None:
     assert torch.isfinite(loss) and "align" in terms
     on = p.with_changes(training=replace(p.training, phase1=cfg))
     assert on.settings_hash("training") != p.settings_hash("training")
+
+
+def test_centred_alignment_ignores_a_part_every_frame_shares() -> None:
+    """align: centred: a common offset of every latent, which puts every pair at nearly the
+    same cosine (the plain cosine term then sits near a uniform guess), leaves it unchanged;
+    it still prefers the pose pairs, and the family pass and the alignment stage accept it."""
+    torch.manual_seed(0)
+    mean = torch.randn(16, 8)
+    mean2 = mean + 0.1 * torch.randn(16, 8)
+    offset = 30.0 * torch.randn(1, 8)
+    assert torch.allclose(
+        centred_alignment(mean + offset, mean2 + offset), centred_alignment(mean, mean2), atol=1e-5
+    )
+    uniform = float(torch.log(torch.tensor(16.0)))
+    assert float(cosine_alignment(mean + offset, mean2 + offset)) > uniform - 0.1  # lost in it
+    assert centred_alignment(mean, mean2) < centred_alignment(mean, mean2[torch.randperm(16)])
+    p = load_protocol(TINY)
+    cfg = replace(p.training.phase1, align="centred", align_epochs=1)
+    frames = torch.randint(0, 256, (3, 6, 32, 32, 3), dtype=torch.uint8)
+    loss, terms = family_loss_fn(TEM.build(SMALL, 3, 32), frames, cfg)(torch.arange(18))
+    assert torch.isfinite(loss) and "align" in terms
+    history = train_family_alignment(TEM.build(SMALL, 3, 32), frames, cfg, progress=False)
+    assert "align" in history.epochs[-1]
+    cosine = p.with_changes(training=replace(p.training, phase1=replace(cfg, align="cosine")))
+    centred = p.with_changes(training=replace(p.training, phase1=cfg))
+    assert centred.settings_hash("training") != cosine.settings_hash("training")
 
 
 def test_the_alignment_stage_trains_the_encoder_on_the_term_alone_and_is_another_core() -> None:

@@ -45,6 +45,7 @@ from tem_continual.protocol import Phase1Config
 from tem_continual.training.loop import History, LossFn, Terms, train
 
 __all__ = [
+    "centred_alignment",
     "contrastive_alignment",
     "cosine_alignment",
     "family_loss_fn",
@@ -124,8 +125,24 @@ def cosine_alignment(mean: torch.Tensor, mean2: torch.Tensor) -> torch.Tensor:
     return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
 
 
+def centred_alignment(mean: torch.Tensor, mean2: torch.Tensor) -> torch.Tensor:
+    """The cosine InfoNCE on latent means less the batch's mean latent (both looks' together).
+    A latent whose frames share a large common part (measured on the default 16-look core:
+    its batch mean's norm is 0.98 against 1.54 per frame) puts every pair at a similar cosine
+    (0.49 for a pose pair, 0.44 for any two frames), so the softmax starts near uniform and
+    sits there for thousands of steps; less that common part, 0.14 against 0.003. Centring
+    is what a projection head's batch norm does in SimCLR and DINO's centring does for the
+    same reason."""
+    centre = torch.cat([mean, mean2]).mean(dim=0, keepdim=True)
+    return cosine_alignment(mean - centre, mean2 - centre)
+
+
 #: the alignment terms that push other poses apart, by ``align`` (``mse`` is a plain pull)
-INFONCE = {"contrastive": contrastive_alignment, "cosine": cosine_alignment}
+INFONCE = {
+    "contrastive": contrastive_alignment,
+    "cosine": cosine_alignment,
+    "centred": centred_alignment,
+}
 
 
 def pose_features(poses: torch.Tensor) -> torch.Tensor:
