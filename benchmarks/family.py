@@ -526,7 +526,7 @@ def main() -> None:
     )
     ap.add_argument(
         "--method",
-        choices=("zero-shot", "look-fit", "paper", "colour", "adversarial"),
+        choices=("zero-shot", "look-fit", "decoder-fit", "paper", "colour", "adversarial"),
         default="zero-shot",
         help="each look's head from its first observation: no gradient step, or this "
         "adapt.method started from that head",

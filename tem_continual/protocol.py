@@ -421,14 +421,26 @@ class AdaptConfig:
 
     method: str = field(
         "auto",
-        choices=("auto", "paper", "colour", "adversarial", "dynamics", "zero-shot", "look-fit"),
+        choices=(
+            "auto",
+            "paper",
+            "colour",
+            "adversarial",
+            "dynamics",
+            "zero-shot",
+            "look-fit",
+            "decoder-fit",
+        ),
         help="auto: the best method measured for the budget `transitions` (docs/results.md); "
         "paper: Algorithm 1 as published; colour: colour-map head, same loss; "
         "adversarial: the same loss plus CycleGAN's image discriminators; "
         "dynamics: a head taught by `transitions` target transitions; "
         "zero-shot: no training, the head a look-conditioned core makes from the target "
         "observation(s) (model.look_dim > 0); look-fit: that head with its look vector fitted "
-        "to the target observation(s) by look_steps gradient steps (only the look vector trains)",
+        "to the target observation(s) by look_steps gradient steps (only the look vector trains); "
+        "decoder-fit: that head with its decoder's per-channel shifts (the biases of its two "
+        "convolutions) fitted to the target observation(s) by look_steps steps (the encoder "
+        "and every weight kept)",
     )
     init: Literal["clone", "random"] = field("clone", help="Θ_Y starts as a copy of Θ_X or random")
     target_observations: int = field(
@@ -472,7 +484,8 @@ class AdaptConfig:
         200,
         min=1,
         limit=1_000_000,
-        help="look-fit: Adam steps on the look vector (peak rate `lr`, one-cycle)",
+        help="look-fit: Adam steps on the look vector; decoder-fit: on the decoder's shifts "
+        "(peak rate `lr`, one-cycle)",
     )
     adversarial_weight: float = field(
         100.0,
@@ -725,7 +738,7 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
                 f"{source}: sequence[{i}].family: only the source (the first entry) has a family"
             )
     family = raw.sequence[0].family
-    if raw.adapt.method in ("zero-shot", "look-fit") and not raw.model.look_dim:
+    if raw.adapt.method in ("zero-shot", "look-fit", "decoder-fit") and not raw.model.look_dim:
         raise ProtocolError(
             f"{source}: adapt.method: {raw.adapt.method} needs a look-conditioned core "
             "(model.look_dim > 0)"

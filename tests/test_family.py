@@ -217,6 +217,43 @@ def test_look_fit_fits_only_the_look_vector_and_reconstructs_its_image_better() 
     assert ratio.numel() > 0 and torch.isfinite(ratio).all()
 
 
+def test_decoder_fit_moves_only_the_decoders_shifts_and_keeps_every_latent() -> None:
+    """decoder-fit: from the zero-shot head, only the biases of the decoder's two convolutions
+    train; the encoder (so every frame's latent), every weight and the core stay, the one
+    target image comes back closer than through the zero-shot head, and a seed repeats it."""
+    torch.manual_seed(0)
+    model = TEM.build(SMALL, 3, 32)
+    p = load_protocol(TINY)
+    frames = torch.randint(0, 256, (3, 24, 32, 32, 3), dtype=torch.uint8)
+    train_family_phase1(model, frames, p.training.phase1, seed=0, progress=False)
+    model.eval()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    cfg = replace(p.adapt, method="decoder-fit", look_steps=40, lr=0.05)
+    fit = adapt(model, frames[0], frames[1, :1], cfg, seed=0)
+    again = adapt(model, frames[0], frames[1, :1], cfg, seed=0)
+    assert fit.method == "decoder-fit" and fit.history.samples == 40
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in before.items())
+    y = to_float(frames[1, :1])
+    zero = model.look_head(y)
+    moved = {
+        n for n, v in fit.head.state_dict().items() if not torch.equal(v, zero.state_dict()[n])
+    }
+    assert moved == {"decoder.net.0.bias", "decoder.net.2.bias"}
+    for name, value in fit.head.state_dict().items():
+        assert torch.equal(again.head.state_dict()[name], value)
+
+    def recon(head: torch.nn.Module) -> float:
+        with torch.no_grad():
+            return float((model.decode(model.encode(y, head), head) - y).pow(2).mean())
+
+    assert recon(fit.head) < recon(zero)
+    raw = json.loads(json.dumps(_tiny_mapping()))
+    raw["model"]["look_dim"] = 0
+    raw["adapt"]["method"] = "decoder-fit"
+    with pytest.raises(ProtocolError, match="decoder-fit needs a look-conditioned core"):
+        protocol_from_mapping(raw, "tiny_family.yaml")
+
+
 def test_pose_features_standardise_the_position_and_wrap_the_angle() -> None:
     poses = torch.tensor([[0.0, 10.0, 0.0], [2.0, 30.0, 90.0], [4.0, 50.0, 360.0]])
     f = pose_features(poses)

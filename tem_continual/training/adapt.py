@@ -453,6 +453,61 @@ def adapt_look_fit(
     return Adaptation(head, history, "look-fit", len(y_frames), 0)
 
 
+def adapt_decoder_fit(
+    model: TEM,
+    source_observations: Any,
+    target_observations: Any,
+    cfg: AdaptConfig,
+    *,
+    kl_weight: float = 1.0,
+    free_nats: float = 0.0,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "adapt (decoder fit)",
+    target_transitions: Any = None,
+) -> Adaptation:
+    """The zero-shot head with the biases of its decoder's two convolutions (a per-channel
+    shift, the form the family's FiLM maps set) fitted to the target observations by
+    ``look_steps`` Adam steps on their reconstruction through the posterior mean. The encoder,
+    every weight and the core stay, so the latent of every frame is the zero-shot head's.
+
+    Why: on a core whose encoding was kept after an alignment stage (``align_freeze``) a new
+    look's latent is aligned, but its zero-shot decoder renders it worse than the look's mean
+    image (docs/results.md section 12); 19 numbers fitted to the one image correct its colours
+    where a fitted decoder (hundreds of weights) learns that one frame instead."""
+    if model.core.looks is None:
+        raise TemContinualError(
+            "adapt.method: decoder-fit needs a look-conditioned core (model.look_dim > 0)"
+        )
+    y = to_float(_target_frames(target_observations, model))
+    head = model.look_head(y)
+    with torch.no_grad():
+        z = model.encode(y, head)
+    shifts = [head.decoder.net[0].bias, head.decoder.net[2].bias]
+    n = len(y)
+
+    def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
+        batch = y[idx % n]
+        rec = reconstruction_error(model.decode(z[idx % n], head), batch)
+        return rec.mean(), {"recon_mse": rec.detach().mean() / batch[0].numel()}
+
+    history = train(
+        loss_fn,
+        shifts,
+        cfg.look_steps,
+        epochs=1,
+        batch_size=1,
+        lr=cfg.lr,
+        schedule="onecycle",
+        seed=seed,
+        model=model.with_head(head),
+        desc=desc,
+        progress=progress,
+    )
+    head.eval()
+    return Adaptation(head, history, "decoder-fit", n, 0)
+
+
 METHODS = {
     "paper": adapt_paper,
     "colour": adapt_colour,
@@ -460,6 +515,7 @@ METHODS = {
     "dynamics": adapt_dynamics,
     "zero-shot": adapt_zero_shot,
     "look-fit": adapt_look_fit,
+    "decoder-fit": adapt_decoder_fit,
 }
 
 
