@@ -59,7 +59,8 @@ from tem_continual.data import (
 from tem_continual.device import matmul_gflops
 from tem_continual.evaluation.alignment import alignment
 from tem_continual.evaluation.continual import score, score_copy_last
-from tem_continual.evaluation.plots import save_figure
+from tem_continual.evaluation.metrics import unroll_predictions
+from tem_continual.evaluation.plots import save_figure, trajectory_strip_png
 from tem_continual.family import EnvironmentFamily, unseen_looks
 from tem_continual.models import checkpoint
 from tem_continual.models.base import to_float
@@ -224,6 +225,17 @@ def core_for(p: Protocol, family: EnvironmentFamily, out: Path, key: str) -> tup
     return model, seconds
 
 
+def draw_strip(tem: TEM, oh: OhModel, test: Trajectories, args: argparse.Namespace, path: Path):
+    """The first ``--strips`` test trajectories of a look: truth, TEM with the look's head and
+    the unadapted source Oh model, 10 steps from o_0."""
+    f, a = test.frames[: args.strips], test.actions[: args.strips]
+    preds = {
+        f"TEM ({args.method})": unroll_predictions(tem, f, a),
+        "Oh unadapted": unroll_predictions(oh, f, a),
+    }
+    trajectory_strip_png(np.asarray(f), preds, path, steps=10, trajectories=len(f))
+
+
 def run_cell(
     base: Protocol, looks: int, seed: int, args: argparse.Namespace, out: Path, rows: Rows
 ) -> None:
@@ -290,6 +302,8 @@ def run_cell(
                 oh_full(p, spec, index, models, seed), test.frames, test.actions
             ).mean_kstep
         row["seen"] = seen
+        if args.strips and not seen:
+            draw_strip(tem, oh, test, args, out / "strips" / f"{key}-{spec.name}.png")
         row.update(latent_use(tem, test.frames))
         if args.localise:
             row["localisation"] = localisation(tem, test, d_t_of())
@@ -534,6 +548,10 @@ def main() -> None:
     ap.add_argument("--look-steps", type=int, default=None, help="adapt.look_steps (look-fit)")
     ap.add_argument("--adapt-lr", type=float, default=None, help="adapt.lr of --method")
     ap.add_argument("--cores", default=None, help="reuse the cores (and Oh models) of this --out")
+    ap.add_argument(
+        "--strips", type=int, default=0,
+        help="draw this many test trajectories of every target and unseen look (strips/)",
+    )  # fmt: skip
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="runs/family-scaling")
     args = ap.parse_args()

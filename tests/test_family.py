@@ -608,6 +608,8 @@ def test_the_scaling_benchmark_ends_with_its_figures(tmp_path: Path) -> None:
         "--seen",
         "1",
         "--localise",
+        "--strips",
+        "1",
         "--out",
         str(tmp_path),
     ]
@@ -632,6 +634,9 @@ def test_the_scaling_benchmark_ends_with_its_figures(tmp_path: Path) -> None:
             }
             assert 0.0 <= env["latent_angle"] <= 180.0 and env["pixels_position"] >= 0.0
     assert (tmp_path / "scaling.png").stat().st_size > 0
+    strips = {p.name for p in (tmp_path / "strips").iterdir()}
+    assert {"M2-s0-unseen00.png", "M1-s0-target1.png"} <= strips  # not the seen look's
+    assert not any("look" in name for name in strips)
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=root)
     assert json.loads(again.stdout.strip().splitlines()[-1])["figures"] == figures["figures"]
 
