@@ -35,6 +35,7 @@ from tem_continual.protocol import (
     EnvSpec,
     ExploreConfig,
     ModelConfig,
+    Protocol,
     protocol_from_mapping,
 )
 from tem_continual.runner import run_key
@@ -184,16 +185,21 @@ def test_family_phase_one_trains_and_zero_shot_makes_a_head_without_training() -
         assert torch.equal(result.head.state_dict()[name], value)
 
 
-def test_look_fit_fits_only_the_look_vector_and_reconstructs_its_image_better() -> None:
-    """look-fit starts from the zero-shot head's look vector and moves only it: the core and
-    the conditioner are untouched, the head is still one the FiLM maps make (head_for of some
-    s), and the one target image comes back closer than through the zero-shot head."""
+def _fitted_family_core() -> tuple[TEM, Protocol, torch.Tensor]:
+    """A small family core after one family pass over random frames of three looks."""
     torch.manual_seed(0)
     model = TEM.build(SMALL, 3, 32)
     p = load_protocol(TINY)
     frames = torch.randint(0, 256, (3, 24, 32, 32, 3), dtype=torch.uint8)
     train_family_phase1(model, frames, p.training.phase1, seed=0, progress=False)
-    model.eval()
+    return model.eval(), p, frames
+
+
+def test_look_fit_fits_only_the_look_vector_and_reconstructs_its_image_better() -> None:
+    """look-fit starts from the zero-shot head's look vector and moves only it: the core and
+    the conditioner are untouched, the head is still one the FiLM maps make (head_for of some
+    s), and the one target image comes back closer than through the zero-shot head."""
+    model, p, frames = _fitted_family_core()
     before = {k: v.clone() for k, v in model.state_dict().items()}
     cfg = replace(p.adapt, method="look-fit", look_steps=60, lr=0.05)
     fit = adapt(model, frames[0], frames[1, :1], cfg, seed=0)
@@ -221,12 +227,7 @@ def test_decoder_fit_moves_only_the_decoders_shifts_and_keeps_every_latent() -> 
     """decoder-fit: from the zero-shot head, only the biases of the decoder's two convolutions
     train; the encoder (so every frame's latent), every weight and the core stay, the one
     target image comes back closer than through the zero-shot head, and a seed repeats it."""
-    torch.manual_seed(0)
-    model = TEM.build(SMALL, 3, 32)
-    p = load_protocol(TINY)
-    frames = torch.randint(0, 256, (3, 24, 32, 32, 3), dtype=torch.uint8)
-    train_family_phase1(model, frames, p.training.phase1, seed=0, progress=False)
-    model.eval()
+    model, p, frames = _fitted_family_core()
     before = {k: v.clone() for k, v in model.state_dict().items()}
     cfg = replace(p.adapt, method="decoder-fit", look_steps=40, lr=0.05)
     fit = adapt(model, frames[0], frames[1, :1], cfg, seed=0)
