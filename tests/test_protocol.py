@@ -59,6 +59,28 @@ def test_the_pose_protocols_are_their_markov_one_with_the_pose_core_and_its_data
     assert same == quick
 
 
+def test_the_aligned_protocol_is_the_main_job_with_the_aligned_core_and_nothing_else() -> None:
+    """So docs/results.md's comparison with the main job is of the alignment recipe only."""
+    main = load_protocol(ROOT / "protocols" / "quick-family-pose.yaml")
+    aligned = load_protocol(ROOT / "protocols" / "quick-family-pose-aligned.yaml")
+    cfg = aligned.training.phase1
+    assert (cfg.align, cfg.align_epochs, cfg.align_freeze) == ("cosine", 8, True)
+    assert aligned.family.looks == 64 and aligned.adapt.method == "decoder-fit"
+    phase1 = dataclasses.replace(
+        cfg, align=main.training.phase1.align, align_epochs=0, align_freeze=False
+    )
+    same = dataclasses.replace(
+        aligned,
+        name=main.name,
+        source_file=main.source_file,
+        family=dataclasses.replace(aligned.family, looks=16),
+        training=dataclasses.replace(aligned.training, phase1=phase1),
+        adapt=dataclasses.replace(aligned.adapt, method="zero-shot"),
+        evaluation=dataclasses.replace(aligned.evaluation, unseen_looks=4),
+    )
+    assert same == main
+
+
 def test_quick_is_quick_pose_with_the_fine_tuned_chain_as_oh_full() -> None:
     """So quick-pose.yaml's measured source curve and TEM figures are quick.yaml's: only the
     oh_full reference (one Oh training fewer per target) differs."""

@@ -1,0 +1,70 @@
+# protocols/quick-family-pose.yaml (the main job) with an aligned core (issue 12; docs/results.md
+# section 12, "An aligned family core"): the family grows to 64 looks, an alignment stage of 8
+# epochs (8000 steps of the cosine InfoNCE alone) runs before the family pass and is kept through
+# it (the pass trains the decoders only), each head is the zero-shot head with its decoder's
+# shifts fitted to the one image (adapt.method: decoder-fit), and 8 unseen looks are scored (the
+# first 4 are the main job's). About 25 minutes on 2 cores, not a main-job size.
+name: quick-family-pose-aligned
+seed: 0
+scenario: my_way_home
+sequence:
+  - name: source
+    family: {looks: 64, seed: 0, light: [120, 255], transitions: 500}
+  - name: target1
+    appearance:
+      textures: {BIGBRIK1: STONE2, BIGDOOR2: WOOD1, CEIL4_2: REDWALL1, CRATE2: PGREEN,
+                 COMP01: COMPBLUE, TLITE6_1: DOGRMSC, FLOOR1_6: MARBLE1, SILVER2: PANEL1,
+                 SFALL2: ROCKRED1}
+  - name: target2
+    appearance:
+      textures: {BIGBRIK1: DOKGRIR, BIGDOOR2: BROWN1, CEIL4_2: ZZWOLF9, CRATE2: CEMENT1,
+                 COMP01: SKSNAKE4, TLITE6_1: MODWALL4, FLOOR1_6: GSTONE1, SILVER2: TANROCK2,
+                 SFALL2: METAL1, FLAT1_1: FLOOR1_7}
+  - name: target3
+    appearance:
+      textures: {BIGBRIK1: STONE2, BIGDOOR2: WOOD1, CEIL4_2: REDWALL1, CRATE2: PGREEN,
+                 COMP01: COMPBLUE, TLITE6_1: DOGRMSC, FLOOR1_6: MARBLE1, SILVER2: PANEL1,
+                 SFALL2: ROCKRED1}
+      light: 128
+data:
+  transitions: 1000
+  test_trajectories: 4
+  horizon: 20
+  target_horizon: 15
+  frame_size: 64
+  source_transitions: 5000
+# Small widths and few epochs: TEM and the Oh baseline train on the source's 5000 transitions,
+# the Oh chain on each target's 1000.
+model:
+  latent_dim: 32
+  head_channels: 16
+  core_channels: [32, 64, 128]
+  predictor_hidden: 256
+  predictor_factors: 256
+  look_dim: 32
+  dynamics: pose
+  pose_map: 5000
+  pose_hypotheses: 8
+training:
+  # the source pass (3 epochs of 5000 frames), the alignment stage (8 passes over the family's
+  # 64 x 500 (look, pose) pairs), then 3 passes that train the decoders only
+  phase1: {epochs: 3, batch_size: 32, lr: 0.002, kl_weight: 0.1, family_epochs: 3,
+           align: cosine, align_epochs: 8, align_freeze: true}
+  phase2: {epochs: 20, batch_size: 32, lr: 0.002, beta: 0.1, unroll: 3}
+baseline:
+  channels: [16, 32, 32, 32]
+  kernels: [8, 6, 6, 4]
+  hidden: 256
+  factors: 256
+  curriculum:
+    - {steps: 1, epochs: 4, lr: 0.001, batch_size: 32, schedule: onecycle}
+    - {steps: 3, epochs: 1, lr: 0.0003, batch_size: 16}
+  # the fine-tuned chain's model right after each target: one Oh training fewer per target, so
+  # the main job stays within 5 minutes on 2 cores (benchmarks/family.py trains it from scratch)
+  oh_full: finetuned
+adapt:
+  method: decoder-fit
+  target_observations: 1
+evaluation:
+  unseen_looks: 8
+  context: 8
