@@ -264,7 +264,7 @@ class Phase1Config:
         limit=10_000,
         help="family cores: passes over the family's (look, pose) pairs that train the look "
         "conditioner and f_S on the alignment term alone, before the family pass (0: none); "
-        "needs align contrastive or cosine, since a plain pull alone collapses the latent",
+        "needs align contrastive, cosine or centred, since a plain pull alone collapses the latent",
     )
     align_lr: float = field(
         3e-4,
@@ -801,8 +801,8 @@ def _check_shapes(raw: ProtocolFile | Protocol, source: str) -> None:
     phase1 = raw.training.phase1
     if phase1.align_epochs > 0 and phase1.align == "mse":
         raise ProtocolError(
-            f"{where}training.phase1.align_epochs: an alignment stage needs align contrastive "
-            "or cosine (a squared-distance pull alone collapses the latent), got align mse"
+            f"{where}training.phase1.align_epochs: an alignment stage needs align contrastive, "
+            "cosine or centred (a squared-distance pull alone collapses the latent), got align mse"
         )
     if phase1.align_freeze and phase1.align_epochs == 0:
         raise ProtocolError(

@@ -473,8 +473,9 @@ def adapt_decoder_fit(
 
     Why: on a core whose encoding was kept after an alignment stage (``align_freeze``) a new
     look's latent is aligned, but its zero-shot decoder renders it worse than the look's mean
-    image (docs/results.md section 12); 19 numbers fitted to the one image correct its colours
-    where a fitted decoder (hundreds of weights) learns that one frame instead."""
+    image (docs/results.md section 12). head_channels + 3 numbers (19 at the quick widths)
+    fitted to the one image correct its colours; the whole decoder fitted to it learns that
+    one frame instead (measured in the same section)."""
     if model.core.looks is None:
         raise TemContinualError(
             "adapt.method: decoder-fit needs a look-conditioned core (model.look_dim > 0)"

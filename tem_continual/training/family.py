@@ -130,9 +130,9 @@ def centred_alignment(mean: torch.Tensor, mean2: torch.Tensor) -> torch.Tensor:
     A latent whose frames share a large common part (measured on the default 16-look core:
     its batch mean's norm is 0.98 against 1.54 per frame) puts every pair at a similar cosine
     (0.49 for a pose pair, 0.44 for any two frames), so the softmax starts near uniform and
-    sits there for thousands of steps; less that common part, 0.14 against 0.003. Centring
-    is what a projection head's batch norm does in SimCLR and DINO's centring does for the
-    same reason."""
+    sits there for thousands of steps; less that common part, 0.14 against 0.003 (centring as
+    a projection head's batch norm does in SimCLR). Measured, it does not align: what is left
+    is mostly the look, and the term stays above a uniform guess (docs/results.md section 12)."""
     centre = torch.cat([mean, mean2]).mean(dim=0, keepdim=True)
     return cosine_alignment(mean - centre, mean2 - centre)
 
