@@ -225,7 +225,9 @@ def core_for(p: Protocol, family: EnvironmentFamily, out: Path, key: str) -> tup
     return model, seconds
 
 
-def draw_strip(tem: TEM, oh: OhModel, test: Trajectories, args: argparse.Namespace, path: Path):
+def draw_strip(
+    tem: TEM, oh: OhModel, test: Trajectories, args: argparse.Namespace, path: Path
+) -> None:
     """The first ``--strips`` test trajectories of a look: truth, TEM with the look's head and
     the unadapted source Oh model, 10 steps from o_0."""
     f, a = test.frames[: args.strips], test.actions[: args.strips]
