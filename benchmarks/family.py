@@ -473,7 +473,9 @@ def plot(figures: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
-def main() -> None:
+def parser() -> argparse.ArgumentParser:
+    """The benchmark's options; benchmarks/decoder_probe.py takes the same ones to rebuild a
+    cell's protocol and check a ``--cores`` folder's settings."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("protocol")
     ap.add_argument("--looks", default="1,4,16,64", help="family sizes M")
@@ -556,7 +558,11 @@ def main() -> None:
     )  # fmt: skip
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="runs/family-scaling")
-    args = ap.parse_args()
+    return ap
+
+
+def main() -> None:
+    args = parser().parse_args()
     args.light = _list(args.light, int)
     looks, seeds = _list(args.looks, int), _list(args.seeds, int)
     out = Path(args.out)

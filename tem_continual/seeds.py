@@ -40,6 +40,7 @@ STREAMS: dict[str, int] = {
     "alignment": 30,  # the chance permutation of the alignment diagnostic
     "family_look": 40,  # look ``look`` of a family drawn with the family's seed
     "unseen_look": 41,  # look ``look`` of evaluation.unseen_looks (never a family's)
+    "decoder_probe": 50,  # benchmarks/decoder_probe.py: a stored core's retrained decoder
 }
 
 

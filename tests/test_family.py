@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -586,35 +587,31 @@ def test_a_family_run_stores_the_family_heads_and_scores_unseen_looks(tmp_path: 
     assert "remove it to redo" in broken.output
 
 
-@pytest.mark.slow
-def test_the_scaling_benchmark_ends_with_its_figures(tmp_path: Path) -> None:
+#: benchmarks/family.py's cell options of the tiny run below (decoder_probe.py takes them too)
+TINY_CELL = ["--seeds", "0", "--unseen", "1", "--per-look", "16", "--images", "32", "--seen", "1"]
+
+
+@pytest.fixture(scope="module")
+def scaling_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[str], Path, Any]:
+    """benchmarks/family.py on tiny_family.yaml, M = 1 and 2: (its command, --out, the run)."""
     import subprocess
     import sys
 
-    root = HERE.parent
+    out = tmp_path_factory.mktemp("scaling")
     cmd = [
-        sys.executable,
-        str(root / "benchmarks" / "family.py"),
-        str(TINY),
-        "--looks",
-        "1,2",
-        "--seeds",
-        "0",
-        "--unseen",
-        "1",
-        "--per-look",
-        "16",
-        "--images",
-        "32",
-        "--seen",
-        "1",
-        "--localise",
-        "--strips",
-        "1",
-        "--out",
-        str(tmp_path),
-    ]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=root)
+        sys.executable, str(HERE.parent / "benchmarks" / "family.py"), str(TINY),
+        "--looks", "1,2", *TINY_CELL, "--localise", "--strips", "1", "--out", str(out),
+    ]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=HERE.parent)
+    return cmd, out, done
+
+
+@pytest.mark.slow
+def test_the_scaling_benchmark_ends_with_its_figures(scaling_run) -> None:
+    import subprocess
+
+    root = HERE.parent
+    cmd, tmp_path, done = scaling_run
     assert done.returncode == 0, done.stderr[-2000:]
     figures = json.loads(done.stdout.strip().splitlines()[-1])
     assert figures["benchmark"] == "family" and figures["looks"] == [1, 2]
@@ -640,6 +637,68 @@ def test_the_scaling_benchmark_ends_with_its_figures(tmp_path: Path) -> None:
     assert not any("look" in name for name in strips)
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=root)
     assert json.loads(again.stdout.strip().splitlines()[-1])["figures"] == figures["figures"]
+
+
+def test_a_palette_fitted_to_one_frame_paints_it_and_falls_back_to_its_mean_colour() -> None:
+    """benchmarks/decoder_probe.py's closed-form palette: with one-hot class maps and a small
+    ridge it recovers the colours that painted the frame exactly; a class the frame does not
+    show gets the frame's mean colour, whatever the ridge."""
+    bench = _bench("decoder_probe")
+    g = torch.Generator().manual_seed(0)
+    labels = torch.randint(0, 3, (2, 8, 8), generator=g)  # classes 0-2 of K = 4: 3 never shown
+    classes = torch.nn.functional.one_hot(labels, 4).permute(0, 3, 1, 2).double()
+    palette = torch.rand(2, 4, 3, generator=g, dtype=torch.float64)
+    frames = bench.paint(classes, palette)
+    fitted = bench.fit_palette(classes.flatten(2), frames.flatten(2), 1e-9)
+    assert torch.allclose(fitted[:, :3], palette[:, :3], atol=1e-6)
+    mean = frames.flatten(2).mean(dim=2)
+    for ridge in (1e-9, 10.0):
+        got = bench.fit_palette(classes.flatten(2), frames.flatten(2), ridge)
+        assert torch.allclose(got[:, 3], mean, atol=1e-9)
+    assert torch.allclose(bench.paint(classes, fitted), frames, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_the_decoder_probe_retrains_a_stored_cores_decoder_and_ends_with_its_figures(
+    scaling_run,
+) -> None:
+    """benchmarks/decoder_probe.py on the tiny scaling run's M = 2 core: both decoders train
+    and score every look before and after, phase II included; settings that did not make the
+    cores, or no --cores, are refused."""
+    import subprocess
+    import sys
+
+    _, out, done = scaling_run
+    assert done.returncode == 0, done.stderr[-2000:]
+    cmd = [
+        sys.executable, str(HERE.parent / "benchmarks" / "decoder_probe.py"), str(TINY),
+        "--looks", "2", *TINY_CELL,
+    ]  # fmt: skip
+    runs = {
+        "palette": ["--steps", "3", "--classes", "4", "--every", "2", "--phase2", "1"],
+        "film": ["--epochs", "1"],
+    }
+    for decoder, extra in runs.items():
+        got = subprocess.run(
+            [*cmd, "--cores", str(out), "--decoder", decoder, *extra],
+            capture_output=True, text=True, timeout=600, cwd=HERE.parent,
+        )  # fmt: skip
+        assert got.returncode == 0, got.stderr[-2000:]
+        line = json.loads(got.stdout.strip().splitlines()[-1])
+        assert line["benchmark"] == "decoder_probe" and line["decoder"] == decoder
+        (cell,) = line["cells"]
+        for when in ("before", "after"):
+            assert cell[when]["new"]["looks"] == 2 and cell[when]["seen"]["looks"] == 1
+        assert set(line["rows"]["M2-s0"]) == {"target1", "unseen00"} | {
+            n for n, r in line["rows"]["M2-s0"].items() if r["seen"]
+        }
+    other = subprocess.run(
+        [*cmd, "--cores", str(out), "--decoder", "film", "--images", "64"],
+        capture_output=True, text=True, timeout=600, cwd=HERE.parent,
+    )  # fmt: skip
+    assert other.returncode != 0 and "images 32 (now 64)" in other.stderr
+    bare = subprocess.run([*cmd, "--decoder", "film"], capture_output=True, text=True, timeout=60)
+    assert bare.returncode != 0 and "--cores" in bare.stderr
 
 
 def test_localisation_finds_a_frame_of_the_map_exactly_and_chance_does_not() -> None:
