@@ -15,8 +15,10 @@ encoding (every latent as the core makes it) and retrains only the decoding side
   new look's palette will be fitted on its one image: does a layout / palette split draw a new
   look from one image?
 
-``--phase2 E`` then retrains the Markov predictor for E epochs on the source through the new
-decoder (phase II, eq. 5-7), since the core's predictor was fitted through the old one.
+``--strips N`` draws N test trajectories of every new look after retraining, under
+``--out``'s ``strips-M<M>-s<seed>/``. ``--phase2 E`` then retrains the Markov predictor for
+E epochs on the source through the new decoder (phase II, eq. 5-7), since the core's
+predictor was fitted through the old one.
 Every look of family.py's cell (the protocol's targets, ``--unseen`` looks, ``--seen`` of the
 family's own) gets its head from its first observation and is scored on its test
 trajectories: reconstruction over the look's mean image, TEM's K-step error against
@@ -50,6 +52,8 @@ from torch.nn import functional as F
 from tem_continual.data import load_or_collect_trajectories, replay
 from tem_continual.device import matmul_gflops
 from tem_continual.evaluation.continual import score, score_copy_last
+from tem_continual.evaluation.metrics import unroll_predictions
+from tem_continual.evaluation.plots import trajectory_strip_png
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import checkpoint
 from tem_continual.models.base import to_float
@@ -198,10 +202,27 @@ def eval_looks(p: Any, base: Any, family: EnvironmentFamily, args: argparse.Name
     return out
 
 
-def score_looks(model: TEM, oh: Any, looks: list, head_of) -> dict[str, dict[str, Any]]:
+def score_looks(
+    model: TEM,
+    oh: Any,
+    looks: list,
+    head_of,
+    strips: tuple[Path, int] | None = None,
+    label: str = "TEM",
+) -> dict[str, dict[str, Any]]:
+    """Each look's row; with ``strips`` (folder, n), the first n test trajectories of every
+    new look drawn there (truth, TEM, the unadapted source Oh model), 10 steps from o_0."""
     rows = {}
     for name, test, first, seen in looks:
         tem = model.with_head(head_of(first))
+        if strips is not None and not seen:
+            folder, n = strips
+            f, a = test.frames[:n], test.actions[:n]
+            preds = {
+                label: unroll_predictions(tem, f, a),
+                "Oh unadapted": unroll_predictions(oh, f, a),
+            }
+            trajectory_strip_png(np.asarray(f), preds, folder / f"{name}.png", trajectories=len(f))
         use = fb.latent_use(tem, test.frames)
         rows[name] = {
             "seen": seen,
@@ -283,7 +304,9 @@ def probe_cell(base: Any, looks: int, seed: int, args: argparse.Namespace) -> di
         )  # fmt: skip
         model.eval().requires_grad_(False)
     cell["train_seconds"] = round(time.perf_counter() - started, 1)
-    rows = score_looks(model, oh, looks_scored, head_of)
+    strips = (Path(args.out) / f"strips-M{looks}-s{seed}", args.strips) if args.strips else None
+    label = f"TEM ({args.decoder} decoder)"
+    rows = score_looks(model, oh, looks_scored, head_of, strips, label)
     cell["after"] = summarise(rows)
     cell["rows"] = rows
     return cell

@@ -675,7 +675,20 @@ def test_the_decoder_probe_retrains_a_stored_cores_decoder_and_ends_with_its_fig
         "--looks", "2", *TINY_CELL,
     ]  # fmt: skip
     runs = {
-        "palette": ["--steps", "3", "--classes", "4", "--every", "2", "--phase2", "1"],
+        "palette": [
+            "--steps",
+            "3",
+            "--classes",
+            "4",
+            "--every",
+            "2",
+            "--phase2",
+            "1",
+            "--strips",
+            "1",
+            "--out",
+            str(out / "probe"),
+        ],
         "film": ["--epochs", "1"],
     }
     for decoder, extra in runs.items():
@@ -692,6 +705,8 @@ def test_the_decoder_probe_retrains_a_stored_cores_decoder_and_ends_with_its_fig
         assert set(line["rows"]["M2-s0"]) == {"target1", "unseen00"} | {
             n for n, r in line["rows"]["M2-s0"].items() if r["seen"]
         }
+    strips = {p.name for p in (out / "probe" / "strips-M2-s0").iterdir()}
+    assert strips == {"target1.png", "unseen00.png"}  # the new looks, not the seen one
     other = subprocess.run(
         [*cmd, "--cores", str(out), "--decoder", "film", "--images", "64"],
         capture_output=True, text=True, timeout=600, cwd=HERE.parent,
