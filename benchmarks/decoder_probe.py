@@ -327,6 +327,11 @@ def main() -> None:
     args = ap.parse_args()
     if not args.cores:
         ap.error("--cores DIR is required: the family.py output whose cores are probed")
+    unused = {"--method": args.method != "zero-shot", "--oh-full": args.oh_full,
+              "--localise": args.localise}  # fmt: skip
+    ignored = [flag for flag, given in unused.items() if given]
+    if ignored:
+        ap.error(f"{', '.join(ignored)}: family.py's, not used here (heads are zero-shot's)")
     for name in ("epochs", "steps", "classes", "batch", "every"):
         if getattr(args, name) < 1:
             ap.error(f"--{name} must be at least 1")

@@ -714,6 +714,9 @@ def test_the_decoder_probe_retrains_a_stored_cores_decoder_and_ends_with_its_fig
     assert other.returncode != 0 and "images 32 (now 64)" in other.stderr
     bare = subprocess.run([*cmd, "--decoder", "film"], capture_output=True, text=True, timeout=60)
     assert bare.returncode != 0 and "--cores" in bare.stderr
+    unused = [*cmd, "--cores", str(out), "--decoder", "film", "--method", "colour"]
+    got = subprocess.run(unused, capture_output=True, text=True, timeout=60)
+    assert got.returncode != 0 and "--method: family.py's, not used here" in got.stderr
 
 
 def test_localisation_finds_a_frame_of_the_map_exactly_and_chance_does_not() -> None:
