@@ -40,6 +40,7 @@ import copy
 import dataclasses
 import importlib.util
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -49,7 +50,6 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from tem_continual.data import load_or_collect_trajectories, replay
 from tem_continual.device import matmul_gflops
 from tem_continual.evaluation.continual import score, score_copy_last
 from tem_continual.evaluation.metrics import unroll_predictions
@@ -69,6 +69,7 @@ def _family_bench() -> Any:
     spec = importlib.util.spec_from_file_location("family_bench", here)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
@@ -182,26 +183,6 @@ def palette_head(model: TEM, classes: ClassHead, first: torch.Tensor, ridge: flo
     return PaletteHead(encoder, PaletteDecoder(classes, palette))
 
 
-def eval_looks(p: Any, base: Any, family: EnvironmentFamily, args: argparse.Namespace) -> list:
-    """(name, test trajectories, first frame, seen) for family.py's looks of a cell."""
-    names = [s.name for s in p.sequence]
-    out = []
-    for i, spec in enumerate(fb.eval_looks(base, args.unseen)):
-        index = names.index(spec.name) if spec.name in names else len(names) + i
-        test = load_or_collect_trajectories(
-            spec, p.data.test_trajectories, p.test_steps(spec.name), p.seed, p.data.explore,
-            progress=False,
-        )  # fmt: skip
-        first = to_float(fb.first_transition(p, spec, index).obs[:1])
-        out.append((spec.name, test, first, False))
-    src_test = family.test(p.source.name)
-    for name in family.look_names[: args.seen or 0]:
-        spec = family.spec(name)
-        test = replay(spec, list(src_test.seeds), src_test.actions)
-        out.append((name, test, to_float(family.look_transitions(name).obs[:1]), True))
-    return out
-
-
 def score_looks(
     model: TEM,
     oh: Any,
@@ -213,8 +194,9 @@ def score_looks(
     """Each look's row; with ``strips`` (folder, n), the first n test trajectories of every
     new look drawn there (truth, TEM, the unadapted source Oh model), 10 steps from o_0."""
     rows = {}
-    for name, test, first, seen in looks:
-        tem = model.with_head(head_of(first))
+    for look in looks:
+        name, test, seen = look.spec.name, look.test, look.seen
+        tem = model.with_head(head_of(look.first))
         if strips is not None and not seen:
             folder, n = strips
             f, a = test.frames[:n], test.actions[:n]
@@ -270,7 +252,7 @@ def probe_cell(base: Any, looks: int, seed: int, args: argparse.Namespace) -> di
     model = checkpoint.load(path, TEM).eval().requires_grad_(False)
     oh = fb.source_oh(p, family, cores, seed)
     frames = family.look_frames()
-    looks_scored = eval_looks(p, base, family, args)
+    looks_scored = fb.cell_looks(p, base, family, args.unseen, args.seen or 0)
     cell: dict[str, Any] = {"looks": looks, "seed": seed}
     cell["before"] = summarise(score_looks(model, oh, looks_scored, model.look_head))
     started = time.perf_counter()

@@ -40,8 +40,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -162,6 +164,49 @@ def eval_looks(p: Protocol, unseen: int) -> list[EnvSpec]:
     return [*p.targets, *unseen_looks(p, count=unseen, seed=UNSEEN_SEED)]
 
 
+@dataclasses.dataclass(frozen=True)
+class ScoredLook:
+    """One look a cell scores. A new look (a target or an unseen look) has the runner's
+    position ``index``, which seeds its own D_T (its first observation, its oh_full data); a
+    look the family trained on (``seen``) has the source's test trajectories replayed in it
+    and its first frame of the family's D_T."""
+
+    spec: EnvSpec
+    test: Trajectories
+    first: torch.Tensor  # o_0 as float (1, 3, S, S): what its head is made from
+    seen: bool
+    index: int | None  # the runner's position (None for a seen look)
+    own: Callable[[], Transitions]  # its own D_T (--localise; oh_full for a new look)
+
+
+def cell_looks(
+    p: Protocol, base: Protocol, family: EnvironmentFamily, unseen: int, seen: int
+) -> list[ScoredLook]:
+    """The looks a cell of ``p`` (the cell's protocol, built from ``base``) scores: the
+    targets and ``unseen`` unseen looks, then ``seen`` of the family's own drawn looks."""
+    names = [s.name for s in p.sequence]
+    out: list[ScoredLook] = []
+    for i, spec in enumerate(eval_looks(base, unseen)):
+        # a target's first observation is the runner's (its D_T's first); unseen looks follow
+        index = names.index(spec.name) if spec.name in names else len(names) + i
+        test = load_or_collect_trajectories(
+            spec, p.data.test_trajectories, p.test_steps(spec.name), p.seed, p.data.explore,
+            progress=False,
+        )  # fmt: skip
+        first = to_float(first_transition(p, spec, index).obs[:1])
+        own = functools.partial(own_transitions, p, spec, index)
+        out.append(ScoredLook(spec, test, first, False, index, own))
+    src_test = family.test(p.source.name)
+    for name in family.look_names[:seen]:
+        # a look the core trained on: nothing new is asked of the encoder
+        spec = family.spec(name)
+        test = replay(spec, list(src_test.seeds), src_test.actions)
+        first = to_float(family.look_transitions(name).obs[:1])
+        own = functools.partial(family.look_transitions, name)
+        out.append(ScoredLook(spec, test, first, True, None, own))
+    return out
+
+
 def first_transition(p: Protocol, spec: EnvSpec, index: int) -> Transitions:
     """The look's first transition of its own D_T (never a test frame): only its observation
     o_0 is used."""
@@ -171,17 +216,18 @@ def first_transition(p: Protocol, spec: EnvSpec, index: int) -> Transitions:
 
 
 def head_for(
-    p: Protocol, model: TEM, family: EnvironmentFamily, spec: EnvSpec, index: int, method: str
+    p: Protocol, model: TEM, family: EnvironmentFamily, look: ScoredLook, method: str
 ) -> torch.nn.Module:
     """The look's head from its first observation: zero-shot (no gradient step), or
     ``method`` (adapt.method) starting from that zero-shot head, with the protocol's adapt
-    settings."""
-    first = first_transition(p, spec, index)
-    if method == "zero-shot":
-        return model.look_head(to_float(first.obs[:1]))
+    settings (a new look only: a seen look's head is always the zero-shot one)."""
+    if method == "zero-shot" or look.seen:
+        return model.look_head(look.first)
+    assert look.index is not None
+    first = first_transition(p, look.spec, look.index)
     q = dataclasses.replace(p, adapt=dataclasses.replace(p.adapt, method=method, transitions=0))
     source_obs = family.observations(p.source.name)
-    return TEMTrainer(q, progress=False).adapt(model, source_obs, first, step=index).head
+    return TEMTrainer(q, progress=False).adapt(model, source_obs, first, step=look.index).head
 
 
 def source_oh(p: Protocol, family: EnvironmentFamily, out: Path, seed: int) -> OhModel:
@@ -202,12 +248,15 @@ def own_transitions(p: Protocol, spec: EnvSpec, index: int) -> Transitions:
     )  # fmt: skip
 
 
-def oh_full(p: Protocol, spec: EnvSpec, index: int, out: Path, seed: int) -> OhModel:
-    """Oh trained from scratch on the look's own ``data.transitions`` (baseline.oh_full)."""
-    path = out / "oh" / f"full-{spec.name}-s{seed}.safetensors"
+def oh_full(p: Protocol, look: ScoredLook, out: Path, seed: int) -> OhModel:
+    """Oh trained from scratch on the new look's own ``data.transitions`` (baseline.oh_full),
+    the D_T of its own position (kept under a name with that position, so a model trained
+    on another look's exploration seed is never reused)."""
+    if look.index is None:
+        raise ValueError(f"{look.spec.name}: oh_full is for new looks, not the family's own")
+    path = out / "oh" / f"full-{look.spec.name}-s{seed}-env{look.index}.safetensors"
     if not path.exists():
-        transitions = own_transitions(p, spec, index)
-        model = OhTrainer(p, progress=False).train(transitions, seed_for("oh_full", seed))
+        model = OhTrainer(p, progress=False).train(look.own(), seed_for("oh_full", seed))
         checkpoint.save(model, path)
     return checkpoint.load(path, OhModel)
 
@@ -259,38 +308,13 @@ def run_cell(
     src_test = family.test(p.source.name)
     cell["source"] = score(model, src_test.frames, src_test.actions).mean_kstep
     cell["envs"] = {}
-    names = [s.name for s in p.sequence]
-    # (spec, test set, head, seen, the look's own D_T for --localise)
-    looks: list[tuple[EnvSpec, Trajectories, torch.nn.Module, bool, Any]] = []
-    for i, spec in enumerate(eval_looks(base, args.unseen)):
-        # a target's first observation is the runner's (its D_T's first); unseen looks follow
-        index = names.index(spec.name) if spec.name in names else len(names) + i
-        test = load_or_collect_trajectories(
-            spec,
-            p.data.test_trajectories,
-            p.test_steps(spec.name),
-            p.seed,
-            p.data.explore,
-            progress=False,
-        )
-        head = head_for(p, model, family, spec, index, args.method)
-        looks.append(
-            (spec, test, head, False, lambda spec=spec, i=index: own_transitions(p, spec, i))
-        )
-    for name in family.look_names[: args.seen or 0]:
-        # a look the core trained on: the source's test trajectories replayed in it, its head
-        # from its own first D_T frame (a training frame: nothing new is asked of the encoder)
-        spec = family.spec(name)
-        test = replay(spec, list(src_test.seeds), src_test.actions)
-        first = to_float(family.look_transitions(name).obs[:1])
-        looks.append(
-            (spec, test, model.look_head(first), True, lambda n=name: family.look_transitions(n))
-        )
+    looks = cell_looks(p, base, family, args.unseen, args.seen or 0)
     if args.localise:  # the source itself, in its own latent: what the core keeps of the pose
         d_t = family.transitions(p.source.name)
         cell["source_localisation"] = localisation(model, src_test, d_t)
-    for spec, test, head, seen, d_t_of in looks:
-        tem = model.with_head(head)
+    for look in looks:
+        spec, test, seen = look.spec, look.test, look.seen
+        tem = model.with_head(head_for(p, model, family, look, args.method))
         s = score(tem, test.frames, test.actions)
         row = {
             "tem": s.mean_kstep,
@@ -300,15 +324,17 @@ def run_cell(
             "oh_unadapted": score(oh, test.frames, test.actions).mean_kstep,
         }
         if args.oh_full and not seen:
+            assert look.index is not None
             row["oh_full"] = score(
-                oh_full(p, spec, index, models, seed), test.frames, test.actions
+                oh_full(p, look, models, seed), test.frames, test.actions
             ).mean_kstep
+            row["oh_full_explore_seed"] = seed_for("explore", p.seed, env=look.index)
         row["seen"] = seen
         if args.strips and not seen:
             draw_strip(tem, oh, test, args, out / "strips" / f"{key}-{spec.name}.png")
         row.update(latent_use(tem, test.frames))
         if args.localise:
-            row["localisation"] = localisation(tem, test, d_t_of())
+            row["localisation"] = localisation(tem, test, look.own())
         # a seen look's test set is the source's replayed: its pairs are the source's own frames
         paired = src_test if seen else replay(p.source, list(test.seeds), test.actions)
         a = alignment(model, tem, paired.frames, test.frames, seed=seed)

@@ -600,7 +600,8 @@ def scaling_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[str], Pa
     out = tmp_path_factory.mktemp("scaling")
     cmd = [
         sys.executable, str(HERE.parent / "benchmarks" / "family.py"), str(TINY),
-        "--looks", "1,2", *TINY_CELL, "--localise", "--strips", "1", "--out", str(out),
+        "--looks", "1,2", *TINY_CELL, "--localise", "--strips", "1", "--oh-full",
+        "--out", str(out),
     ]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=HERE.parent)
     return cmd, out, done
@@ -631,6 +632,19 @@ def test_the_scaling_benchmark_ends_with_its_figures(scaling_run) -> None:
                 f"{w}_{q}" for w in ("latent", "pixels", "chance") for q in ("position", "angle")
             }
             assert 0.0 <= env["latent_angle"] <= 180.0 and env["pixels_position"] >= 0.0
+    # each new look's oh_full is trained on its own position's D_T (target1 is the runner's
+    # step 1; unseen00 follows the sequence and the targets: 2 + 1), never another look's
+    from tem_continual.seeds import seed_for
+
+    position = {"target1": 1, "unseen00": 3}
+    for cell in ("M1-s0", "M2-s0"):
+        for name, env in rows[cell]["envs"].items():
+            if env["seen"]:
+                assert "oh_full" not in env
+                continue
+            assert env["oh_full_explore_seed"] == seed_for("explore", 0, env=position[name])
+            kept = tmp_path / "oh" / f"full-{name}-s0-env{position[name]}.safetensors"
+            assert kept.exists()
     assert (tmp_path / "scaling.png").stat().st_size > 0
     strips = {p.name for p in (tmp_path / "strips").iterdir()}
     assert {"M2-s0-unseen00.png", "M1-s0-target1.png"} <= strips  # not the seen look's
@@ -739,10 +753,13 @@ def test_localisation_finds_a_frame_of_the_map_exactly_and_chance_does_not() -> 
 
 def _bench(name: str):
     import importlib.util
+    import sys
 
-    spec = importlib.util.spec_from_file_location(name, HERE.parent / "benchmarks" / f"{name}.py")
+    path = HERE.parent / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # a benchmark's dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
