@@ -18,7 +18,14 @@ each): whether more looks make the alignment reach looks the probe never saw.
 
     python benchmarks/align_probe.py protocols/quick-family.yaml CORE.safetensors \\
         [--steps 2000] [--lr 3e-4] [--batch 32] [--held 100] [--every 200] [--looks M] \\
-        [--unseen U] [--align cosine|centred]
+        [--unseen U] [--align cosine|centred] [--joint W] [--save PATH]
+
+``--joint W`` trains with the family pass's whole loss instead (every look's reconstruction
+and KL, the translation term, and the cosine term at weight W; f_S, g_S and the look
+conditioner): can a latent that the default core's heads draw from also be aligned, or does
+the alignment overwrite what draws a frame? Each split then also scores its heads'
+reconstruction over that split's frames' mean image (1: no better than painting the mean).
+``--save PATH`` keeps the trained core (safetensors).
 
 ``CORE`` is a family core saved by `benchmarks/family.py` (its ``cores/`` folder) for that
 protocol's family. Ends with one JSON line.
@@ -40,7 +47,12 @@ from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM, checkpoint
 from tem_continual.models.base import to_float
 from tem_continual.protocol import Protocol, load_protocol
-from tem_continual.training.family import INFONCE, family_parameters, pair_means
+from tem_continual.training.family import (
+    INFONCE,
+    family_loss_fn,
+    family_parameters,
+    pair_means,
+)
 
 
 @torch.no_grad()
@@ -48,10 +60,14 @@ def pose_pairing(model: TEM, looks: torch.Tensor, poses: slice) -> dict[str, flo
     """Retrieval and alignment / chance of looks 1..M-1 against look 0 (the source) over the
     frames ``looks[:, poses]``, each look's head from its first frame of the split."""
     model.eval()
-    z = []
+    z, recon = [], []
     for m in range(looks.shape[0]):
         frames = to_float(looks[m, poses])
-        z.append(model.encode(frames, model.look_head(frames[:1])))
+        head = model.look_head(frames[:1])
+        z.append(model.encode(frames, head))
+        drawn = model.decode(z[-1], head)
+        mean_image = (frames.mean(dim=0, keepdim=True) - frames).pow(2).mean()
+        recon.append(float((drawn - frames).pow(2).mean() / mean_image.clamp_min(1e-12)))
     n = len(z[0])
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(0))
     retrieval, ratio = [], []
@@ -65,6 +81,8 @@ def pose_pairing(model: TEM, looks: torch.Tensor, poses: slice) -> dict[str, flo
         "retrieval": round(sum(retrieval) / len(retrieval), 4),
         "retrieval_chance": round(1 / n, 4),
         "alignment_to_chance": round(sum(ratio) / len(ratio), 3),
+        # every look's head (look 0 the source's too): its reconstruction / the mean image
+        "recon_to_mean_image": round(sum(recon) / len(recon), 3),
     }
 
 
@@ -96,6 +114,12 @@ def main() -> None:
     ap.add_argument(
         "--align", choices=("cosine", "centred"), default="cosine", help="phase1.align's term"
     )
+    ap.add_argument(
+        "--joint", type=float, default=None, metavar="W",
+        help="train the family pass's whole loss (reconstruction, KL, translation) with the "
+        "cosine term at weight W, not the term alone",
+    )  # fmt: skip
+    ap.add_argument("--save", default=None, help="keep the trained core here (safetensors)")
     args = ap.parse_args()
     started = time.perf_counter()
     rate = matmul_gflops()
@@ -142,24 +166,43 @@ def main() -> None:
     with torch.no_grad():  # where the stored core leaves the term: log(batch) is a guess
         start = sum(float(batch_loss()) for _ in range(10)) / 10
     print(f"InfoNCE on training pairs before: {start:.3f} (uniform {math.log(b):.3f})")
+    if args.joint is not None:  # the family pass's loss on the training poses, the term in it
+        cfg = dataclasses.replace(
+            p.training.phase1, align=args.align, align_weight=args.joint, align_freeze=False
+        )
+        joint = family_loss_fn(model, looks[:, :kept].contiguous(), cfg)
     params = family_parameters(model)
     opt = torch.optim.Adam(params, lr=args.lr)
-    curve = []
+    curve, recon_curve = [], []
     model.train()
     for step in range(args.steps):
-        loss = batch_loss()
+        if args.joint is None:
+            loss = batch_loss()
+            value = loss
+        else:
+            look = torch.randint(0, m_looks, (b,))
+            loss, terms = joint(look * kept + torch.randint(0, kept, (b,)))
+            value = terms["align"]
+            recon_curve.append(float(terms["recon_mse"]))
         opt.zero_grad()
         loss.backward()
         opt.step()
-        curve.append(float(loss.detach()))
+        curve.append(float(value.detach()))
         if (step + 1) % args.every == 0:
             recent = sum(curve[-args.every :]) / args.every
+            rec = (
+                f", reconstruction MSE {sum(recon_curve[-args.every :]) / args.every:.5f}"
+                if recon_curve
+                else ""
+            )
             print(
-                f"step {step + 1}: InfoNCE {recent:.3f} (uniform {math.log(b):.3f})",
+                f"step {step + 1}: InfoNCE {recent:.3f} (uniform {math.log(b):.3f}){rec}",
                 flush=True,
             )
     after = pairing()
     print("after", json.dumps(after))
+    if args.save:
+        checkpoint.save(model, args.save)
     every = max(1, args.every)
     print(
         json.dumps(
@@ -170,6 +213,7 @@ def main() -> None:
                 "steps": args.steps,
                 "lr": args.lr,
                 "align": args.align,
+                "joint": args.joint,
                 "batch": args.batch,
                 "looks": m_looks,
                 "unseen": len(unseen) - 1,
@@ -182,6 +226,11 @@ def main() -> None:
                 "curve": [
                     round(sum(curve[i : i + every]) / len(curve[i : i + every]), 3)
                     for i in range(0, len(curve), every)
+                ],
+                # the joint loss's reconstruction MSE per pixel, on the same steps
+                "recon_curve": [
+                    round(sum(recon_curve[i : i + every]) / len(recon_curve[i : i + every]), 5)
+                    for i in range(0, len(recon_curve), every)
                 ],
                 "seconds": round(time.perf_counter() - started, 1),
                 "matmul_gflops": round(rate, 1),

@@ -847,6 +847,25 @@ def test_align_probe_scores_identical_looks_as_aligned_and_trains_a_stored_core(
     assert set(line["after"]) == {"train", "held", "unseen_train", "unseen_held"}
     bad = subprocess.run([*cmd, "--looks", "1"], capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "--looks" in bad.stderr
+    # --joint: the family pass's whole loss, so g_S trains too (the term alone leaves it)
+    kept = tmp_path / "joint.safetensors"
+    joint = subprocess.run(
+        [*cmd, "--joint", "10", "--save", str(kept), "--steps", "2", "--every", "1", "--held", "8",
+         "--batch", "8"],
+        capture_output=True, text=True, timeout=300, cwd=HERE.parent,
+    )  # fmt: skip
+    assert joint.returncode == 0, joint.stderr[-2000:]
+    line = json.loads(joint.stdout.strip().splitlines()[-1])
+    assert line["joint"] == 10.0 and len(line["recon_curve"]) == 2 == len(line["curve"])
+    assert all(v["recon_to_mean_image"] > 0 for v in line["after"].values())
+    trained, stored = checkpoint.load(kept, TEM), checkpoint.load(core, TEM)
+    g_s = [
+        torch.equal(a, b)
+        for a, b in zip(
+            trained.core.decoder.parameters(), stored.core.decoder.parameters(), strict=True
+        )
+    ]
+    assert not all(g_s)
 
 
 def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tmp_path) -> None:
