@@ -15,6 +15,11 @@ encoding (every latent as the core makes it) and retrains only the decoding side
   new look's palette will be fitted on its one image: does a layout / palette split draw a new
   look from one image?
 
+- ``--decoder none``: the core's decoding side as it is, so that ``--phase2`` alone retrains
+  the predictor: for a core whose encoding another probe changed (``--core``, for example
+  ``benchmarks/align_probe.py --joint W --save``'s), the predictor it was stored with is
+  fitted to a latent it no longer makes.
+
 ``--strips N`` draws N test trajectories of every new look after retraining, under
 ``--out``'s ``strips-M<M>-s<seed>/``. ``--phase2 E`` then retrains the Markov predictor for
 E epochs on the source through the new decoder (phase II, eq. 5-7), since the core's
@@ -22,7 +27,8 @@ predictor was fitted through the old one.
 Every look of family.py's cell (the protocol's targets, ``--unseen`` looks, ``--seen`` of the
 family's own) gets its head from its first observation and is scored on its test
 trajectories: reconstruction over the look's mean image, TEM's K-step error against
-copy-last and the unadapted source Oh model. The options are benchmarks/family.py's (they
+copy-last and the unadapted source Oh model, and its latent alignment / chance and
+retrieval of the pose-paired source frame. The options are benchmarks/family.py's (they
 rebuild the cell's protocol and are checked against the ``--cores`` folder's), one M and any
 seeds:
 
@@ -51,6 +57,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from tem_continual.device import matmul_gflops
+from tem_continual.evaluation.alignment import alignment
 from tem_continual.evaluation.continual import score, score_copy_last
 from tem_continual.evaluation.metrics import unroll_predictions
 from tem_continual.evaluation.plots import trajectory_strip_png
@@ -187,14 +194,18 @@ def score_looks(
     model: TEM,
     oh: Any,
     looks: list,
+    pairs: list,
     head_of,
+    seed: int,
     strips: tuple[Path, int] | None = None,
     label: str = "TEM",
 ) -> dict[str, dict[str, Any]]:
-    """Each look's row; with ``strips`` (folder, n), the first n test trajectories of every
-    new look drawn there (truth, TEM, the unadapted source Oh model), 10 steps from o_0."""
+    """Each look's row, its latent alignment / chance and retrieval against ``pairs`` (the
+    source's frames of each look's test poses, ``model``'s head encoding them); with
+    ``strips`` (folder, n), the first n test trajectories of every new look drawn there
+    (truth, TEM, the unadapted source Oh model), 10 steps from o_0."""
     rows = {}
-    for look in looks:
+    for look, paired in zip(looks, pairs, strict=True):
         name, test, seen = look.spec.name, look.test, look.seen
         tem = model.with_head(head_of(look.first))
         if strips is not None and not seen:
@@ -214,10 +225,14 @@ def score_looks(
             "oh_unadapted": score(oh, test.frames, test.actions).mean_kstep,
             "mean_image": use["mean_image"],
         }
+        a = alignment(model, tem, paired.frames, test.frames, seed=seed)
+        rows[name]["alignment"] = a["latent"] / max(a["latent_chance"], 1e-12)
+        rows[name]["retrieval"] = a["retrieval"]
         r = rows[name]
         print(
             f"{name}: recon / mean image {r['recon_to_mean_image']:.3f}, TEM {r['tem']:.5f}, "
-            f"copy-last {r['copy_last']:.5f}, Oh unadapted {r['oh_unadapted']:.5f}",
+            f"copy-last {r['copy_last']:.5f}, Oh unadapted {r['oh_unadapted']:.5f}, "
+            f"alignment {r['alignment']:.2f}, retrieval {r['retrieval']:.2f}",
             flush=True,
         )
     return rows
@@ -238,6 +253,8 @@ def summarise(rows: dict[str, dict[str, Any]]) -> dict[str, dict[str, float]]:
             "tem_to_mean_image": float(np.mean([v["tem"] / v["mean_image"] for v in r])),
             "below_copy_last": sum(v["tem"] < v["copy_last"] for v in r),
             "below_oh_unadapted": sum(v["tem"] < v["oh_unadapted"] for v in r),
+            "alignment": float(np.mean([v["alignment"] for v in r])),
+            "retrieval": float(np.mean([v["retrieval"] for v in r])),
         }
     return out
 
@@ -246,17 +263,23 @@ def probe_cell(base: Any, looks: int, seed: int, args: argparse.Namespace) -> di
     p = fb.family_protocol(base, looks, seed, args)
     family = EnvironmentFamily(p, progress=False)
     cores = Path(args.cores)
-    path = cores / "cores" / f"M{looks}-s{seed}.safetensors"
+    path = Path(args.core) if args.core else cores / "cores" / f"M{looks}-s{seed}.safetensors"
     if not path.exists():
-        raise SystemExit(f"--cores {cores}: no core {path.name} (run benchmarks/family.py first)")
+        where = "--core" if args.core else f"--cores {cores}"
+        raise SystemExit(f"{where}: no core {path} (run benchmarks/family.py first)")
     model = checkpoint.load(path, TEM).eval().requires_grad_(False)
     oh = fb.source_oh(p, family, cores, seed)
     frames = family.look_frames()
     looks_scored = fb.cell_looks(p, base, family, args.unseen, args.seen or 0)
-    cell: dict[str, Any] = {"looks": looks, "seed": seed}
-    cell["before"] = summarise(score_looks(model, oh, looks_scored, model.look_head))
+    pairs = [fb.paired_source(p, family, look) for look in looks_scored]
+    cell: dict[str, Any] = {"looks": looks, "seed": seed, "core": str(path)}
+    cell["before"] = summarise(score_looks(model, oh, looks_scored, pairs, model.look_head, seed))
     started = time.perf_counter()
-    if args.decoder == "film":
+    if args.decoder == "none":  # the core's own decoding side: only --phase2 retrains
+
+        def head_of(first: torch.Tensor) -> nn.Module:
+            return model.look_head(first)
+    elif args.decoder == "film":
         cfg = dataclasses.replace(
             p.training.phase1, epochs=args.epochs, align_freeze=True, pose_weight=0.0
         )
@@ -287,8 +310,8 @@ def probe_cell(base: Any, looks: int, seed: int, args: argparse.Namespace) -> di
         model.eval().requires_grad_(False)
     cell["train_seconds"] = round(time.perf_counter() - started, 1)
     strips = (Path(args.out) / f"strips-M{looks}-s{seed}", args.strips) if args.strips else None
-    label = f"TEM ({args.decoder} decoder)"
-    rows = score_looks(model, oh, looks_scored, head_of, strips, label)
+    label = "TEM" if args.decoder == "none" else f"TEM ({args.decoder} decoder)"
+    rows = score_looks(model, oh, looks_scored, pairs, head_of, seed, strips, label)
     cell["after"] = summarise(rows)
     cell["rows"] = rows
     return cell
@@ -297,7 +320,15 @@ def probe_cell(base: Any, looks: int, seed: int, args: argparse.Namespace) -> di
 def main() -> None:
     ap = fb.parser()
     ap.description = __doc__.splitlines()[0]
-    ap.add_argument("--decoder", choices=("film", "palette"), required=True)
+    ap.add_argument(
+        "--decoder", choices=("none", "film", "palette"), required=True,
+        help="none: keep the core's decoding side (with --phase2: retrain only the predictor)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--core", default=None,
+        help="probe this core file (one seed; for example align_probe.py --save's, made from "
+        "the --cores folder's core) instead of the folder's; the folder gives the Oh model",
+    )  # fmt: skip
     ap.add_argument("--epochs", type=int, default=6, help="film: more decoder-only passes")
     ap.add_argument("--steps", type=int, default=1500, help="palette: training steps")
     ap.add_argument("--classes", type=int, default=32, help="palette: K")
@@ -319,6 +350,8 @@ def main() -> None:
             ap.error(f"--{name} must be at least 1")
     if args.ridge <= 0 or args.phase2 < 0:
         ap.error("--ridge must be positive and --phase2 at least 0")
+    if args.core and len(fb._list(args.seeds, int)) != 1:
+        ap.error("--core is one core: give one seed in --seeds")
     args.light = fb._list(args.light, int)
     looks = fb._list(args.looks, int)
     if len(looks) != 1:
@@ -338,7 +371,18 @@ def main() -> None:
                     f", below copy-last {f['below_copy_last']} and below Oh unadapted "
                     f"{f['below_oh_unadapted']} of {f['looks']}"
                 )
-    keep = ("decoder", "epochs", "steps", "classes", "ridge", "lr", "phase2", "unseen", "seen")
+    keep = (
+        "decoder",
+        "core",
+        "epochs",
+        "steps",
+        "classes",
+        "ridge",
+        "lr",
+        "phase2",
+        "unseen",
+        "seen",
+    )
     print(
         json.dumps(
             {

@@ -207,6 +207,15 @@ def cell_looks(
     return out
 
 
+def paired_source(p: Protocol, family: EnvironmentFamily, look: ScoredLook) -> Trajectories:
+    """The source's frames of the look's test poses, for alignment and retrieval: a seen
+    look's test set is the source's replayed, so its pairs are the source's own test frames;
+    a new look's are its test trajectories replayed in the source."""
+    if look.seen:
+        return family.test(p.source.name)
+    return replay(p.source, list(look.test.seeds), look.test.actions)
+
+
 def first_transition(p: Protocol, spec: EnvSpec, index: int) -> Transitions:
     """The look's first transition of its own D_T (never a test frame): only its observation
     o_0 is used."""
@@ -335,9 +344,7 @@ def run_cell(
         row.update(latent_use(tem, test.frames))
         if args.localise:
             row["localisation"] = localisation(tem, test, look.own())
-        # a seen look's test set is the source's replayed: its pairs are the source's own frames
-        paired = src_test if seen else replay(p.source, list(test.seeds), test.actions)
-        a = alignment(model, tem, paired.frames, test.frames, seed=seed)
+        a = alignment(model, tem, paired_source(p, family, look).frames, test.frames, seed=seed)
         row["latent"] = a["latent"] / max(a["latent_chance"], 1e-12)
         row["retrieval"] = a["retrieval"]
         row["retrieval_chance"] = a["retrieval_chance"]

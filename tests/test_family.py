@@ -704,6 +704,7 @@ def test_the_decoder_probe_retrains_a_stored_cores_decoder_and_ends_with_its_fig
             str(out / "probe"),
         ],
         "film": ["--epochs", "1"],
+        "none": ["--phase2", "1", "--core", str(out / "cores" / "M2-s0.safetensors")],
     }
     for decoder, extra in runs.items():
         got = subprocess.run(
@@ -716,6 +717,9 @@ def test_the_decoder_probe_retrains_a_stored_cores_decoder_and_ends_with_its_fig
         (cell,) = line["cells"]
         for when in ("before", "after"):
             assert cell[when]["new"]["looks"] == 2 and cell[when]["seen"]["looks"] == 1
+            assert 0.0 <= cell[when]["new"]["retrieval"] <= 1.0
+            assert cell[when]["seen"]["alignment"] >= 0.0
+        assert cell["core"].endswith("M2-s0.safetensors")
         assert set(line["rows"]["M2-s0"]) == {"target1", "unseen00"} | {
             n for n, r in line["rows"]["M2-s0"].items() if r["seen"]
         }
@@ -728,6 +732,9 @@ def test_the_decoder_probe_retrains_a_stored_cores_decoder_and_ends_with_its_fig
     assert other.returncode != 0 and "images 32 (now 64)" in other.stderr
     bare = subprocess.run([*cmd, "--decoder", "film"], capture_output=True, text=True, timeout=60)
     assert bare.returncode != 0 and "--cores" in bare.stderr
+    two = [*cmd, "--cores", str(out), "--decoder", "none", "--core", "x", "--seeds", "0,1"]
+    got = subprocess.run(two, capture_output=True, text=True, timeout=60)
+    assert got.returncode != 0 and "--core is one core" in got.stderr
     unused = [*cmd, "--cores", str(out), "--decoder", "film", "--method", "colour"]
     got = subprocess.run(unused, capture_output=True, text=True, timeout=60)
     assert got.returncode != 0 and "--method: family.py's, not used here" in got.stderr
