@@ -86,15 +86,23 @@ def pose_pairing(model: TEM, looks: torch.Tensor, poses: slice) -> dict[str, flo
     }
 
 
-def probe_protocol(p: Protocol, looks: int | None, unseen: int) -> Protocol:
-    """``p`` with a family of ``looks`` looks (None: its own) and ``unseen`` unseen looks."""
+def probe_protocol(
+    p: Protocol, looks: int | None, unseen: int, core_seed: int | None = None
+) -> Protocol:
+    """``p`` with a family of ``looks`` looks (None: its own) and ``unseen`` unseen looks;
+    with ``core_seed`` S, as benchmarks/family.py's cell of seed S (the protocol's seed S, so
+    the source's D_T is that core's, and its family drawn with S)."""
     if p.family is None:
         raise TemContinualError(f"{p.name}: the protocol has no source family")
     if looks is not None and looks < 2:
         raise TemContinualError(f"--looks must be at least 2, got {looks}")
     if unseen < 0:
         raise TemContinualError(f"--unseen must be at least 0, got {unseen}")
+    if core_seed is not None and core_seed < 0:
+        raise TemContinualError(f"--core-seed must be at least 0, got {core_seed}")
     fam = p.family if looks is None else dataclasses.replace(p.family, looks=looks)
+    if core_seed is not None:
+        p, fam = p.for_seed(core_seed), dataclasses.replace(fam, seed=core_seed)
     ev = dataclasses.replace(p.evaluation, unseen_looks=unseen)
     return dataclasses.replace(p, family=fam, evaluation=ev)
 
@@ -119,6 +127,11 @@ def main() -> None:
         help="train the family pass's whole loss (reconstruction, KL, translation) with the "
         "cosine term at weight W, not the term alone",
     )  # fmt: skip
+    ap.add_argument(
+        "--core-seed", type=int, default=None, metavar="S",
+        help="CORE is benchmarks/family.py's core of seed S: the protocol's seed S and its "
+        "family drawn with S, as that cell's (default: the protocol's own)",
+    )  # fmt: skip
     ap.add_argument("--save", default=None, help="keep the trained core here (safetensors)")
     args = ap.parse_args()
     started = time.perf_counter()
@@ -128,7 +141,7 @@ def main() -> None:
         model = checkpoint.load(args.core, TEM)
         if model.core.looks is None:
             raise TemContinualError(f"{args.core}: not a family core (model.look_dim is 0)")
-        p = probe_protocol(p, args.looks, args.unseen)
+        p = probe_protocol(p, args.looks, args.unseen, args.core_seed)
         family = EnvironmentFamily(p, progress=True)
         looks = family.look_frames()
         n = looks.shape[1]
@@ -216,6 +229,7 @@ def main() -> None:
                 "joint": args.joint,
                 "batch": args.batch,
                 "looks": m_looks,
+                "core_seed": p.seed,
                 "unseen": len(unseen) - 1,
                 "poses": n,
                 "held": args.held,

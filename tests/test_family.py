@@ -858,12 +858,13 @@ def test_align_probe_scores_identical_looks_as_aligned_and_trains_a_stored_core(
     kept = tmp_path / "joint.safetensors"
     joint = subprocess.run(
         [*cmd, "--joint", "10", "--save", str(kept), "--steps", "2", "--every", "1", "--held", "8",
-         "--batch", "8"],
+         "--batch", "8", "--core-seed", "1"],
         capture_output=True, text=True, timeout=300, cwd=HERE.parent,
     )  # fmt: skip
     assert joint.returncode == 0, joint.stderr[-2000:]
     line = json.loads(joint.stdout.strip().splitlines()[-1])
     assert line["joint"] == 10.0 and len(line["recon_curve"]) == 2 == len(line["curve"])
+    assert line["core_seed"] == 1
     assert all(v["recon_to_mean_image"] > 0 for v in line["after"].values())
     trained, stored = checkpoint.load(kept, TEM), checkpoint.load(core, TEM)
     g_s = [
