@@ -25,7 +25,8 @@ and KL, the translation term, and the cosine term at weight W; f_S, g_S and the 
 conditioner): can a latent that the default core's heads draw from also be aligned, or does
 the alignment overwrite what draws a frame? Each split then also scores its heads'
 reconstruction over that split's frames' mean image (1: no better than painting the mean).
-``--save PATH`` keeps the trained core (safetensors).
+``--save PATH`` keeps the trained core (safetensors), its source head made again from the
+trained conditioner as the trainer makes it.
 
 ``CORE`` is a family core saved by `benchmarks/family.py` (its ``cores/`` folder) for that
 protocol's family. Ends with one JSON line.
@@ -47,6 +48,7 @@ from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM, checkpoint
 from tem_continual.models.base import to_float
 from tem_continual.protocol import Protocol, load_protocol
+from tem_continual.trainers import LOOK_FRAMES
 from tem_continual.training.family import (
     INFONCE,
     family_loss_fn,
@@ -134,6 +136,8 @@ def main() -> None:
     )  # fmt: skip
     ap.add_argument("--save", default=None, help="keep the trained core here (safetensors)")
     args = ap.parse_args()
+    if args.joint is not None and not args.joint >= 0:
+        raise SystemExit(f"error: --joint must be a weight of at least 0, got {args.joint}")
     started = time.perf_counter()
     rate = matmul_gflops()
     try:
@@ -214,7 +218,9 @@ def main() -> None:
             )
     after = pairing()
     print("after", json.dumps(after))
-    if args.save:
+    if args.save:  # the source's head from the trained conditioner, as the trainer makes it
+        source = torch.as_tensor(family.observations(p.source.name))[:LOOK_FRAMES]
+        model.head = model.look_head(to_float(source))
         checkpoint.save(model, args.save)
     every = max(1, args.every)
     print(

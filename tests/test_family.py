@@ -874,6 +874,8 @@ def test_align_probe_scores_identical_looks_as_aligned_and_trains_a_stored_core(
         )
     ]
     assert not all(g_s)
+    negative = subprocess.run([*cmd, "--joint", "-1"], capture_output=True, text=True, timeout=60)
+    assert negative.returncode != 0 and "--joint must be a weight" in negative.stderr
 
 
 def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tmp_path) -> None:
