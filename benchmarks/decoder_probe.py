@@ -58,9 +58,7 @@ from torch.nn import functional as F
 
 from tem_continual.device import matmul_gflops
 from tem_continual.evaluation.alignment import alignment
-from tem_continual.evaluation.continual import score, score_copy_last
-from tem_continual.evaluation.metrics import unroll_predictions
-from tem_continual.evaluation.plots import trajectory_strip_png
+from tem_continual.evaluation.metrics import CopyLastFrame
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import checkpoint
 from tem_continual.models.base import to_float
@@ -191,6 +189,7 @@ def palette_head(model: TEM, classes: ClassHead, first: torch.Tensor, ridge: flo
 
 
 def score_looks(
+    p: Any,
     model: TEM,
     oh: Any,
     looks: list,
@@ -210,19 +209,14 @@ def score_looks(
         tem = model.with_head(head_of(look.first))
         if strips is not None and not seen:
             folder, n = strips
-            f, a = test.frames[:n], test.actions[:n]
-            preds = {
-                label: unroll_predictions(tem, f, a),
-                "Oh unadapted": unroll_predictions(oh, f, a),
-            }
-            trajectory_strip_png(np.asarray(f), preds, folder / f"{name}.png", trajectories=len(f))
+            fb.strip_png(p, test, {label: tem, "Oh unadapted": oh}, n, folder / f"{name}.png")
         use = fb.latent_use(tem, test.frames)
         rows[name] = {
             "seen": seen,
             "recon_to_mean_image": use["recon"] / use["mean_image"],
-            "tem": score(tem, test.frames, test.actions).mean_kstep,
-            "copy_last": score_copy_last(test.frames, test.actions).mean_kstep,
-            "oh_unadapted": score(oh, test.frames, test.actions).mean_kstep,
+            "tem": fb.scored(p, tem, test).mean_kstep,
+            "copy_last": fb.scored(p, CopyLastFrame(), test).mean_kstep,
+            "oh_unadapted": fb.scored(p, oh, test).mean_kstep,
             "mean_image": use["mean_image"],
         }
         a = alignment(model, tem, paired.frames, test.frames, seed=seed)
@@ -273,7 +267,8 @@ def probe_cell(base: Any, looks: int, seed: int, args: argparse.Namespace) -> di
     looks_scored = fb.cell_looks(p, base, family, args.unseen, args.seen or 0)
     pairs = [fb.paired_source(p, family, look) for look in looks_scored]
     cell: dict[str, Any] = {"looks": looks, "seed": seed, "core": str(path)}
-    cell["before"] = summarise(score_looks(model, oh, looks_scored, pairs, model.look_head, seed))
+    before = score_looks(p, model, oh, looks_scored, pairs, model.look_head, seed)
+    cell["before"] = summarise(before)
     started = time.perf_counter()
     if args.decoder == "none":  # the core's own decoding side: only --phase2 retrains
 
@@ -311,7 +306,7 @@ def probe_cell(base: Any, looks: int, seed: int, args: argparse.Namespace) -> di
     cell["train_seconds"] = round(time.perf_counter() - started, 1)
     strips = (Path(args.out) / f"strips-M{looks}-s{seed}", args.strips) if args.strips else None
     label = "TEM" if args.decoder == "none" else f"TEM ({args.decoder} decoder)"
-    rows = score_looks(model, oh, looks_scored, pairs, head_of, seed, strips, label)
+    rows = score_looks(p, model, oh, looks_scored, pairs, head_of, seed, strips, label)
     cell["after"] = summarise(rows)
     cell["rows"] = rows
     return cell

@@ -60,9 +60,10 @@ from tem_continual.data import (
 )
 from tem_continual.device import matmul_gflops
 from tem_continual.evaluation.alignment import alignment
-from tem_continual.evaluation.continual import score, score_copy_last
-from tem_continual.evaluation.metrics import unroll_predictions
+from tem_continual.evaluation.continual import score
+from tem_continual.evaluation.metrics import CopyLastFrame, unroll_predictions
 from tem_continual.evaluation.plots import save_figure, trajectory_strip_png
+from tem_continual.evaluation.records import EnvScore
 from tem_continual.family import EnvironmentFamily, unseen_looks
 from tem_continual.models import checkpoint
 from tem_continual.models.base import to_float
@@ -283,17 +284,28 @@ def core_for(p: Protocol, family: EnvironmentFamily, out: Path, key: str) -> tup
     return model, seconds
 
 
+def scored(p: Protocol, model: Any, test: Trajectories) -> EnvScore:
+    """``model`` on the test trajectories after the protocol's ``evaluation.context`` observed
+    frames, as the runner scores it: a pose core localises on them (context 1 is the Markov
+    cores' one frame)."""
+    return score(model, test.frames, test.actions, context=p.evaluation.context)
+
+
+def strip_png(p: Protocol, test: Trajectories, models: dict[str, Any], n: int, path: Path) -> None:
+    """The first ``n`` test trajectories: the truth from the last context frame on, and each
+    model's 10 steps from there."""
+    f, a, c = test.frames[:n], test.actions[:n], p.evaluation.context
+    preds = {name: unroll_predictions(m, f, a, context=c) for name, m in models.items()}
+    trajectory_strip_png(np.asarray(f)[:, c - 1 :], preds, path, steps=10, trajectories=len(f))
+
+
 def draw_strip(
-    tem: TEM, oh: OhModel, test: Trajectories, args: argparse.Namespace, path: Path
+    p: Protocol, tem: TEM, oh: OhModel, test: Trajectories, args: argparse.Namespace, path: Path
 ) -> None:
     """The first ``--strips`` test trajectories of a look: truth, TEM with the look's head and
-    the unadapted source Oh model, 10 steps from o_0."""
-    f, a = test.frames[: args.strips], test.actions[: args.strips]
-    preds = {
-        f"TEM ({args.method})": unroll_predictions(tem, f, a),
-        "Oh unadapted": unroll_predictions(oh, f, a),
-    }
-    trajectory_strip_png(np.asarray(f), preds, path, steps=10, trajectories=len(f))
+    the unadapted source Oh model."""
+    models = {f"TEM ({args.method})": tem, "Oh unadapted": oh}
+    strip_png(p, test, models, args.strips, path)
 
 
 def run_cell(
@@ -315,7 +327,7 @@ def run_cell(
         "train_seconds": round(seconds, 1),
     }
     src_test = family.test(p.source.name)
-    cell["source"] = score(model, src_test.frames, src_test.actions).mean_kstep
+    cell["source"] = scored(p, model, src_test).mean_kstep
     cell["envs"] = {}
     looks = cell_looks(p, base, family, args.unseen, args.seen or 0)
     if args.localise:  # the source itself, in its own latent: what the core keeps of the pose
@@ -324,23 +336,21 @@ def run_cell(
     for look in looks:
         spec, test, seen = look.spec, look.test, look.seen
         tem = model.with_head(head_for(p, model, family, look, args.method))
-        s = score(tem, test.frames, test.actions)
+        s = scored(p, tem, test)
         row = {
             "tem": s.mean_kstep,
             "tem_last": s.kstep[-1],
             "tem_one_step": s.one_step,
-            "copy_last": score_copy_last(test.frames, test.actions).mean_kstep,
-            "oh_unadapted": score(oh, test.frames, test.actions).mean_kstep,
+            "copy_last": scored(p, CopyLastFrame(), test).mean_kstep,
+            "oh_unadapted": scored(p, oh, test).mean_kstep,
         }
         if args.oh_full and not seen:
             assert look.index is not None
-            row["oh_full"] = score(
-                oh_full(p, look, models, seed), test.frames, test.actions
-            ).mean_kstep
+            row["oh_full"] = scored(p, oh_full(p, look, models, seed), test).mean_kstep
             row["oh_full_explore_seed"] = seed_for("explore", p.seed, env=look.index)
         row["seen"] = seen
         if args.strips and not seen:
-            draw_strip(tem, oh, test, args, out / "strips" / f"{key}-{spec.name}.png")
+            draw_strip(p, tem, oh, test, args, out / "strips" / f"{key}-{spec.name}.png")
         row.update(latent_use(tem, test.frames))
         if args.localise:
             row["localisation"] = localisation(tem, test, look.own())

@@ -889,3 +889,27 @@ def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tm
     assert len(family.transitions("source").actions) == 96
     assert len(family.transitions("target1").actions) == 64
     assert len(family.observations("source")) == 96  # D_O: every o_t of the source's D_T
+
+
+def test_the_family_benchmarks_score_after_the_protocols_context(tmp_path: Path) -> None:
+    """benchmarks/family.py (and decoder_probe.py through it) scores as the runner does: after
+    ``evaluation.context`` observed frames, so a pose core localises on its 8 frames and not on
+    one; the strip's truth starts at the last context frame, the first one a model saw."""
+    from tem_continual.evaluation.continual import score
+    from tem_continual.evaluation.metrics import CopyLastFrame
+
+    bench = _bench("family")
+    g = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 256, (2, 6, 16, 16, 3), generator=g, dtype=torch.uint8)
+    test = Trajectories(frames, torch.zeros(2, 5, dtype=torch.int64), torch.zeros(2, 6, 3), [0, 1])
+    p = load_protocol(TINY)
+    one = bench.scored(p, CopyLastFrame(), test)
+    three = bench.scored(
+        p.with_changes(evaluation=replace(p.evaluation, context=3)), CopyLastFrame(), test
+    )
+    assert len(one.kstep) == 5 and len(three.kstep) == 3
+    assert three.kstep == score(CopyLastFrame(), frames, test.actions, context=3).kstep
+    assert three.kstep != one.kstep[2:]  # copy-last from o_2, not from o_0
+    bench.strip_png(p.with_changes(evaluation=replace(p.evaluation, context=3)), test,
+                    {"copy-last": CopyLastFrame()}, 1, tmp_path / "strip.png")  # fmt: skip
+    assert (tmp_path / "strip.png").stat().st_size > 0
