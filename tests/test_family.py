@@ -913,3 +913,49 @@ def test_the_family_benchmarks_score_after_the_protocols_context(tmp_path: Path)
     bench.strip_png(p.with_changes(evaluation=replace(p.evaluation, context=3)), test,
                     {"copy-last": CopyLastFrame()}, 1, tmp_path / "strip.png")  # fmt: skip
     assert (tmp_path / "strip.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_the_joint_probe_chain_runs_on_a_pose_core(tmp_path: Path) -> None:
+    """family.py, align_probe.py --joint --save and decoder_probe.py --phase2 --core on a tiny
+    family pose core: every look is scored after the protocol's 2 context frames (copy-last's
+    error is the runner's), and phase II refits the pose core's map to the joint encoder."""
+    import subprocess
+    import sys
+
+    from tem_continual.evaluation.continual import score_copy_last
+    from tem_continual.models import checkpoint
+
+    pose = HERE / "protocols" / "tiny_family_pose.yaml"
+    bench = HERE.parent / "benchmarks"
+    out, joint = tmp_path / "out", tmp_path / "J.safetensors"
+
+    def ran(*cmd: str) -> dict[str, Any]:
+        done = subprocess.run(
+            [sys.executable, *cmd], capture_output=True, text=True, timeout=600, cwd=HERE.parent
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr[-2000:]
+        return json.loads(done.stdout.strip().splitlines()[-1])
+
+    ran(str(bench / "family.py"), str(pose), "--looks", "2", *TINY_CELL, "--out", str(out))
+    rows = json.loads((out / "rows.json").read_text())["M2-s0"]["envs"]
+    p = load_protocol(pose)
+    b = _bench("family")
+    for look in b.cell_looks(p, p, b.EnvironmentFamily(p, progress=False), 1, 0):
+        context = score_copy_last(look.test.frames, look.test.actions, context=2).mean_kstep
+        assert rows[look.spec.name]["copy_last"] == pytest.approx(context)
+    core = str(out / "cores" / "M2-s0.safetensors")
+    probe = ran(
+        str(bench / "align_probe.py"), str(pose), core, "--looks", "3", "--steps", "2",
+        "--batch", "4", "--held", "4", "--joint", "10", "--save", str(joint),
+    )  # fmt: skip
+    assert probe["joint"] == 10.0
+    line = ran(
+        str(bench / "decoder_probe.py"), str(pose), "--cores", str(out), "--core", str(joint),
+        "--looks", "2", *TINY_CELL, "--decoder", "none", "--phase2", "1",
+    )  # fmt: skip
+    after = line["rows"]["M2-s0"]
+    assert after["target1"]["copy_last"] == pytest.approx(rows["target1"]["copy_last"])
+    (cell,) = line["cells"]  # phase II refitted the map: the stale one predicted otherwise
+    assert cell["before"]["new"]["tem_to_copy_last"] != cell["after"]["new"]["tem_to_copy_last"]
+    assert checkpoint.load(joint, TEM).core.predictor.map_z.shape == (48, 8)
