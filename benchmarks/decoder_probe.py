@@ -63,7 +63,7 @@ from tem_continual.family import EnvironmentFamily
 from tem_continual.models import checkpoint
 from tem_continual.models.base import to_float
 from tem_continual.models.tem import TEM
-from tem_continual.protocol import load_protocol
+from tem_continual.protocol import Protocol, load_protocol
 from tem_continual.seeds import seed_for
 from tem_continual.training.family import train_family_phase1
 from tem_continual.training.phases import train_phase2
@@ -189,7 +189,7 @@ def palette_head(model: TEM, classes: ClassHead, first: torch.Tensor, ridge: flo
 
 
 def score_looks(
-    p: Any,
+    p: Protocol,
     model: TEM,
     oh: Any,
     looks: list,
@@ -202,7 +202,7 @@ def score_looks(
     """Each look's row, its latent alignment / chance and retrieval against ``pairs`` (the
     source's frames of each look's test poses, ``model``'s head encoding them); with
     ``strips`` (folder, n), the first n test trajectories of every new look drawn there
-    (truth, TEM, the unadapted source Oh model), 10 steps from o_0."""
+    (truth, TEM, the unadapted source Oh model), 10 steps from the last context frame."""
     rows = {}
     for look, paired in zip(looks, pairs, strict=True):
         name, test, seen = look.spec.name, look.test, look.seen

@@ -299,15 +299,6 @@ def strip_png(p: Protocol, test: Trajectories, models: dict[str, Any], n: int, p
     trajectory_strip_png(np.asarray(f)[:, c - 1 :], preds, path, steps=10, trajectories=len(f))
 
 
-def draw_strip(
-    p: Protocol, tem: TEM, oh: OhModel, test: Trajectories, args: argparse.Namespace, path: Path
-) -> None:
-    """The first ``--strips`` test trajectories of a look: truth, TEM with the look's head and
-    the unadapted source Oh model."""
-    models = {f"TEM ({args.method})": tem, "Oh unadapted": oh}
-    strip_png(p, test, models, args.strips, path)
-
-
 def run_cell(
     base: Protocol, looks: int, seed: int, args: argparse.Namespace, out: Path, rows: Rows
 ) -> None:
@@ -350,7 +341,8 @@ def run_cell(
             row["oh_full_explore_seed"] = seed_for("explore", p.seed, env=look.index)
         row["seen"] = seen
         if args.strips and not seen:
-            draw_strip(p, tem, oh, test, args, out / "strips" / f"{key}-{spec.name}.png")
+            drawn = {f"TEM ({args.method})": tem, "Oh unadapted": oh}
+            strip_png(p, test, drawn, args.strips, out / "strips" / f"{key}-{spec.name}.png")
         row.update(latent_use(tem, test.frames))
         if args.localise:
             row["localisation"] = localisation(tem, test, look.own())
@@ -414,9 +406,10 @@ def localisation(model: TEM, test: Trajectories, d_t: Transitions) -> dict[str, 
 @torch.no_grad()
 def latent_use(model: TEM, frames: torch.Tensor) -> dict[str, float]:
     """Does the look's head use the latent? The spread of its posterior means over the test
-    frames TEM is scored on (o_1..o_K, not the observed o_0), its reconstruction error and that
-    of those frames' mean image (a head that ignores z can do no better than the latter)."""
-    x = to_float(torch.as_tensor(frames)[:, 1:].flatten(0, 1))  # the frames TEM predicts
+    frames after o_0 (o_1..o_K; with a context of C, its observed o_1..o_{C-1} among them),
+    its reconstruction error and that of those frames' mean image (a head that ignores z can
+    do no better than the latter)."""
+    x = to_float(torch.as_tensor(frames)[:, 1:].flatten(0, 1))  # the frames after o_0
     mean = model.encode(x)
     recon = float((model.decode(mean) - x).pow(2).mean())
     return {

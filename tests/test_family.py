@@ -903,15 +903,13 @@ def test_the_family_benchmarks_score_after_the_protocols_context(tmp_path: Path)
     frames = torch.randint(0, 256, (2, 6, 16, 16, 3), generator=g, dtype=torch.uint8)
     test = Trajectories(frames, torch.zeros(2, 5, dtype=torch.int64), torch.zeros(2, 6, 3), [0, 1])
     p = load_protocol(TINY)
+    context3 = p.with_changes(evaluation=replace(p.evaluation, context=3))
     one = bench.scored(p, CopyLastFrame(), test)
-    three = bench.scored(
-        p.with_changes(evaluation=replace(p.evaluation, context=3)), CopyLastFrame(), test
-    )
+    three = bench.scored(context3, CopyLastFrame(), test)
     assert len(one.kstep) == 5 and len(three.kstep) == 3
     assert three.kstep == score(CopyLastFrame(), frames, test.actions, context=3).kstep
     assert three.kstep != one.kstep[2:]  # copy-last from o_2, not from o_0
-    bench.strip_png(p.with_changes(evaluation=replace(p.evaluation, context=3)), test,
-                    {"copy-last": CopyLastFrame()}, 1, tmp_path / "strip.png")  # fmt: skip
+    bench.strip_png(context3, test, {"copy-last": CopyLastFrame()}, 1, tmp_path / "strip.png")
     assert (tmp_path / "strip.png").stat().st_size > 0
 
 
