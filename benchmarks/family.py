@@ -28,6 +28,9 @@ a rerun resumes. Writes ``scaling.png`` (mean ± std over seeds) and ends with o
 ``--seen N`` also scores N of the family's own drawn looks (group ``seen``): whether the core
 aligns the looks it trained on, which tells a failure to learn invariance from a failure to
 carry it to new looks.
+``--transitions N``, ``--target-horizon K`` and ``--test-trajectories N`` score the new looks
+at another scale (data.transitions: each new look's D_T, which oh_full trains on; K; the test
+count) on the same cores: none of them is what a core trains on, so ``--cores`` still serves.
 ``--localise`` adds, per look and for the source, how far the pose of a test frame's nearest
 D_T frame (by latent; by pixels for reference) is from its own: whether the latent locates a
 new pose within one look at all.
@@ -116,8 +119,14 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
         look_steps=args.look_steps or p.adapt.look_steps,
         lr=p.adapt.lr if args.adapt_lr is None else args.adapt_lr,
     )
+    data = dataclasses.replace(
+        p.data,
+        transitions=args.transitions or p.data.transitions,
+        target_horizon=args.target_horizon or p.data.target_horizon,
+        test_trajectories=args.test_trajectories or p.data.test_trajectories,
+    )
     return dataclasses.replace(
-        p.for_seed(seed), family=fam, training=training, model=model, adapt=adapt,
+        p.for_seed(seed), family=fam, data=data, training=training, model=model, adapt=adapt,
         device=args.device,
     )  # fmt: skip
 
@@ -131,6 +140,7 @@ CORE_SETTINGS = (
 )  # fmt: skip
 ROW_SETTINGS = (
     *CORE_SETTINGS, "method", "unseen", "oh_full", "seen", "localise", "look_steps", "adapt_lr",
+    "transitions", "target_horizon", "test_trajectories",
 )  # fmt: skip
 
 
@@ -260,11 +270,12 @@ def own_transitions(p: Protocol, spec: EnvSpec, index: int) -> Transitions:
 
 def oh_full(p: Protocol, look: ScoredLook, out: Path, seed: int) -> OhModel:
     """Oh trained from scratch on the new look's own ``data.transitions`` (baseline.oh_full),
-    the D_T of its own position (kept under a name with that position, so a model trained
-    on another look's exploration seed is never reused)."""
+    the D_T of its own position (kept under a name with that position and |D_T|, so a model
+    trained on another look's exploration seed or on fewer transitions is never reused)."""
     if look.index is None:
         raise ValueError(f"{look.spec.name}: oh_full is for new looks, not the family's own")
-    path = out / "oh" / f"full-{look.spec.name}-s{seed}-env{look.index}.safetensors"
+    n = p.data.transitions
+    path = out / "oh" / f"full-{look.spec.name}-s{seed}-env{look.index}-t{n}.safetensors"
     if not path.exists():
         model = OhTrainer(p, progress=False).train(look.own(), seed_for("oh_full", seed))
         checkpoint.save(model, path)
@@ -360,9 +371,10 @@ def run_cell(
                 f"{loc['chance_position']:.0f}, {loc['chance_angle']:.0f} at random",
                 flush=True,
             )
+        full = f" oh_full {row['oh_full']:.5f}" if "oh_full" in row else ""
         print(
             f"{key} {spec.name}: TEM {row['tem']:.5f} copy-last {row['copy_last']:.5f} "
-            f"Oh unadapted {row['oh_unadapted']:.5f} alignment {row['latent']:.2f} "
+            f"Oh unadapted {row['oh_unadapted']:.5f}{full} alignment {row['latent']:.2f} "
             f"retrieval {row['retrieval']:.2f}",
             flush=True,
         )
@@ -528,6 +540,17 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--images", type=int, default=24_000, help="phase I images, any M")
     ap.add_argument("--light", default="120,255")
     ap.add_argument("--oh-full", action="store_true", help="also train Oh on each look")
+    ap.add_argument(
+        "--transitions", type=int, default=None,
+        help="data.transitions: each new look's own D_T (oh_full's data, --localise's)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--target-horizon", type=int, default=None, help="data.target_horizon: K on new looks"
+    )
+    ap.add_argument(
+        "--test-trajectories", type=int, default=None,
+        help="data.test_trajectories: test trajectories per look (and the source's)",
+    )  # fmt: skip
     ap.add_argument(
         "--start",
         choices=("source", "scratch"),

@@ -643,7 +643,7 @@ def test_the_scaling_benchmark_ends_with_its_figures(scaling_run) -> None:
                 assert "oh_full" not in env
                 continue
             assert env["oh_full_explore_seed"] == seed_for("explore", 0, env=position[name])
-            kept = tmp_path / "oh" / f"full-{name}-s0-env{position[name]}.safetensors"
+            kept = tmp_path / "oh" / f"full-{name}-s0-env{position[name]}-t64.safetensors"
             assert kept.exists()
     assert (tmp_path / "scaling.png").stat().st_size > 0
     strips = {p.name for p in (tmp_path / "strips").iterdir()}
@@ -911,6 +911,30 @@ def test_the_family_benchmarks_score_after_the_protocols_context(tmp_path: Path)
     assert three.kstep != one.kstep[2:]  # copy-last from o_2, not from o_0
     bench.strip_png(context3, test, {"copy-last": CopyLastFrame()}, 1, tmp_path / "strip.png")
     assert (tmp_path / "strip.png").stat().st_size > 0
+
+
+def test_family_py_evaluation_options_change_the_new_looks_data_and_not_the_core() -> None:
+    """family.py --transitions, --target-horizon, --test-trajectories: a new look's D_T (oh_full
+    trains on it), K and the test count change; what the core trains on does not, so a --cores
+    folder stays usable; without them the protocol's values stand."""
+    bench = _bench("family")
+    p = load_protocol(TINY)
+    options = [str(TINY), "--transitions", "40", "--target-horizon", "5"]
+    options += ["--test-trajectories", "3"]
+
+    def cell(argv: list[str]) -> Protocol:
+        args = bench.parser().parse_args(argv)
+        args.light = bench._list(args.light, int)  # as main() reads it
+        return bench.family_protocol(p, 2, 0, args)
+
+    plain, q = cell([str(TINY)]), cell(options)
+    assert (q.data.transitions, q.data.target_horizon, q.data.test_trajectories) == (40, 5, 3)
+    assert (plain.data.transitions, plain.data.target_horizon) == (64, 3)
+    assert q.test_steps("target1") == 5 + q.evaluation.context - 1
+    assert q.data.source_transitions == plain.data.source_transitions
+    assert (q.family, q.training, q.model) == (plain.family, plain.training, plain.model)
+    assert {"transitions", "target_horizon", "test_trajectories"} <= set(bench.ROW_SETTINGS)
+    assert not {"transitions", "target_horizon", "test_trajectories"} & set(bench.CORE_SETTINGS)
 
 
 @pytest.mark.slow
