@@ -78,6 +78,9 @@ from tem_continual.trainers import OhTrainer, TEMTrainer
 
 #: The unseen looks' draw: one fixed seed, the unseen stream (never a family's).
 UNSEEN_SEED = 1_000
+#: Issue 12's bar on a new look: TEM's error at most this many times oh_full's
+#: (``within_oh_full`` is the share of looks that meet it).
+OH_FULL_BAR = 1.25
 
 
 def _list(text: str, cast=str) -> list:
@@ -466,7 +469,9 @@ def summary(rows: Rows, looks: list[int], seeds: list[int], targets: list[str]) 
                     ),
                 }
                 if all("oh_full" in e for e in envs):
-                    values["to_oh_full"] = float(np.mean([e["tem"] / e["oh_full"] for e in envs]))
+                    to_full = [e["tem"] / e["oh_full"] for e in envs]
+                    values["to_oh_full"] = float(np.mean(to_full))
+                    values["within_oh_full"] = float(np.mean([r <= OH_FULL_BAR for r in to_full]))
                 for k, v in values.items():
                     per.setdefault(f"{group}_{k}", []).append(v)
             per.setdefault("source", []).append(c["source"])

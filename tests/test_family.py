@@ -937,6 +937,29 @@ def test_family_py_evaluation_options_change_the_new_looks_data_and_not_the_core
     assert not {"transitions", "target_horizon", "test_trajectories"} & set(bench.CORE_SETTINGS)
 
 
+def test_the_family_summary_counts_the_looks_within_the_oh_full_bar(tmp_path: Path) -> None:
+    """summary(): per group, the share of new looks whose TEM error is at most 1.25x oh_full's
+    (the bar itself counts), mean ± std over the seeds, beside the mean ratio."""
+    bench = _bench("family")
+
+    def look(tem: float, full: float) -> dict[str, Any]:
+        return {"tem": tem, "copy_last": 1.0, "oh_unadapted": 1.0, "oh_full": full,
+                "latent": 1.0, "retrieval": 0.0, "seen": False}  # fmt: skip
+
+    rows = bench.Rows(tmp_path)
+    rows.rows = {
+        "M16-s0": {"source": 0.1, "train_seconds": 1.0,
+                   "envs": {"target1": look(1.25, 1.0), "unseen00": look(1.3, 1.0)}},
+        "M16-s1": {"source": 0.1, "train_seconds": 1.0,
+                   "envs": {"target1": look(0.5, 1.0), "unseen00": look(2.0, 4.0)}},
+    }  # fmt: skip
+    got = bench.summary(rows, [16], [0, 1], ["target1"])["16"]
+    assert got["targets_within_oh_full"]["mean"] == 1.0  # 1.25x is within the bar
+    assert got["unseen_within_oh_full"]["mean"] == pytest.approx(0.5)  # 1.3x misses, 0.5x meets
+    assert got["unseen_to_oh_full"]["mean"] == pytest.approx(0.9)
+    assert got["unseen_within_oh_full"]["std"] == pytest.approx(2**0.5 / 2)
+
+
 @pytest.mark.slow
 def test_the_joint_probe_chain_runs_on_a_pose_core(tmp_path: Path) -> None:
     """family.py, align_probe.py --joint --save and decoder_probe.py --phase2 --core on a tiny
