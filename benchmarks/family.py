@@ -24,7 +24,9 @@ of one transition budget between looks. ``--align``, ``--align-weight``, ``--tra
 of those names; ``--partner`` is family_partner), ``--look-film`` and ``--head-input`` the core
 (model.look_film, model.head_input).
 Finished cells are kept in ``rows.json`` under ``--out`` (models as safetensors checkpoints), so
-a rerun resumes. Writes ``scaling.png`` (mean ± std over seeds) and ends with one JSON line.
+a rerun resumes. Writes ``scaling.png`` (mean ± std over seeds), ``curves.png`` and
+``curves.json`` (error per step on the new looks, beside each look's mean test frame) and ends
+with one JSON line.
 ``--seen N`` also scores N of the family's own drawn looks (group ``seen``): whether the core
 aligns the looks it trained on, which tells a failure to learn invariance from a failure to
 carry it to new looks.
@@ -342,16 +344,20 @@ def run_cell(
         spec, test, seen = look.spec, look.test, look.seen
         tem = model.with_head(head_for(p, model, family, look, args.method))
         s = scored(p, tem, test)
+        copy, unadapted = scored(p, CopyLastFrame(), test), scored(p, oh, test)
         row = {
             "tem": s.mean_kstep,
             "tem_last": s.kstep[-1],
             "tem_one_step": s.one_step,
-            "copy_last": scored(p, CopyLastFrame(), test).mean_kstep,
-            "oh_unadapted": scored(p, oh, test).mean_kstep,
+            "copy_last": copy.mean_kstep,
+            "oh_unadapted": unadapted.mean_kstep,
+            "kstep": {"tem": s.kstep, "copy_last": copy.kstep, "oh_unadapted": unadapted.kstep},
         }
         if args.oh_full and not seen:
             assert look.index is not None
-            row["oh_full"] = scored(p, oh_full(p, look, models, seed), test).mean_kstep
+            full = scored(p, oh_full(p, look, models, seed), test)
+            row["oh_full"], row["kstep"]["oh_full"] = full.mean_kstep, full.kstep
+            row["oh_full_one_step"] = full.one_step
             row["oh_full_explore_seed"] = seed_for("explore", p.seed, env=look.index)
         row["seen"] = seen
         if args.strips and not seen:
@@ -526,6 +532,64 @@ def plot(figures: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
+def error_curves(rows: Rows, m: int, seeds: list[int]) -> dict[str, Any]:
+    """M's error per step k over the new looks (targets and unseen; mean over looks, then
+    mean ± std over seeds) for every model scored, and the level of each look's own mean test
+    frame (an oracle reference: a model that has learnt only the look's average colours)."""
+    per: dict[str, list[np.ndarray]] = {}
+    for s in seeds:
+        cell = rows.rows.get(f"M{m}-s{s}")
+        envs = [e for e in (cell or {}).get("envs", {}).values() if not e["seen"] and "kstep" in e]
+        if not envs:
+            continue
+        for name in envs[0]["kstep"]:
+            if all(name in e["kstep"] for e in envs):
+                curve = np.mean([e["kstep"][name] for e in envs], axis=0)
+                per.setdefault(name, []).append(curve)
+        per.setdefault("mean_image", []).append(
+            np.array([np.mean([e["mean_image"] for e in envs])])
+        )
+    return {
+        name: {
+            "mean": np.mean(c, axis=0).tolist(),
+            "std": (np.std(c, axis=0, ddof=1) if len(c) > 1 else np.zeros_like(c[0])).tolist(),
+            "n": len(c),
+        }
+        for name, c in per.items()
+    }
+
+
+def plot_curves(curves: dict[str, dict[str, Any]], path: Path) -> None:
+    """Error against the prediction step on the new looks, one panel per M, bands over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ms = [m for m in sorted(curves, key=int) if "tem" in curves[m]]
+    if not ms:
+        return
+    fig, axes = plt.subplots(1, len(ms), figsize=(5.2 * len(ms), 3.8), squeeze=False)
+    names = {"tem": "TEM (one image)", "oh_full": "Oh from scratch (oh_full)",
+             "oh_unadapted": "Oh unadapted", "copy_last": "copy last"}  # fmt: skip
+    for ax, m in zip(axes[0], ms, strict=True):
+        for name, label in names.items():
+            if name not in curves[m]:
+                continue
+            mean, std = np.array(curves[m][name]["mean"]), np.array(curves[m][name]["std"])
+            k = np.arange(1, len(mean) + 1)
+            line = ax.plot(k, mean, "--" if name == "copy_last" else "-", label=label)[0]
+            ax.fill_between(k, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        level = curves[m]["mean_image"]["mean"][0]
+        ax.axhline(level, color="grey", lw=0.8, ls=":", label="the look's mean test frame")
+        ax.set_xlabel("prediction step k")
+        ax.set_ylabel("MSE per pixel")
+        ax.set_title(f"M = {m}: new looks ({curves[m]['tem']['n']} seeds)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
 def parser() -> argparse.ArgumentParser:
     """The benchmark's options; benchmarks/decoder_probe.py takes the same ones to rebuild a
     cell's protocol and check a ``--cores`` folder's settings."""
@@ -646,6 +710,9 @@ def main() -> None:
     targets = [s.name for s in base.targets]
     figures = summary(rows, looks, seeds, targets)
     plot(figures, out / "scaling.png")
+    curves = {str(m): error_curves(rows, m, seeds) for m in looks}
+    plot_curves(curves, out / "curves.png")
+    (out / "curves.json").write_text(json.dumps(curves, indent=1) + "\n")
     (out / "summary.json").write_text(json.dumps(figures, indent=1) + "\n")
     for m, f in figures.items():
         u = f.get("unseen_to_copy_last", {})

@@ -646,6 +646,11 @@ def test_the_scaling_benchmark_ends_with_its_figures(scaling_run) -> None:
             kept = tmp_path / "oh" / f"full-{name}-s0-env{position[name]}-t64.safetensors"
             assert kept.exists()
     assert (tmp_path / "scaling.png").stat().st_size > 0
+    assert (tmp_path / "curves.png").stat().st_size > 0
+    curves = json.loads((tmp_path / "curves.json").read_text())
+    for m in ("1", "2"):  # tiny_family.yaml's K on new looks is 3
+        assert {"tem", "copy_last", "oh_unadapted", "oh_full", "mean_image"} == set(curves[m])
+        assert len(curves[m]["tem"]["mean"]) == len(curves[m]["oh_full"]["mean"]) == 3
     strips = {p.name for p in (tmp_path / "strips").iterdir()}
     assert {"M2-s0-unseen00.png", "M1-s0-target1.png"} <= strips  # not the seen look's
     assert not any("look" in name for name in strips)
@@ -958,6 +963,17 @@ def test_the_family_summary_counts_the_looks_within_the_oh_full_bar(tmp_path: Pa
     assert got["unseen_within_oh_full"]["mean"] == pytest.approx(0.5)  # 1.3x misses, 0.5x meets
     assert got["unseen_to_oh_full"]["mean"] == pytest.approx(0.9)
     assert got["unseen_within_oh_full"]["std"] == pytest.approx(2**0.5 / 2)
+    # the error curves: over the new looks, then over the seeds; a seen look is not among them
+    for cell, tem in (("M16-s0", [1.0, 3.0]), ("M16-s1", [3.0, 5.0])):
+        for name, e in rows.rows[cell]["envs"].items():
+            e["kstep"] = {"tem": tem if name == "target1" else [0.0, 0.0], "copy_last": [1.0, 1.0]}
+            e["mean_image"] = 0.5
+    rows.rows["M16-s1"]["envs"]["look01"] = {**look(9.0, 1.0), "seen": True, "kstep": {}}
+    curves = bench.error_curves(rows, 16, [0, 1])
+    assert curves["tem"]["mean"] == pytest.approx([1.0, 2.0]) and curves["tem"]["n"] == 2
+    assert curves["tem"]["std"] == pytest.approx([0.5**0.5] * 2)  # seeds' 0.5 and 1.5 at k = 1
+    assert curves["mean_image"]["mean"] == pytest.approx([0.5])
+    assert bench.error_curves(rows, 4, [0, 1]) == {}
 
 
 @pytest.mark.slow
