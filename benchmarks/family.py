@@ -474,10 +474,18 @@ def summary(rows: Rows, looks: list[int], seeds: list[int], targets: list[str]) 
                         )
                     ),
                 }
+                if all("mean_image" in e for e in envs):  # a constant in the look's colours
+                    values["below_mean_image"] = float(
+                        np.mean([e["tem"] < e["mean_image"] for e in envs])
+                    )
                 if all("oh_full" in e for e in envs):
                     to_full = [e["tem"] / e["oh_full"] for e in envs]
                     values["to_oh_full"] = float(np.mean(to_full))
                     values["within_oh_full"] = float(np.mean([r <= OH_FULL_BAR for r in to_full]))
+                if all("oh_full_one_step" in e for e in envs):  # the mean over K hides a blur
+                    values["one_step_to_oh_full"] = float(
+                        np.mean([e["tem_one_step"] / e["oh_full_one_step"] for e in envs])
+                    )
                 for k, v in values.items():
                     per.setdefault(f"{group}_{k}", []).append(v)
             per.setdefault("source", []).append(c["source"])

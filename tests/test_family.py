@@ -963,6 +963,14 @@ def test_the_family_summary_counts_the_looks_within_the_oh_full_bar(tmp_path: Pa
     assert got["unseen_within_oh_full"]["mean"] == pytest.approx(0.5)  # 1.3x misses, 0.5x meets
     assert got["unseen_to_oh_full"]["mean"] == pytest.approx(0.9)
     assert got["unseen_within_oh_full"]["std"] == pytest.approx(2**0.5 / 2)
+    assert "unseen_one_step_to_oh_full" not in got  # rows without one-step errors
+    for cell, one in (("M16-s0", 2.0), ("M16-s1", 4.0)):
+        for e in rows.rows[cell]["envs"].values():
+            e.update(tem_one_step=one, oh_full_one_step=1.0, mean_image=1.28)
+    got = bench.summary(rows, [16], [0, 1], ["target1"])["16"]
+    assert got["unseen_one_step_to_oh_full"]["mean"] == pytest.approx(3.0)
+    assert got["unseen_below_mean_image"]["mean"] == 0.0  # 1.3 and 2.0 against 1.28
+    assert got["targets_below_mean_image"]["mean"] == pytest.approx(1.0)  # 1.25 and 0.5
     # the error curves: over the new looks, then over the seeds; a seen look is not among them
     for cell, tem in (("M16-s0", [1.0, 3.0]), ("M16-s1", [3.0, 5.0])):
         for name, e in rows.rows[cell]["envs"].items():
