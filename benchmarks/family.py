@@ -353,15 +353,19 @@ def run_cell(
             "oh_unadapted": unadapted.mean_kstep,
             "kstep": {"tem": s.kstep, "copy_last": copy.kstep, "oh_unadapted": unadapted.kstep},
         }
+        scratch: OhModel | None = None  # a new look's oh_full (--oh-full)
         if args.oh_full and not seen:
             assert look.index is not None
-            full = scored(p, oh_full(p, look, models, seed), test)
+            scratch = oh_full(p, look, models, seed)
+            full = scored(p, scratch, test)
             row["oh_full"], row["kstep"]["oh_full"] = full.mean_kstep, full.kstep
             row["oh_full_one_step"] = full.one_step
             row["oh_full_explore_seed"] = seed_for("explore", p.seed, env=look.index)
         row["seen"] = seen
         if args.strips and not seen:
             drawn = {f"TEM ({args.method})": tem, "Oh unadapted": oh}
+            if scratch is not None:
+                drawn["Oh from scratch"] = scratch
             strip_png(p, test, drawn, args.strips, out / "strips" / f"{key}-{spec.name}.png")
         row.update(latent_use(tem, test.frames))
         if args.localise:
