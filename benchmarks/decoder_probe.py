@@ -336,7 +336,8 @@ def main() -> None:
     if not args.cores:
         ap.error("--cores DIR is required: the family.py output whose cores are probed")
     unused = {"--method": args.method != "zero-shot", "--oh-full": args.oh_full,
-              "--localise": args.localise}  # fmt: skip
+              "--localise": args.localise,
+              "--transitions": args.transitions is not None}  # fmt: skip
     ignored = [flag for flag, given in unused.items() if given]
     if ignored:
         ap.error(f"{', '.join(ignored)}: family.py's, not used here (heads are zero-shot's)")

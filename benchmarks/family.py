@@ -89,6 +89,14 @@ def _list(text: str, cast=str) -> list:
     return [cast(v) for v in text.split(",") if v]
 
 
+def _positive(text: str) -> int:
+    """An option that overrides a protocol count (at least 1, as the protocol requires)."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace) -> Protocol:
     """The protocol for one cell: its seed, a family of ``looks`` and phase I's image budget."""
     per_look = args.budget // looks if args.budget else args.per_look
@@ -384,10 +392,10 @@ def run_cell(
                 f"{loc['chance_position']:.0f}, {loc['chance_angle']:.0f} at random",
                 flush=True,
             )
-        full = f" oh_full {row['oh_full']:.5f}" if "oh_full" in row else ""
+        shown = f" oh_full {row['oh_full']:.5f}" if "oh_full" in row else ""
         print(
             f"{key} {spec.name}: TEM {row['tem']:.5f} copy-last {row['copy_last']:.5f} "
-            f"Oh unadapted {row['oh_unadapted']:.5f}{full} alignment {row['latent']:.2f} "
+            f"Oh unadapted {row['oh_unadapted']:.5f}{shown} alignment {row['latent']:.2f} "
             f"retrieval {row['retrieval']:.2f}",
             flush=True,
         )
@@ -622,14 +630,14 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--light", default="120,255")
     ap.add_argument("--oh-full", action="store_true", help="also train Oh on each look")
     ap.add_argument(
-        "--transitions", type=int, default=None,
+        "--transitions", type=_positive, default=None,
         help="data.transitions: each new look's own D_T (oh_full's data, --localise's)",
     )  # fmt: skip
     ap.add_argument(
-        "--target-horizon", type=int, default=None, help="data.target_horizon: K on new looks"
+        "--target-horizon", type=_positive, default=None, help="data.target_horizon: K on new looks"
     )
     ap.add_argument(
-        "--test-trajectories", type=int, default=None,
+        "--test-trajectories", type=_positive, default=None,
         help="data.test_trajectories: test trajectories per look (and the source's)",
     )  # fmt: skip
     ap.add_argument(

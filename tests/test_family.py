@@ -938,6 +938,9 @@ def test_family_py_evaluation_options_change_the_new_looks_data_and_not_the_core
     assert q.test_steps("target1") == 5 + q.evaluation.context - 1
     assert q.data.source_transitions == plain.data.source_transitions
     assert (q.family, q.training, q.model) == (plain.family, plain.training, plain.model)
+    for bad in ("0", "-3", "x"):  # refused by argparse with the option named, before any work
+        with pytest.raises(SystemExit):
+            bench.parser().parse_args([str(TINY), "--target-horizon", bad])
     assert {"transitions", "target_horizon", "test_trajectories"} <= set(bench.ROW_SETTINGS)
     assert not {"transitions", "target_horizon", "test_trajectories"} & set(bench.CORE_SETTINGS)
 
