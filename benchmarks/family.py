@@ -520,16 +520,15 @@ def plot(figures: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     ms = sorted(int(m) for m in figures)
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    panels = (
-        (
-            "TEM's mean K-step error / a reference",
-            ("to_copy_last", "to_oh_unadapted", "to_oh_full"),
-        ),
-        ("latent alignment / chance", ("alignment",)),
-        ("pose retrieval", ("retrieval",)),
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
+    refs = {"to_copy_last": "copy-last", "to_oh_unadapted": "Oh unadapted", "to_oh_full": "oh_full"}
+    panels = (  # (title, keys, a ratio panel: a line at 1 and the bar)
+        ("TEM's mean K-step error / a reference", tuple(refs), True),
+        ("one step: TEM / oh_full", ("one_step_to_oh_full",), True),
+        ("latent alignment / chance", ("alignment",), False),
+        ("pose retrieval", ("retrieval",), False),
     )
-    for ax, (title, keys) in zip(axes, panels, strict=True):
+    for ax, (title, keys, ratio) in zip(axes, panels, strict=True):
         for group, style in (("unseen", "-"), ("targets", "--")):
             for key in keys:
                 name = f"{group}_{key}"
@@ -537,16 +536,16 @@ def plot(figures: dict, path: Path) -> None:
                     continue
                 mean = np.array([figures[str(m)][name]["mean"] for m in ms])
                 std = np.array([figures[str(m)][name]["std"] for m in ms])
-                label = f"{group}: {key.replace('to_', 'TEM / ')}" if len(keys) > 1 else group
+                label = f"{group}: TEM / {refs[key]}" if len(keys) > 1 else group
                 line = ax.plot(ms, mean, style, marker="o", label=label)[0]
                 ax.fill_between(ms, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-        if len(keys) > 1:
+        if ratio:
             ax.axhline(1.0, color="grey", lw=0.8)
-            ax.set_yscale("log")
+            ax.axhline(OH_FULL_BAR, color="grey", lw=0.8, ls=":", label="the bar (1.25x oh_full)")
         ax.set_xscale("log", base=2)
         ax.set_xlabel("looks in the family (M)")
         ax.set_title(title)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=6)
     fig.suptitle("A core trained over M random looks: heads from one image of a new look")
     fig.tight_layout()
     save_figure(fig, path)
