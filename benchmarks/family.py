@@ -3,8 +3,10 @@
 For each M (``--looks 1,4,16,64``) and seed (``--seeds 0,1,2``), the protocol's core is trained
 over a family of M looks (look 0 the source's, the rest drawn with the seed; each drawn look
 gets ``--per-look`` of the source's transitions replayed in it, pose-paired), the family pass
-of phase I running ``--images`` (look, pose) samples whatever M, so a bigger family is not more
-optimisation (the source pass before it is the protocol's). Then every
+of phase I running about ``--images`` (look, pose) samples whatever M, so a bigger family is not
+more optimisation: a whole number of passes over the M x ``--per-look`` pairs, at least one
+(``max(1, round(images / (M * per_look)))``; with 500 per look, M = 64 makes one pass of 32,000).
+The source pass before it is the protocol's. Then every
 evaluation look, the protocol's targets and ``--unseen`` looks drawn from a stream no family
 uses (the same looks for every M and seed), gets its head with no gradient step from its first
 observation (``adapt.method: zero-shot`` on a look-conditioned core; the source head on a plain
@@ -625,7 +627,12 @@ def parser() -> argparse.ArgumentParser:
         help="split this many frames between the M looks (per look: budget // M) instead of "
         "--per-look each",
     )
-    ap.add_argument("--images", type=int, default=24_000, help="phase I images, any M")
+    ap.add_argument(
+        "--images",
+        type=int,
+        default=24_000,
+        help="family pass images (the nearest whole number of passes over M x per-look, >= 1)",
+    )
     ap.add_argument("--light", default="120,255")
     ap.add_argument("--oh-full", action="store_true", help="also train Oh on each look")
     ap.add_argument(
