@@ -3,10 +3,10 @@
 For each M (``--looks 1,4,16,64``) and seed (``--seeds 0,1,2``), the protocol's core is trained
 over a family of M looks (look 0 the source's, the rest drawn with the seed; each drawn look
 gets ``--per-look`` of the source's transitions replayed in it, pose-paired), the family pass
-of phase I running about ``--images`` (look, pose) samples whatever M, so a bigger family is not
-more optimisation: a whole number of passes over the M x ``--per-look`` pairs, at least one
-(``max(1, round(images / (M * per_look)))``; with 500 per look, M = 64 makes one pass of 32,000).
-The source pass before it is the protocol's. Then every
+of phase I running a whole number of passes over the M x ``--per-look`` pairs, at least one,
+nearest ``--images`` (``max(1, round(images / (M * per_look)))``): while M x per-look stays below
+``--images`` a bigger family is not more optimisation; past it, one pass is more (with 500 per
+look, M = 64 makes one pass of 32,000). The source pass before it is the protocol's. Then every
 evaluation look, the protocol's targets and ``--unseen`` looks drawn from a stream no family
 uses (the same looks for every M and seed), gets its head with no gradient step from its first
 observation (``adapt.method: zero-shot`` on a look-conditioned core; the source head on a plain
