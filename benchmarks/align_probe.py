@@ -28,6 +28,8 @@ reconstruction over that split's frames' mean image (1: no better than painting 
 ``--save PATH`` keeps the trained core (safetensors), its source head made again from the
 trained conditioner as the trainer makes it.
 
+``--steps 0`` scores a stored core as it is (``before`` and ``after`` are then the same).
+
 ``CORE`` is a family core saved by `benchmarks/family.py` (its ``cores/`` folder) for that
 protocol's family. Ends with one JSON line.
 """
@@ -56,11 +58,16 @@ from tem_continual.training.family import (
     pair_means,
 )
 
+#: D_T is trajectories end to end, so poses within NEAR indices are mostly NEAR steps apart
+NEAR = 3
+
 
 @torch.no_grad()
 def pose_pairing(model: TEM, looks: torch.Tensor, poses: slice) -> dict[str, float]:
     """Retrieval and alignment / chance of looks 1..M-1 against look 0 (the source) over the
-    frames ``looks[:, poses]``, each look's head from its first frame of the split."""
+    frames ``looks[:, poses]``, each look's head from its first frame of the split; and the
+    retrieval within ``NEAR`` poses, which tells a latent that confuses neighbouring steps
+    from one that sends a frame elsewhere in the maze."""
     model.eval()
     z, recon = [], []
     for m in range(looks.shape[0]):
@@ -72,16 +79,18 @@ def pose_pairing(model: TEM, looks: torch.Tensor, poses: slice) -> dict[str, flo
         recon.append(float((drawn - frames).pow(2).mean() / mean_image.clamp_min(1e-12)))
     n = len(z[0])
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(0))
-    retrieval, ratio = [], []
+    retrieval, near, ratio = [], [], []
     for zm in z[1:]:
-        retrieval.append(
-            float((torch.cdist(zm, z[0]).argmin(1) == torch.arange(n)).double().mean())
-        )
+        offset = (torch.cdist(zm, z[0]).argmin(1) - torch.arange(n)).abs()
+        retrieval.append(float((offset == 0).double().mean()))
+        near.append(float((offset <= NEAR).double().mean()))
         pair = (zm - z[0]).pow(2).sum(1).mean()
         ratio.append(float(pair / (zm - z[0][perm]).pow(2).sum(1).mean().clamp_min(1e-12)))
     return {
         "retrieval": round(sum(retrieval) / len(retrieval), 4),
         "retrieval_chance": round(1 / n, 4),
+        # the nearest source frame within NEAR poses of the pair: a miss there is a near one
+        "retrieval_near": round(sum(near) / len(near), 4),
         "alignment_to_chance": round(sum(ratio) / len(ratio), 3),
         # every look's head (look 0 the source's too): its reconstruction / the mean image
         "recon_to_mean_image": round(sum(recon) / len(recon), 3),

@@ -827,6 +827,7 @@ def test_align_probe_scores_identical_looks_as_aligned_and_trains_a_stored_core(
     frames = torch.randint(0, 256, (1, 10, 32, 32, 3), dtype=torch.uint8).expand(3, -1, -1, -1, -1)
     same = bench.pose_pairing(model, frames, slice(0, 10))
     assert same["retrieval"] == 1.0 and same["alignment_to_chance"] == 0.0
+    assert same["retrieval_near"] == 1.0
     p = load_protocol(TINY)
     core = tmp_path / "core.safetensors"
     checkpoint.save(TEM.build(p.model, 3, p.data.frame_size), core)
@@ -842,6 +843,7 @@ def test_align_probe_scores_identical_looks_as_aligned_and_trains_a_stored_core(
     line = json.loads(done.stdout.strip().splitlines()[-1])
     assert line["benchmark"] == "align_probe" and len(line["curve"]) == 2
     assert set(line["after"]) == {"train", "held"} and line["poses"] == 32
+    assert all(s["retrieval_near"] >= s["retrieval"] for s in line["after"].values())
     bad = subprocess.run([*cmd, "--held", "40"], capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "--held" in bad.stderr
     # a larger family than the protocol's and unseen looks scored beside it
