@@ -18,7 +18,7 @@ each): whether more looks make the alignment reach looks the probe never saw.
 
     python benchmarks/align_probe.py protocols/quick-family.yaml CORE.safetensors \\
         [--steps 2000] [--lr 3e-4] [--batch 32] [--held 100] [--every 200] [--looks M] \\
-        [--unseen U] [--align cosine|centred] [--joint W] [--save PATH]
+        [--unseen U] [--align cosine|centred] [--joint W] [--jitter] [--save PATH]
 
 ``--joint W`` trains with the family pass's whole loss instead (every look's reconstruction
 and KL, the translation term, and the cosine term at weight W; f_S, g_S and the look
@@ -27,6 +27,11 @@ the alignment overwrite what draws a frame? Each split then also scores its head
 reconstruction over that split's frames' mean image (1: no better than painting the mean).
 ``--save PATH`` keeps the trained core (safetensors), its source head made again from the
 trained conditioner as the trainer makes it.
+
+``--jitter`` recolours each sample's look as the term trains (a random channel order and
+per-channel gains, the same for a pose's frame and its head's frame): does a palette per
+sample, on top of the family's looks, close the gap between trained and unseen looks?
+Scoring is on the frames as they are.
 
 ``--steps 0`` scores a stored core as it is (``before`` and ``after`` are then the same).
 
@@ -97,6 +102,45 @@ def pose_pairing(model: TEM, looks: torch.Tensor, poses: slice) -> dict[str, flo
     }
 
 
+#: the six orders of a frame's colour channels, one drawn per sample by --jitter
+CHANNEL_ORDERS = torch.tensor([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]])
+
+
+def jittered_pair_means(
+    model: TEM,
+    looks: torch.Tensor,
+    look: torch.Tensor,
+    other: torch.Tensor,
+    pose: torch.Tensor,
+    code_poses: int,
+    gain: tuple[float, float] = (0.5, 1.5),
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`pair_means` with each side's look recoloured per sample (``--jitter``): its
+    channels put in a random order and each scaled by a gain drawn in ``gain``, the same for
+    the pose's frame and the frame its head is made from, so the recoloured frames are one
+    look still. 128 looks are 128 palettes; this makes every sample a new one, the
+    photometric half of domain randomisation, so the encoder cannot key on a palette."""
+    conditioner = model.core.looks
+    if conditioner is None:
+        raise TemContinualError("pose pairs need a look-conditioned core (model.look_dim > 0)")
+    device = next(model.parameters()).device
+    b = pose.shape[0]
+    rows = torch.arange(b)[:, None]
+
+    def side(which: torch.Tensor) -> torch.Tensor:
+        order = CHANNEL_ORDERS[torch.randint(0, len(CHANNEL_ORDERS), (b,))]
+        scale = torch.empty(b, 3).uniform_(*gain)[:, :, None, None].to(device)
+
+        def recolour(at: torch.Tensor) -> torch.Tensor:
+            frames = to_float(looks[which, at].to(device))
+            return (frames[rows, order] * scale).clamp(0.0, 1.0)
+
+        code = conditioner.look(recolour(torch.randint(0, code_poses, (b,))))
+        return model.core.encoder(conditioner.encode(recolour(pose), code))[0]
+
+    return side(look), side(other)
+
+
 def probe_protocol(
     p: Protocol, looks: int | None, unseen: int, core_seed: int | None = None
 ) -> Protocol:
@@ -143,10 +187,17 @@ def main() -> None:
         help="CORE is benchmarks/family.py's core of seed S: the protocol's seed S and its "
         "family drawn with S, as that cell's (default: the protocol's own)",
     )  # fmt: skip
+    ap.add_argument(
+        "--jitter", action="store_true",
+        help="recolour each sample's look (channel order, per-channel gains 0.5-1.5) as the "
+        "term trains (not with --joint)",
+    )  # fmt: skip
     ap.add_argument("--save", default=None, help="keep the trained core here (safetensors)")
     args = ap.parse_args()
     if args.joint is not None and not args.joint >= 0:
         raise SystemExit(f"error: --joint must be a weight of at least 0, got {args.joint}")
+    if args.jitter and args.joint is not None:
+        raise SystemExit("error: --jitter trains the term alone; it does not go with --joint")
     started = time.perf_counter()
     rate = matmul_gflops()
     try:
@@ -187,7 +238,8 @@ def main() -> None:
         pose = torch.randint(0, kept, (b,))
         look = torch.randint(0, m_looks, (b,))
         other = (look + torch.randint(1, m_looks, (b,))) % m_looks
-        return term(*pair_means(model, looks, look, other, pose, kept))
+        means = jittered_pair_means if args.jitter else pair_means
+        return term(*means(model, looks, look, other, pose, kept))
 
     with torch.no_grad():  # where the stored core leaves the term: log(batch) is a guess
         start = sum(float(batch_loss()) for _ in range(10)) / 10
@@ -242,6 +294,7 @@ def main() -> None:
                 "lr": args.lr,
                 "align": args.align,
                 "joint": args.joint,
+                "jitter": args.jitter,
                 "batch": args.batch,
                 "looks": m_looks,
                 "core_seed": p.seed,

@@ -46,6 +46,7 @@ from tem_continual.training.family import (
     contrastive_alignment,
     cosine_alignment,
     family_loss_fn,
+    pair_means,
     pose_features,
     start_family,
     train_family_alignment,
@@ -883,6 +884,23 @@ def test_align_probe_scores_identical_looks_as_aligned_and_trains_a_stored_core(
     assert not all(g_s)
     negative = subprocess.run([*cmd, "--joint", "-1"], capture_output=True, text=True, timeout=60)
     assert negative.returncode != 0 and "--joint must be a weight" in negative.stderr
+    # --jitter: grey frames at unit gains are the same in any channel order, so the recoloured
+    # pairs' means are pair_means's own (one code pose: both draw the same head frame)
+    grey = torch.randint(0, 256, (3, 6, 32, 32, 1), dtype=torch.uint8).expand(-1, -1, -1, -1, 3)
+    look, other, pose = torch.tensor([0, 1, 2]), torch.tensor([1, 2, 0]), torch.tensor([5, 0, 3])
+    plain = pair_means(model, grey, look, other, pose, 1)
+    recoloured = bench.jittered_pair_means(model, grey, look, other, pose, 1, gain=(1.0, 1.0))
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(plain, recoloured, strict=True))
+    brighter = bench.jittered_pair_means(model, grey, look, other, pose, 1, gain=(1.4, 1.5))
+    assert not torch.allclose(plain[0], brighter[0])
+    jitter = subprocess.run(
+        [*cmd, "--jitter", "--steps", "2", "--every", "2", "--held", "8", "--batch", "8"],
+        capture_output=True, text=True, timeout=300, cwd=HERE.parent,
+    )  # fmt: skip
+    assert jitter.returncode == 0, jitter.stderr[-2000:]
+    assert json.loads(jitter.stdout.strip().splitlines()[-1])["jitter"] is True
+    both = subprocess.run([*cmd, "--jitter", "--joint", "1"], capture_output=True, text=True)
+    assert both.returncode != 0 and "--jitter" in both.stderr
 
 
 def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tmp_path) -> None:
