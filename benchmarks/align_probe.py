@@ -18,7 +18,8 @@ each): whether more looks make the alignment reach looks the probe never saw.
 
     python benchmarks/align_probe.py protocols/quick-family.yaml CORE.safetensors \\
         [--steps 2000] [--lr 3e-4] [--batch 32] [--held 100] [--every 200] [--looks M] \\
-        [--unseen U] [--align cosine|centred] [--joint W] [--jitter] [--save PATH]
+        [--unseen U] [--align cosine|centred] [--joint W] [--jitter] [--input edges]
+        [--save PATH]
 
 ``--joint W`` trains with the family pass's whole loss instead (every look's reconstruction
 and KL, the translation term, and the cosine term at weight W; f_S, g_S and the look
@@ -32,6 +33,9 @@ trained conditioner as the trainer makes it.
 per-channel gains, the same for a pose's frame and its head's frame): does a palette per
 sample, on top of the family's looks, close the gap between trained and unseen looks?
 Scoring is on the frames as they are.
+
+``--input edges`` gives the encoder each frame's Sobel edges instead of its colours, in
+training and in scoring: is what an unseen look shares with the family its geometry's edges?
 
 ``--steps 0`` scores a stored core as it is (``before`` and ``after`` are then the same).
 
@@ -48,6 +52,7 @@ import math
 import time
 
 import torch
+from torch.nn import functional as F
 
 from tem_continual.device import matmul_gflops
 from tem_continual.errors import TemContinualError
@@ -141,6 +146,25 @@ def jittered_pair_means(
     return side(look), side(other)
 
 
+def edge_frames(frames: torch.Tensor, batch: int = 4096) -> torch.Tensor:
+    """uint8 frames (..., S, S, 3) -> uint8 edge frames of the same shape (``--input edges``):
+    the grey image's horizontal and vertical Sobel responses (absolute) and their magnitude,
+    each frame scaled by its own largest magnitude. What is left is where surfaces and their
+    patterns change, not their colour or the light level."""
+    shape = frames.shape
+    flat = frames.reshape(-1, *shape[-3:])
+    kx = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]])
+    kernels = torch.stack([kx, kx.T])[:, None]  # (2, 1, 3, 3)
+    out = []
+    for i in range(0, len(flat), batch):
+        grey = to_float(flat[i : i + batch]).mean(dim=1, keepdim=True)
+        g = F.conv2d(F.pad(grey, (1, 1, 1, 1), mode="replicate"), kernels).abs()
+        edges = torch.cat([g, g.pow(2).sum(dim=1, keepdim=True).sqrt()], dim=1)
+        top = edges[:, 2:].amax(dim=(1, 2, 3), keepdim=True).clamp_min(0.05)  # flat: ~0
+        out.append((edges / top).clamp(0, 1).mul(255).round().to(torch.uint8).movedim(1, -1))
+    return torch.cat(out).reshape(shape)
+
+
 def probe_protocol(
     p: Protocol, looks: int | None, unseen: int, core_seed: int | None = None
 ) -> Protocol:
@@ -192,6 +216,11 @@ def main() -> None:
         help="recolour each sample's look (channel order, per-channel gains 0.5-1.5) as the "
         "term trains (not with --joint)",
     )  # fmt: skip
+    ap.add_argument(
+        "--input", choices=("frames", "edges"), default="frames",
+        help="what the encoder sees, in training and scoring alike: the frames, or their "
+        "Sobel edges (colour and light removed)",
+    )  # fmt: skip
     ap.add_argument("--save", default=None, help="keep the trained core here (safetensors)")
     args = ap.parse_args()
     if args.joint is not None and not args.joint >= 0:
@@ -215,6 +244,8 @@ def main() -> None:
         )
     except TemContinualError as exc:
         raise SystemExit(f"error: {exc}") from None
+    if args.input == "edges":
+        looks, unseen = edge_frames(looks), edge_frames(unseen)
     m_looks = looks.shape[0]
     if not 0 < args.held < n - 1 or m_looks < 2:
         raise SystemExit(f"error: --held must leave training poses: {n} poses, {m_looks} looks")
@@ -295,6 +326,7 @@ def main() -> None:
                 "align": args.align,
                 "joint": args.joint,
                 "jitter": args.jitter,
+                "input": args.input,
                 "batch": args.batch,
                 "looks": m_looks,
                 "core_seed": p.seed,

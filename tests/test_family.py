@@ -901,6 +901,22 @@ def test_align_probe_scores_identical_looks_as_aligned_and_trains_a_stored_core(
     assert json.loads(jitter.stdout.strip().splitlines()[-1])["jitter"] is True
     both = subprocess.run([*cmd, "--jitter", "--joint", "1"], capture_output=True, text=True)
     assert both.returncode != 0 and "--jitter" in both.stderr
+    # --input edges: a flat frame has none, a vertical step only horizontal ones, and halving
+    # the light leaves them where they were (each frame scaled by its own largest edge)
+    flat = torch.full((1, 16, 16, 3), 90, dtype=torch.uint8)
+    assert bench.edge_frames(flat).max() == 0
+    step = flat.clone()
+    step[:, :, 8:] = 200
+    e = bench.edge_frames(step)
+    assert e.shape == step.shape and e[0, :, 7:9, 0].min() > 0 and e[..., 1].max() == 0
+    dim = bench.edge_frames((step.float() * 0.5).round().to(torch.uint8))
+    assert (dim.int() - e.int()).abs().max() <= 3
+    edges = subprocess.run(
+        [*cmd, "--input", "edges", "--steps", "2", "--every", "2", "--held", "8", "--batch", "8"],
+        capture_output=True, text=True, timeout=300, cwd=HERE.parent,
+    )  # fmt: skip
+    assert edges.returncode == 0, edges.stderr[-2000:]
+    assert json.loads(edges.stdout.strip().splitlines()[-1])["input"] == "edges"
 
 
 def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tmp_path) -> None:
