@@ -50,6 +50,7 @@ import dataclasses
 import json
 import math
 import time
+from collections.abc import Callable
 
 import torch
 from torch.nn import functional as F
@@ -107,43 +108,31 @@ def pose_pairing(model: TEM, looks: torch.Tensor, poses: slice) -> dict[str, flo
     }
 
 
+#: a transform of a batch of float frames (B, 3, S, S)
+Recolour = Callable[[torch.Tensor], torch.Tensor]
+
 #: the six orders of a frame's colour channels, one drawn per sample by --jitter
 CHANNEL_ORDERS = torch.tensor([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]])
 
 
-def jittered_pair_means(
-    model: TEM,
-    looks: torch.Tensor,
-    look: torch.Tensor,
-    other: torch.Tensor,
-    pose: torch.Tensor,
-    code_poses: int,
-    gain: tuple[float, float] = (0.5, 1.5),
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`pair_means` with each side's look recoloured per sample (``--jitter``): its
-    channels put in a random order and each scaled by a gain drawn in ``gain``, the same for
-    the pose's frame and the frame its head is made from, so the recoloured frames are one
-    look still. 128 looks are 128 palettes; this makes every sample a new one, the
-    photometric half of domain randomisation, so the encoder cannot key on a palette."""
-    conditioner = model.core.looks
-    if conditioner is None:
-        raise TemContinualError("pose pairs need a look-conditioned core (model.look_dim > 0)")
-    device = next(model.parameters()).device
-    b = pose.shape[0]
-    rows = torch.arange(b)[:, None]
+def palette(gain: tuple[float, float] = (0.5, 1.5)) -> Callable[[int], Recolour]:
+    """``--jitter``'s recolouring for :func:`pair_means`: per sample, a random order of the
+    colour channels and a gain drawn in ``gain`` for each, the same for the pose's frame and
+    the frame its head is made from, so the recoloured frames are one look still. 128 looks
+    are 128 palettes; this makes every sample a new one, the photometric half of domain
+    randomisation, so the encoder cannot key on a palette."""
 
-    def side(which: torch.Tensor) -> torch.Tensor:
+    def draw(b: int) -> Recolour:
         order = CHANNEL_ORDERS[torch.randint(0, len(CHANNEL_ORDERS), (b,))]
-        scale = torch.empty(b, 3).uniform_(*gain)[:, :, None, None].to(device)
+        scale = torch.empty(b, 3).uniform_(*gain)[:, :, None, None]
+        rows = torch.arange(b)[:, None]
 
-        def recolour(at: torch.Tensor) -> torch.Tensor:
-            frames = to_float(looks[which, at].to(device))
-            return (frames[rows, order] * scale).clamp(0.0, 1.0)
+        def recolour(frames: torch.Tensor) -> torch.Tensor:
+            return (frames[rows, order] * scale.to(frames.device)).clamp(0.0, 1.0)
 
-        code = conditioner.look(recolour(torch.randint(0, code_poses, (b,))))
-        return model.core.encoder(conditioner.encode(recolour(pose), code))[0]
+        return recolour
 
-    return side(look), side(other)
+    return draw
 
 
 def edge_frames(frames: torch.Tensor, batch: int = 4096) -> torch.Tensor:
@@ -269,8 +258,8 @@ def main() -> None:
         pose = torch.randint(0, kept, (b,))
         look = torch.randint(0, m_looks, (b,))
         other = (look + torch.randint(1, m_looks, (b,))) % m_looks
-        means = jittered_pair_means if args.jitter else pair_means
-        return term(*means(model, looks, look, other, pose, kept))
+        recolour = palette() if args.jitter else None
+        return term(*pair_means(model, looks, look, other, pose, kept, recolour))
 
     with torch.no_grad():  # where the stored core leaves the term: log(batch) is a guess
         start = sum(float(batch_loss()) for _ in range(10)) / 10

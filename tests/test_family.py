@@ -889,9 +889,9 @@ def test_align_probe_scores_identical_looks_as_aligned_and_trains_a_stored_core(
     grey = torch.randint(0, 256, (3, 6, 32, 32, 1), dtype=torch.uint8).expand(-1, -1, -1, -1, 3)
     look, other, pose = torch.tensor([0, 1, 2]), torch.tensor([1, 2, 0]), torch.tensor([5, 0, 3])
     plain = pair_means(model, grey, look, other, pose, 1)
-    recoloured = bench.jittered_pair_means(model, grey, look, other, pose, 1, gain=(1.0, 1.0))
+    recoloured = pair_means(model, grey, look, other, pose, 1, bench.palette((1.0, 1.0)))
     assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(plain, recoloured, strict=True))
-    brighter = bench.jittered_pair_means(model, grey, look, other, pose, 1, gain=(1.4, 1.5))
+    brighter = pair_means(model, grey, look, other, pose, 1, bench.palette((1.4, 1.5)))
     assert not torch.allclose(plain[0], brighter[0])
     jitter = subprocess.run(
         [*cmd, "--jitter", "--steps", "2", "--every", "2", "--held", "8", "--batch", "8"],

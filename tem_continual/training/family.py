@@ -32,6 +32,7 @@ one frame (with look vectors from two frames of the source).
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable
 
 import torch
 from torch.nn import functional as F
@@ -238,24 +239,29 @@ def pair_means(
     other: torch.Tensor,
     pose: torch.Tensor,
     code_poses: int,
+    recolour: Callable[[int], Callable[[torch.Tensor], torch.Tensor]] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Posterior means of pose ``pose`` in looks ``look`` and ``other`` of pose-paired frames
     (M, N, S, S, 3), each head made from the look vector of a frame drawn among the first
-    ``code_poses`` of its look, as the family pass makes them."""
+    ``code_poses`` of its look, as the family pass makes them. ``recolour(b)``, when given, is
+    called once per side and gives the transform of that side's float frames (B, 3, S, S),
+    the pose's and the head's alike, so each side stays one look (align_probe.py --jitter)."""
     conditioner = model.core.looks
     if conditioner is None:
         raise TemContinualError("pose pairs need a look-conditioned core (model.look_dim > 0)")
     device = model_device(model)
-
-    def frames(which: torch.Tensor, at: torch.Tensor) -> torch.Tensor:
-        return to_float(looks[which, at].to(device))
-
     b = pose.shape[0]
-    s = conditioner.look(frames(look, torch.randint(0, code_poses, (b,))))
-    s2 = conditioner.look(frames(other, torch.randint(0, code_poses, (b,))))
-    mean, _ = model.core.encoder(conditioner.encode(frames(look, pose), s))
-    mean2, _ = model.core.encoder(conditioner.encode(frames(other, pose), s2))
-    return mean, mean2
+
+    def side(which: torch.Tensor) -> torch.Tensor:
+        view = recolour(b) if recolour is not None else (lambda frames: frames)
+
+        def frames(at: torch.Tensor) -> torch.Tensor:
+            return view(to_float(looks[which, at].to(device)))
+
+        s = conditioner.look(frames(torch.randint(0, code_poses, (b,))))
+        return model.core.encoder(conditioner.encode(frames(pose), s))[0]
+
+    return side(look), side(other)
 
 
 def train_family_alignment(
