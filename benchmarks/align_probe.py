@@ -64,6 +64,7 @@ from tem_continual.protocol import Protocol, load_protocol
 from tem_continual.trainers import LOOK_FRAMES
 from tem_continual.training.family import (
     INFONCE,
+    Recolour,
     family_loss_fn,
     family_parameters,
     pair_means,
@@ -107,9 +108,6 @@ def pose_pairing(model: TEM, looks: torch.Tensor, poses: slice) -> dict[str, flo
         "recon_to_mean_image": round(sum(recon) / len(recon), 3),
     }
 
-
-#: a transform of a batch of float frames (B, 3, S, S)
-Recolour = Callable[[torch.Tensor], torch.Tensor]
 
 #: the six orders of a frame's colour channels, one drawn per sample by --jitter
 CHANNEL_ORDERS = torch.tensor([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]])

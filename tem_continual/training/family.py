@@ -46,6 +46,7 @@ from tem_continual.protocol import Phase1Config
 from tem_continual.training.loop import History, LossFn, Terms, train
 
 __all__ = [
+    "Recolour",
     "centred_alignment",
     "contrastive_alignment",
     "cosine_alignment",
@@ -232,6 +233,10 @@ def family_loss_fn(
     return loss_fn
 
 
+#: a transform of a batch of float frames (B, 3, S, S) (pair_means's recolouring)
+Recolour = Callable[[torch.Tensor], torch.Tensor]
+
+
 def pair_means(
     model: TEM,
     looks: torch.Tensor,
@@ -239,7 +244,7 @@ def pair_means(
     other: torch.Tensor,
     pose: torch.Tensor,
     code_poses: int,
-    recolour: Callable[[int], Callable[[torch.Tensor], torch.Tensor]] | None = None,
+    recolour: Callable[[int], Recolour] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Posterior means of pose ``pose`` in looks ``look`` and ``other`` of pose-paired frames
     (M, N, S, S, 3), each head made from the look vector of a frame drawn among the first
