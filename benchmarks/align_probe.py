@@ -53,13 +53,13 @@ import time
 from collections.abc import Callable
 
 import torch
-from torch.nn import functional as F
 
 from tem_continual.device import matmul_gflops
 from tem_continual.errors import TemContinualError
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM, checkpoint
-from tem_continual.models.base import to_float
+from tem_continual.models.base import to_float, to_uint8
+from tem_continual.models.localiser import edges
 from tem_continual.protocol import Protocol, load_protocol
 from tem_continual.trainers import LOOK_FRAMES
 from tem_continual.training.family import (
@@ -135,20 +135,11 @@ def palette(gain: tuple[float, float] = (0.5, 1.5)) -> Callable[[int], Recolour]
 
 def edge_frames(frames: torch.Tensor, batch: int = 4096) -> torch.Tensor:
     """uint8 frames (..., S, S, 3) -> uint8 edge frames of the same shape (``--input edges``):
-    the grey image's horizontal and vertical Sobel responses (absolute) and their magnitude,
-    each frame scaled by its own largest magnitude. What is left is where surfaces and their
-    patterns change, not their colour or the light level."""
+    :func:`tem_continual.models.localiser.edges` (the grey image's Sobel responses and their
+    magnitude, each frame scaled by its largest), quantised to uint8 levels."""
     shape = frames.shape
     flat = frames.reshape(-1, *shape[-3:])
-    kx = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]])
-    kernels = torch.stack([kx, kx.T])[:, None]  # (2, 1, 3, 3)
-    out = []
-    for i in range(0, len(flat), batch):
-        grey = to_float(flat[i : i + batch]).mean(dim=1, keepdim=True)
-        g = F.conv2d(F.pad(grey, (1, 1, 1, 1), mode="replicate"), kernels).abs()
-        edges = torch.cat([g, g.pow(2).sum(dim=1, keepdim=True).sqrt()], dim=1)
-        top = edges[:, 2:].amax(dim=(1, 2, 3), keepdim=True).clamp_min(0.05)  # flat: ~0
-        out.append((edges / top).clamp(0, 1).mul(255).round().to(torch.uint8).movedim(1, -1))
+    out = [to_uint8(edges(to_float(flat[i : i + batch]))) for i in range(0, len(flat), batch)]
     return torch.cat(out).reshape(shape)
 
 
