@@ -201,10 +201,19 @@ class ModelConfig:
         "(each frame's channels shifted to mean 0 and scaled to spread 1 first, taking out a "
         "look's tint and light; the decoder g_X puts them back)",
     )
+    localiser: Literal["latents", "edges"] = field(
+        "latents",
+        help="pose family cores: what localises a context: latents (each frame's z against the "
+        "map's) or edges (a key of each frame's Sobel edges from an encoder trained over the "
+        "family's pose pairs, training.phase1.localiser_steps, against the map's keys; z is "
+        "still what the core renders and the head draws)",
+    )
 
 
 #: ModelConfig keys only a pose core reads (left out of other cores' settings hashes)
-POSE_KEYS = ("pose_frequencies", "pose_candidates", "pose_hypotheses", "pose_map")
+POSE_KEYS = ("pose_frequencies", "pose_candidates", "pose_hypotheses", "pose_map", "localiser")
+#: Phase1Config keys only an edge localiser reads (left out of other cores' settings hashes)
+LOCALISER_KEYS = ("localiser_steps", "localiser_lr", "localiser_batch")
 
 
 @dataclass(frozen=True)
@@ -277,6 +286,22 @@ class Phase1Config:
         help="family cores: after the alignment stage, keep what it trained frozen (f_S, the "
         "look encoder, the template's encoder and its FiLM maps): the family pass then trains "
         "only the decoders to render each look from the aligned latent (needs align_epochs > 0)",
+    )
+    localiser_steps: int = field(
+        8000,
+        min=1,
+        limit=10_000_000,
+        help="model.localiser edges: Adam steps of the cosine InfoNCE between the keys of two "
+        "looks of one pose, over the family's pose pairs, after the family pass (in equal "
+        "resumable epochs of at most 1000 steps: a count above 1000 that they do not divide "
+        "rounds up by fewer steps than there are epochs)",
+    )
+    localiser_lr: float = field(3e-4, min=0.0, help="model.localiser edges: its constant rate")
+    localiser_batch: int = field(
+        32,
+        min=2,
+        limit=65_536,
+        help="model.localiser edges: pose pairs per step (batch - 1 negatives each)",
     )
     family_partner: Literal["any", "source"] = field(
         "any",
@@ -694,6 +719,10 @@ class Protocol:
             d["model"].pop("look_film", None)
         if d["model"].get("head_input") == "raw":  # the default: every core as before it
             d["model"].pop("head_input", None)
+        if d["model"].get("localiser", "latents") == "latents":  # the default: as before it
+            d["model"].pop("localiser", None)
+            for key in LOCALISER_KEYS:
+                d["training"]["phase1"].pop(key, None)
         if d["training"]["phase1"].get("pose_weight") == 0.0:  # off, the default: as before it
             d["training"]["phase1"].pop("pose_weight", None)
         if d["training"]["phase1"].get("family_partner") == "any":  # the default: as before it
@@ -742,6 +771,17 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
         raise ProtocolError(
             f"{source}: adapt.method: {raw.adapt.method} needs a look-conditioned core "
             "(model.look_dim > 0)"
+        )
+    if raw.model.localiser == "edges" and (
+        raw.model.dynamics != "pose" or not raw.model.look_dim or family is None
+        or family.looks < 2
+    ):  # fmt: skip
+        raise ProtocolError(
+            f"{source}: model.localiser: edges localises a pose core (model.dynamics: pose) "
+            "trained over a family of at least two looks (model.look_dim > 0 and "
+            f"sequence[0].family), got dynamics {raw.model.dynamics}, look_dim "
+            f"{raw.model.look_dim} and "
+            + (f"a family of {family.looks}" if family is not None else "no source family")
         )
     names = [e.name for e in raw.sequence]
     for i, n in enumerate(names):

@@ -29,6 +29,7 @@ STREAMS: dict[str, int] = {
     "phase2": 12,  # phase II: batches
     "phase1_family": 16,  # phase I's pass over a family of looks: batches, partners, noise
     "phase1_align": 17,  # the alignment stage before it (training.phase1.align_epochs)
+    "phase1_localiser": 18,  # the edge localiser after it (model.localiser: edges)
     "adapt": 13,  # a target's head (``step``)
     "adversarial_init": 14,  # the discriminators of ``adapt.method: adversarial``
     "adversarial_batches": 15,  # their augmented target batches

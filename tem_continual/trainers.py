@@ -27,6 +27,7 @@ from tem_continual.training.family import (
     train_family_alignment,
     train_family_phase1,
 )
+from tem_continual.training.localiser import train_localiser
 from tem_continual.training.phases import train_phase1, train_phase2
 
 #: Frames whose mean look vector makes a family look's stored head (its first ones).
@@ -86,6 +87,14 @@ class TEMTrainer:
                 progress=self.progress,
                 poses=_family_poses(transitions, frames.shape[1]) if looks is not None else None,
             )
+            if model.core.localiser is not None:
+                train_localiser(
+                    model,
+                    frames,
+                    cfg1,
+                    seed=seed_for("phase1_localiser", p.seed),
+                    progress=self.progress,
+                )
             device = next(model.parameters()).device
             source = torch.as_tensor(observations)[:LOOK_FRAMES].to(device)
             model.head = model.look_head(to_float(source))

@@ -66,27 +66,54 @@ def alignment(
     target.eval()
     zx = encode_frames(source, x)
     zy = encode_frames(target, y)
-    norm = zx.pow(2).sum().clamp_min(1e-12)
-    latent = float((zy - zx).pow(2).sum() / norm)
-    perm = torch.randperm(n, generator=generator(seed))
-    chance = float((zy - zx[perm]).pow(2).sum() / norm)
     translated = quantize(_translate(source, target, y))  # as every scored prediction
     xf = to_float(x)
     translation = float((translated - xf).pow(2).mean())
     identity = float((to_float(y) - xf).pow(2).mean())
+    return {
+        **_pairing(x, zx, zy, seed),
+        "translation": translation,
+        "translation_identity": identity,
+        "pairs": float(n),
+    }
+
+
+def _pairing(x: torch.Tensor, zx: torch.Tensor, zy: torch.Tensor, seed: int) -> dict[str, float]:
+    """Alignment (with its chance) and retrieval of codes zy against zx of frames x."""
+    n = len(x)
+    norm = zx.pow(2).sum().clamp_min(1e-12)
+    perm = torch.randperm(n, generator=generator(seed))
     ids = torch.unique(x.reshape(n, -1), dim=0, return_inverse=True)[1]
     same = ids[:, None] == ids[None, :]  # (N, N): x_j is the same frame as x_i
     nearest = torch.cdist(zy, zx).argmin(dim=1)
-    retrieval = float(same[torch.arange(n), nearest].float().mean())
     return {
-        "latent": latent,
-        "latent_chance": chance,
-        "translation": translation,
-        "translation_identity": identity,
-        "retrieval": retrieval,
+        "latent": float((zy - zx).pow(2).sum() / norm),
+        "latent_chance": float((zy - zx[perm]).pow(2).sum() / norm),
+        "retrieval": float(same[torch.arange(n), nearest].float().mean()),
         "retrieval_chance": float(same.float().mean()),
-        "pairs": float(n),
     }
+
+
+@torch.no_grad()
+def key_alignment(model: TEM, x_frames: Any, y_frames: Any, seed: int = 0) -> dict[str, float]:
+    """:func:`alignment`'s latent and retrieval figures on a keyed pose core's localiser keys
+    (``model.localiser: edges``): what that core localises by, one function for every look."""
+    x, y = _flat(x_frames), _flat(y_frames)
+    if x.shape != y.shape:
+        raise ValueError(
+            f"key alignment: paired frames differ in shape: {tuple(x.shape)} vs {tuple(y.shape)}"
+        )
+    localiser = model.core.localiser
+    if localiser is None:
+        raise ValueError("key alignment: the core localises by z (model.localiser: latents)")
+    model.eval()
+
+    def keys(frames: torch.Tensor) -> torch.Tensor:
+        return torch.cat(
+            [localiser(to_float(frames[i : i + 256])) for i in range(0, len(frames), 256)]
+        )
+
+    return _pairing(x, keys(x), keys(y), seed)
 
 
 @torch.no_grad()

@@ -116,6 +116,7 @@ class PosePredictor(nn.Module):
         candidates: int,
         map_size: int,
         hypotheses: int = 1,
+        key_dim: int = 0,
     ) -> None:
         super().__init__()
         self.n_actions = n_actions
@@ -132,6 +133,17 @@ class PosePredictor(nn.Module):
         self.register_buffer("map_z", torch.zeros(map_size, latent_dim))
         self.register_buffer("map_pose", torch.zeros(map_size, 3))
         self.register_buffer("mapped", torch.zeros(()))
+        # a keyed core (model.localiser: edges) localises by keys of the frames, not by z: the
+        # map's keys and r_k(p) -> the key seen from pose p, trained beside r
+        self.key_dim = key_dim
+        if key_dim:
+            self.render_key = pose_mlp(self.features.size, hidden, key_dim)
+            self.register_buffer("map_key", torch.zeros(map_size, key_dim))
+
+    @property
+    def keyed(self) -> bool:
+        """Whether this core localises by keys (``model.localiser: edges``) rather than z."""
+        return self.key_dim > 0
 
     # What D_T sets ---------------------------------------------------------------------
     @torch.no_grad()
@@ -141,20 +153,29 @@ class PosePredictor(nn.Module):
         poses: torch.Tensor,
         steps: torch.Tensor,
         box: torch.Tensor | None = None,
+        keys: torch.Tensor | None = None,
     ) -> None:
-        """Keep ``model.pose_map`` frame latents (N, d) with their poses (N, 3) of D_T. The pose
-        box is that of ``box`` (all of D_T's poses; default: the map's); ``steps`` (M, 3) are
-        the pose changes of its transitions, whose mean size sets the moves' units."""
+        """Keep ``model.pose_map`` frame latents (N, d) with their poses (N, 3) of D_T (and,
+        keyed, their keys (N, k)). The pose box is that of ``box`` (all of D_T's poses;
+        default: the map's); ``steps`` (M, 3) are the pose changes of its transitions, whose
+        mean size sets the moves' units."""
         if latents.shape != self.map_z.shape or poses.shape != self.map_pose.shape:
             raise TemContinualError(
                 f"pose core: the map holds {tuple(self.map_z.shape)} latents and "
                 f"{tuple(self.map_pose.shape)} poses, got {tuple(latents.shape)} and "
                 f"{tuple(poses.shape)}"
             )
+        if self.keyed and (keys is None or keys.shape != self.map_key.shape):
+            got = None if keys is None else tuple(keys.shape)
+            raise TemContinualError(
+                f"pose core: a keyed core's map holds {tuple(self.map_key.shape)} keys, got {got}"
+            )
         self.features.set_box(poses if box is None else box)
         self.step_scale.copy_(steps.abs().mean(dim=0).clamp(min=1e-3))
         self.map_z.copy_(latents)
         self.map_pose.copy_(poses)
+        if self.keyed:
+            self.map_key.copy_(keys)
         self.mapped.fill_(1.0)
 
     # The three maps ---------------------------------------------------------------------
@@ -171,6 +192,25 @@ class PosePredictor(nn.Module):
         """r(p): the latent of the frame seen from pose p."""
         return self.render(self.features(pose))
 
+    def rendered_key(self, pose: torch.Tensor) -> torch.Tensor:
+        """r_k(p): the key of the frame seen from pose p (a keyed core's)."""
+        return self.render_key(self.features(pose))
+
+    def _space(
+        self, z: torch.Tensor, keys: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, Callable[[torch.Tensor], torch.Tensor]]:
+        """What localises: the queries (z, or a keyed core's keys of the same frames), the map
+        entries they are matched to, and the render into their space (r or r_k)."""
+        if not self.keyed:
+            return z, self.map_z, self.rendered
+        if keys is None or keys.shape[:-1] != z.shape[:-1] or keys.shape[-1] != self.key_dim:
+            got = None if keys is None else tuple(keys.shape)
+            raise TemContinualError(
+                f"pose core: a keyed core (model.localiser: edges) localises by the frames' "
+                f"keys, one of {self.key_dim} per latent of {tuple(z.shape)}; got {got}"
+            )
+        return keys, self.map_key, self.rendered_key
+
     # The predictor interface -----------------------------------------------------------------
     def step(
         self, z: torch.Tensor, action: torch.Tensor, state: torch.Tensor | Hypotheses | None
@@ -182,7 +222,7 @@ class PosePredictor(nn.Module):
             b, h = state.weights.shape
             pose = self.moved(state.poses.flatten(0, 1), action.repeat_interleave(h))
             return self.rendered(pose).view(b, h, -1), Hypotheses(pose.view(b, h, 3), state.weights)
-        if state is None:
+        if state is None:  # a keyed core needs the frame's key: warm from the context instead
             state = self.localise(z[:, None], action.new_zeros((len(z), 0)))
         pose = self.moved(state, action)
         return self.rendered(pose), pose
@@ -191,38 +231,46 @@ class PosePredictor(nn.Module):
         return self.step(z, action, None)[0]
 
     def warm(
-        self, z: torch.Tensor, actions: torch.Tensor
+        self, z: torch.Tensor, actions: torch.Tensor, keys: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | Hypotheses]:
         """Context latents (B, C, d) and their C - 1 actions -> (last latent, its pose), or its
-        :class:`Hypotheses` when the core keeps more than one."""
+        :class:`Hypotheses` when the core keeps more than one; a keyed core localises by the
+        context frames' ``keys`` (B, C, k)."""
         if self.hypotheses > 1:
-            return z[:, -1], self.localise_hypotheses(z, actions)
-        return z[:, -1], self.localise(z, actions)
+            return z[:, -1], self.localise_hypotheses(z, actions, keys)
+        return z[:, -1], self.localise(z, actions, keys)
 
     @torch.no_grad()
-    def localise(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def localise(
+        self, z: torch.Tensor, actions: torch.Tensor, keys: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The pose at the last of C context latents (B, C, d) given the C - 1 actions (B, C - 1)
         between them (see :meth:`localise_path`)."""
-        return self.localise_path(z, actions)[:, -1]
+        return self.localise_path(z, actions, keys)[:, -1]
 
     @torch.no_grad()
-    def localise_path(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def localise_path(
+        self, z: torch.Tensor, actions: torch.Tensor, keys: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The poses (B, C, 3) at the C context latents (B, C, d), ``actions[:, t]`` taken
         between context frames t and t + 1.
 
         Every context frame proposes the poses of its ``candidates`` nearest map latents; each
         proposal is carried to every other context step (m forward, m⁻¹ backward), and the
         path whose rendered latents are nearest the context latents, summed over the context,
-        is the answer.
+        is the answer. A keyed core does all of it with the frames' keys (B, C, k), the map's
+        keys and r_k in place of the latents, the map's latents and r.
         """
 
         def best(path: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
             return path[torch.arange(len(path), device=path.device), score.argmin(dim=1)]
 
-        return self._over_chunks(z, actions, best)
+        return self._over_chunks(z, actions, best, keys)
 
     @torch.no_grad()
-    def localise_hypotheses(self, z: torch.Tensor, actions: torch.Tensor) -> Hypotheses:
+    def localise_hypotheses(
+        self, z: torch.Tensor, actions: torch.Tensor, keys: torch.Tensor | None = None
+    ) -> Hypotheses:
         """The ``hypotheses`` best paths of :meth:`localise_path`'s search whose poses at the
         last context frame are apart (:meth:`distinct`), as poses there (B, H, 3) with equal
         weights; fewer than H apart leave the rest at weight 0."""
@@ -232,7 +280,7 @@ class PosePredictor(nn.Module):
             poses, weights = self.distinct(path[:, :, -1], score)
             return torch.cat([poses.flatten(1), weights], dim=1)
 
-        found = self._over_chunks(z, actions, keep)
+        found = self._over_chunks(z, actions, keep, keys)
         return Hypotheses(found[:, : 3 * h].view(len(z), h, 3), found[:, 3 * h :])
 
     def _over_chunks(
@@ -240,19 +288,22 @@ class PosePredictor(nn.Module):
         z: torch.Tensor,
         actions: torch.Tensor,
         keep: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        keys: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Propose, carry and score every context path (:meth:`_scored_paths`), in chunks of
         samples; ``keep(paths (b, P, C, 3), scores (b, P))`` says what of them to return."""
         self._check_mapped()
+        q, bank, render = self._space(z, keys)
         b, c, _ = z.shape
         m = min(self.candidates, self.map_z.shape[0])
-        proposals = self._proposals(z.flatten(0, 1), m).view(b, c * m, 3)  # from frame j // m
+        proposals = self._proposals(q.flatten(0, 1), m, bank).view(b, c * m, 3)  # frame j // m
         origin = torch.arange(c, device=z.device).repeat_interleave(m)
         per_chunk = max(1, 65_536 // (c * m * c))  # samples whose paths are rendered at once
         out = []
         for i in range(0, b, per_chunk):
-            out.append(keep(*self._scored_paths(z[i : i + per_chunk], actions[i : i + per_chunk],
-                                                proposals[i : i + per_chunk], origin)))  # fmt: skip
+            chunk = slice(i, i + per_chunk)
+            paths = self._scored_paths(q[chunk], actions[chunk], proposals[chunk], origin, render)
+            out.append(keep(*paths))
         return torch.cat(out)
 
     @torch.no_grad()
@@ -285,7 +336,7 @@ class PosePredictor(nn.Module):
 
     @torch.no_grad()
     def warm_windows(
-        self, z: torch.Tensor, actions: torch.Tensor, c: int
+        self, z: torch.Tensor, actions: torch.Tensor, c: int, keys: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | Hypotheses]:
         """:meth:`warm` on every window of ``c`` consecutive latents of trajectories z (N, L, d)
         with the L - 1 actions between them: (last latents, poses), each (N, L - c + 1, ...),
@@ -297,7 +348,8 @@ class PosePredictor(nn.Module):
         each way and rendered once, and a window's score of a proposal sums the render errors
         at the window's positions. One-step scoring after c frames costs about c / 2 times
         less than localising every window alone. With ``hypotheses`` > 1 the poses are the
-        windows' :class:`Hypotheses` (N, L - c + 1, H, ...).
+        windows' :class:`Hypotheses` (N, L - c + 1, H, ...). A keyed core localises by the
+        frames' ``keys`` (N, L, k).
         """
         self._check_mapped()
         n, length, _ = z.shape
@@ -307,8 +359,9 @@ class PosePredictor(nn.Module):
                 f"and one action between consecutive ones, got latents {tuple(z.shape)} and "
                 f"actions {tuple(actions.shape)}"
             )
+        q, bank, render = self._space(z, keys)
         m = min(self.candidates, self.map_z.shape[0])
-        start = self._proposals(z.flatten(0, 1), m).view(n, length, m, 3)
+        start = self._proposals(q.flatten(0, 1), m, bank).view(n, length, m, 3)
         # carried[..., c - 1 + k]: the proposal of frame j carried to frame j + k, k in -(c-1)..c-1
         carried = start.new_zeros((n, length, m, 2 * c - 1, 3))
         carried[:, :, :, c - 1] = start
@@ -328,10 +381,10 @@ class PosePredictor(nn.Module):
         # the render error of every carried pose against the frame it stands at
         offsets = torch.arange(-(c - 1), c, device=z.device)
         at = torch.arange(length, device=z.device)[:, None] + offsets
-        target = z[:, at.clamp(0, length - 1)]  # (N, L, 2c - 1, d); off-trajectory: unused
+        target = q[:, at.clamp(0, length - 1)]  # (N, L, 2c - 1, d); off-trajectory: unused
         flat = carried.reshape(-1, 3)
         rendered = torch.cat(
-            [self.rendered(flat[i : i + 16_384]) for i in range(0, len(flat), 16_384)]
+            [render(flat[i : i + 16_384]) for i in range(0, len(flat), 16_384)]
         ).view(n, length, m, 2 * c - 1, -1)
         error = (rendered - target[:, :, None]).pow(2).sum(dim=-1)  # (N, L, m, 2c - 1)
         windows = length - c + 1
@@ -363,22 +416,28 @@ class PosePredictor(nn.Module):
                 "pose core: no map of D_T's latents and poses (train phase II on the source)"
             )
 
-    def _proposals(self, flat: torch.Tensor, m: int) -> torch.Tensor:
-        """The poses (L, m, 3) of the ``m`` map latents nearest each latent of ``flat`` (L, d)."""
-        near = torch.cat(  # in chunks: one distance row per latent over the whole map
+    def _proposals(self, flat: torch.Tensor, m: int, bank: torch.Tensor) -> torch.Tensor:
+        """The poses (L, m, 3) of the ``m`` map entries ``bank`` (the map's latents or keys)
+        nearest each query of ``flat`` (L, d)."""
+        near = torch.cat(  # in chunks: one distance row per query over the whole map
             [
-                torch.cdist(flat[i : i + 256], self.map_z).topk(m, largest=False).indices
+                torch.cdist(flat[i : i + 256], bank).topk(m, largest=False).indices
                 for i in range(0, len(flat), 256)
             ]
         )
         return self.map_pose[near]
 
     def _scored_paths(
-        self, z: torch.Tensor, actions: torch.Tensor, proposals: torch.Tensor, origin: torch.Tensor
+        self,
+        z: torch.Tensor,
+        actions: torch.Tensor,
+        proposals: torch.Tensor,
+        origin: torch.Tensor,
+        render: Callable[[torch.Tensor], torch.Tensor],
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Carry proposals (B, P, 3) from their frames ``origin`` (P,) over the context: every
-        path (B, P, C, 3) and how far its rendered latents lie from the latents z (B, C, d),
-        summed over the context (B, P)."""
+        path (B, P, C, 3) and how far its renders (``render``: r, or a keyed core's r_k) lie
+        from the queries z (B, C, d) (latents or keys), summed over the context (B, P)."""
         b, c, _ = z.shape
         p = len(origin)
         path = z.new_zeros((b, p, c, 3))
@@ -395,5 +454,5 @@ class PosePredictor(nn.Module):
             moved = self.moved(path[:, earlier, t + 1].reshape(-1, 3),
                                actions[:, t].repeat_interleave(n), inverse=True)  # fmt: skip
             path[:, earlier, t] = moved.view(b, n, 3)
-        r = self.rendered(path.reshape(-1, 3)).view(b, p, c, -1)
+        r = render(path.reshape(-1, 3)).view(b, p, c, -1)
         return path, (r - z[:, None]).pow(2).sum(dim=-1).sum(dim=-1)

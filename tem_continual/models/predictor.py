@@ -123,14 +123,16 @@ def build_predictor(
     pose_candidates: int = 64,
     pose_map: int = 5000,
     pose_hypotheses: int = 1,
+    key_dim: int = 0,
 ) -> nn.Module:
-    """The core's predictor for ``model.dynamics`` (``pose``: :mod:`tem_continual.models.pose`)."""
+    """The core's predictor for ``model.dynamics`` (``pose``: :mod:`tem_continual.models.pose`;
+    ``key_dim`` > 0: one that localises by keys of that size, ``model.localiser: edges``)."""
     if dynamics == "pose":
         from tem_continual.models.pose import PosePredictor
 
         return PosePredictor(
             latent_dim, n_actions, hidden, pose_frequencies, pose_candidates, pose_map,
-            pose_hypotheses,
+            pose_hypotheses, key_dim,
         )  # fmt: skip
     if dynamics == "recurrent":
         return RecurrentPredictor(latent_dim, n_actions, factors, hidden, state_dim)

@@ -33,6 +33,7 @@ from tem_continual.models.base import (
     to_float,
     to_uint8,
 )
+from tem_continual.models.localiser import EdgeLocaliser
 from tem_continual.models.looks import LookConditioner
 from tem_continual.models.pose import Hypotheses
 from tem_continual.models.predictor import State, build_predictor
@@ -90,6 +91,7 @@ class Core(nn.Module):
     def __init__(self, arch: TEMArchitecture) -> None:
         super().__init__()
         m = arch.model
+        keyed = m.dynamics == "pose" and m.localiser == "edges"
         self.encoder = SharedEncoder(
             m.head_channels, m.core_channels, m.latent_dim, arch.frame_size
         )
@@ -107,6 +109,7 @@ class Core(nn.Module):
             m.pose_candidates,
             m.pose_map,
             m.pose_hypotheses,
+            m.latent_dim if keyed else 0,
         )
         # A family core (model.look_dim > 0) also makes a look's head from one of its frames.
         self.looks = (
@@ -114,6 +117,13 @@ class Core(nn.Module):
             if m.look_dim
             else None
         )
+        # A keyed pose core (model.localiser: edges) localises by a key of each frame's edges.
+        self.localiser = None
+        if keyed:
+            self.localiser = EdgeLocaliser(
+                m.head_channels, m.core_channels, m.latent_dim, arch.frame_size, m.look_dim,
+                m.look_film, m.head_input,
+            )  # fmt: skip
 
 
 class TEM(EnvironmentModel):
@@ -167,9 +177,21 @@ class TEM(EnvironmentModel):
         """(z_t, a_t, state) -> (ẑ_{t+1}, next state); the Markov state is always None."""
         return self.core.predictor.step(z, action, state)
 
-    def warm(self, z: torch.Tensor, past: torch.Tensor) -> tuple[torch.Tensor, State]:
-        """Context latents (B, C, d) and the C - 1 actions between them -> (z_0, state)."""
-        return self.core.predictor.warm(z, past)
+    def warm(
+        self, z: torch.Tensor, past: torch.Tensor, keys: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, State]:
+        """Context latents (B, C, d) and the C - 1 actions between them -> (z_0, state); a
+        keyed pose core localises by the context frames' ``keys`` (B, C, k)."""
+        if keys is None:
+            return self.core.predictor.warm(z, past)
+        return self.core.predictor.warm(z, past, keys)
+
+    def localiser_keys(self, o: torch.Tensor) -> torch.Tensor | None:
+        """The keys a keyed pose core localises frames o (B, 3, S, S) by (their edges' code,
+        look-independent by training); None for a core that localises by z."""
+        if self.core.localiser is None:
+            return None
+        return torch.cat([self.core.localiser(o[i : i + 256]) for i in range(0, len(o), 256)])
 
     # Unrolling -----------------------------------------------------------------------
     def rollout(
@@ -190,7 +212,11 @@ class TEM(EnvironmentModel):
             raise ValueError(f"unroll must be 'pixel' or 'latent', got {unroll!r}")
         ctx, past = context_form(x, past)
         b, c = ctx.shape[:2]
-        z, state = self.warm(self.encode(ctx.flatten(0, 1)).view(b, c, -1), past)
+        flat = ctx.flatten(0, 1)
+        keys = self.localiser_keys(flat)
+        z, state = self.warm(
+            self.encode(flat).view(b, c, -1), past, None if keys is None else keys.view(b, c, -1)
+        )
         frames = []
         for k in range(actions.shape[1]):
             z, state = self.step(z, actions[:, k], state)
@@ -248,7 +274,12 @@ class TEM(EnvironmentModel):
                 b = len(x)
                 z = torch.cat([self.encode(x.flatten(0, 1)[j : j + 256])
                                for j in range(0, b * steps, 256)]).view(b, steps, -1)  # fmt: skip
-                last, state = self.core.predictor.warm_windows(z, acts[:, : steps - 1], context)
+                keys = self.localiser_keys(x.flatten(0, 1))
+                if keys is not None:
+                    keys = keys.view(b, steps, -1)
+                last, state = self.core.predictor.warm_windows(
+                    z, acts[:, : steps - 1], context, keys
+                )
                 w = last.shape[1]
                 flat = state.flat() if isinstance(state, Hypotheses) else state.flatten(0, 1)
                 nxt, flat = self.step(last.flatten(0, 1), acts[:, context - 1 :].flatten(), flat)

@@ -8,6 +8,8 @@ pose ViZDoom recorded beside every frame of D_T as supervision (on the source on
 over consecutive transitions of one episode, z the frozen encoder's posterior means, s the mean
 size of one step per pose dimension (headings compared modulo a full turn). The map the core
 localises with is ``model.pose_map`` of D_T's frames (latent and pose), evenly spaced over it.
+A keyed core (``model.localiser: edges``) adds ||r_k(p_t) - k_t||², k the frozen localiser's
+keys, and keeps the map frames' keys too.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import torch
 
 from tem_continual.device import model_device
 from tem_continual.errors import DatasetError
+from tem_continual.models.base import to_float
 from tem_continual.models.pose import PosePredictor, wrap_degrees
 from tem_continual.protocol import Phase2Config
 from tem_continual.training.loop import History, LossFn, Terms, cycled, train
@@ -47,8 +50,10 @@ def pose_loss_fn(
     poses: torch.Tensor,
     actions: torch.Tensor,
     pairs: torch.Tensor,
+    keys: torch.Tensor | None = None,
 ) -> LossFn:
-    """The minibatch loss over pairs (t, t + 1) of D_T: render, move and unmove terms."""
+    """The minibatch loss over pairs (t, t + 1) of D_T: render, move and unmove terms, and a
+    keyed core's key render term on ``keys``."""
     scale = predictor.step_scale
 
     def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
@@ -58,11 +63,13 @@ def pose_loss_fn(
         ahead = (pose_change(p_next, predictor.moved(p, a)) / scale).pow(2).sum(dim=1).mean()
         back = (pose_change(p, predictor.moved(p_next, a, inverse=True)) / scale).pow(2)
         back = back.sum(dim=1).mean()
-        return render + ahead + back, {
-            "latent": render.detach(),
-            "move": ahead.detach(),
-            "unmove": back.detach(),
-        }
+        terms = {"latent": render.detach(), "move": ahead.detach(), "unmove": back.detach()}
+        loss = render + ahead + back
+        if keys is not None:
+            key = (predictor.rendered_key(p) - keys[t]).pow(2).sum(dim=1).mean()
+            terms["key"] = key.detach()
+            loss = loss + key
+        return loss, terms
 
     return loss_fn
 
@@ -117,9 +124,19 @@ def train_pose_core(
         )
     kept = map_indices(n, size).to(device)
     steps = pose_change(poses[pairs], poses[pairs + 1])
-    predictor.set_map(z[kept], poses[kept], steps, box=poses)
+    keys = None
+    if predictor.keyed:
+        obs = as_tensor(data.obs)
+        with torch.no_grad():  # in chunks: D_T as float frames at once would be 4x its bytes
+            keys = torch.cat(
+                [model.localiser_keys(to_float(obs[i : i + 1024].to(device)))
+                 for i in range(0, n, 1024)]
+            )  # fmt: skip
+    predictor.set_map(
+        z[kept], poses[kept], steps, box=poses, keys=None if keys is None else keys[kept]
+    )
     loss_fn, per_epoch = cycled(
-        pose_loss_fn(predictor, z, poses, actions, pairs), len(pairs), samples_per_epoch
+        pose_loss_fn(predictor, z, poses, actions, pairs, keys), len(pairs), samples_per_epoch
     )
     return train(
         loss_fn,
