@@ -66,7 +66,7 @@ from tem_continual.data import (
     replay,
 )
 from tem_continual.device import matmul_gflops
-from tem_continual.evaluation.alignment import alignment
+from tem_continual.evaluation.alignment import alignment, key_alignment
 from tem_continual.evaluation.continual import score
 from tem_continual.evaluation.metrics import CopyLastFrame, unroll_predictions
 from tem_continual.evaluation.plots import save_figure, trajectory_strip_png
@@ -384,6 +384,10 @@ def run_cell(
         row["latent"] = a["latent"] / max(a["latent_chance"], 1e-12)
         row["retrieval"] = a["retrieval"]
         row["retrieval_chance"] = a["retrieval_chance"]
+        if model.core.localiser is not None:  # what a keyed core localises by: its keys
+            k = key_alignment(model, paired_source(p, family, look).frames, test.frames, seed)
+            row["key_alignment"] = k["latent"] / max(k["latent_chance"], 1e-12)
+            row["key_retrieval"] = k["retrieval"]
         cell["envs"][spec.name] = row
         if args.localise:
             loc = row["localisation"]
@@ -398,7 +402,12 @@ def run_cell(
         print(
             f"{key} {spec.name}: TEM {row['tem']:.5f} copy-last {row['copy_last']:.5f} "
             f"Oh unadapted {row['oh_unadapted']:.5f}{shown} alignment {row['latent']:.2f} "
-            f"retrieval {row['retrieval']:.2f}",
+            f"retrieval {row['retrieval']:.2f}"
+            + (
+                f" keys: alignment {row['key_alignment']:.2f} retrieval {row['key_retrieval']:.2f}"
+                if "key_alignment" in row
+                else ""
+            ),
             flush=True,
         )
     rows.add(key, cell)
@@ -488,6 +497,9 @@ def summary(rows: Rows, looks: list[int], seeds: list[int], targets: list[str]) 
                         )
                     ),
                 }
+                if all("key_alignment" in e for e in envs):  # a keyed core's keys
+                    values["key_alignment"] = float(np.mean([e["key_alignment"] for e in envs]))
+                    values["key_retrieval"] = float(np.mean([e["key_retrieval"] for e in envs]))
                 if all("mean_image" in e for e in envs):  # a constant in the look's colours
                     values["below_mean_image"] = float(
                         np.mean([e["tem"] < e["mean_image"] for e in envs])
