@@ -35,6 +35,11 @@ carry it to new looks.
 ``--transitions N``, ``--target-horizon K`` and ``--test-trajectories N`` score the new looks
 at another scale (data.transitions: each new look's D_T, which oh_full trains on; K; the test
 count) on the same cores: none of them is what a core trains on, so ``--cores`` still serves.
+``--oh-full-from DIR`` takes each new look's oh_full figures from another run's rows.json
+(an ``--oh-full`` run with the same looks, seeds, scale and source Oh model) instead of training
+them again: a look's figures are taken only where that run scored the same copy-last and
+unadapted-Oh errors on it (the same test trajectories, the same source Oh model), and each taken
+row names the run (``oh_full_from``).
 ``--localise`` adds, per look and for the source, how far the pose of a test frame's nearest
 D_T frame (by latent; by pixels for reference) is from its own: whether the latent locates a
 new pose within one look at all.
@@ -463,6 +468,46 @@ def latent_use(model: TEM, frames: torch.Tensor) -> dict[str, float]:
     }
 
 
+#: what must match between a run and the --oh-full-from run it takes oh_full from
+REFERENCE_SETTINGS = ("unseen", "transitions", "target_horizon", "test_trajectories")
+#: the oh_full figures a reference row lends
+OH_FULL_KEYS = ("oh_full", "oh_full_one_step", "oh_full_explore_seed")
+
+
+def attach_oh_full(rows: Rows, reference: Path) -> None:
+    """Give every new look of ``rows`` that has no oh_full the reference run's, where that run
+    scored the same look on the same test trajectories with the same source Oh model (its
+    copy-last and unadapted-Oh errors equal to this run's); a look it lacks or scored otherwise
+    stops the run with its name."""
+    ref = Rows(reference)
+    if not ref.rows:
+        raise SystemExit(f"--oh-full-from {reference}: no rows.json there")
+    ref.check(rows.rows["settings"], REFERENCE_SETTINGS, "--oh-full-from")
+    for key, cell in rows.rows.items():
+        if key == "settings":
+            continue
+        # its own cell, else any of the seed's (a look's oh_full and the source Oh model are
+        # the seed's, whatever M)
+        same_seed = [c for k, c in ref.rows.items() if k.endswith(f"-s{cell['seed']}")]
+        lender = ref.rows.get(key) or (same_seed[0] if same_seed else None)
+        for name, row in cell["envs"].items():
+            if row.get("seen") or "oh_full" in row:
+                continue
+            theirs = lender["envs"].get(name) if lender else None
+            if theirs is None or "oh_full" not in theirs:
+                raise SystemExit(f"--oh-full-from {reference}: no oh_full for {key} {name}")
+            for k in ("copy_last", "oh_unadapted"):
+                if not np.isclose(theirs[k], row[k], rtol=1e-9, atol=0.0):
+                    raise SystemExit(
+                        f"--oh-full-from {reference}: {key} {name} was scored otherwise there "
+                        f"({k} {theirs[k]:.6g}, here {row[k]:.6g})"
+                    )
+            row.update({k: theirs[k] for k in OH_FULL_KEYS})
+            row["kstep"]["oh_full"] = theirs["kstep"]["oh_full"]
+            row["oh_full_from"] = str(reference)
+        rows.add(key, cell)
+
+
 def summary(rows: Rows, looks: list[int], seeds: list[int], targets: list[str]) -> dict:
     """Per M: mean ± std over seeds of the per-look medians and shares (targets, unseen)."""
     out: dict[str, Any] = {}
@@ -719,6 +764,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--adapt-lr", type=float, default=None, help="adapt.lr of --method")
     ap.add_argument("--cores", default=None, help="reuse the cores (and Oh models) of this --out")
     ap.add_argument(
+        "--oh-full-from", default=None,
+        help="take each new look's oh_full from this --oh-full run's rows.json (checked to be "
+        "the same looks, test trajectories and source Oh model)",
+    )  # fmt: skip
+    ap.add_argument(
         "--strips", type=int, default=0,
         help="draw this many test trajectories of every target and unseen look (strips/)",
     )  # fmt: skip
@@ -745,6 +795,8 @@ def main() -> None:
     for seed in seeds:
         for m in looks:
             run_cell(base, m, seed, args, out, rows)
+    if args.oh_full_from:
+        attach_oh_full(rows, Path(args.oh_full_from))
     targets = [s.name for s in base.targets]
     figures = summary(rows, looks, seeds, targets)
     plot(figures, out / "scaling.png")

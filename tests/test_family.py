@@ -659,6 +659,46 @@ def test_the_scaling_benchmark_ends_with_its_figures(scaling_run) -> None:
     assert json.loads(again.stdout.strip().splitlines()[-1])["figures"] == figures["figures"]
 
 
+@pytest.mark.slow
+def test_oh_full_from_another_run_is_taken_only_for_the_looks_it_scored_alike(
+    scaling_run, tmp_path: Path
+) -> None:
+    """family.py --oh-full-from: a run on the same cores without --oh-full takes each new look's
+    oh_full from the --oh-full run (same figures, the run named), and refuses a reference that
+    scored a look on other trajectories."""
+    import subprocess
+
+    cmd, first, done = scaling_run
+    assert done.returncode == 0, done.stderr[-2000:]
+    base = [c for c in cmd[: cmd.index("--out")] if c != "--oh-full"]
+    out = tmp_path / "again"
+    again = [*base, "--cores", str(first), "--oh-full-from", str(first), "--out", str(out)]
+    got = subprocess.run(again, capture_output=True, text=True, timeout=600, cwd=HERE.parent)
+    assert got.returncode == 0, got.stderr[-2000:]
+    theirs, ours = (json.loads((d / "rows.json").read_text()) for d in (first, out))
+    for cell in ("M1-s0", "M2-s0"):
+        for name, env in ours[cell]["envs"].items():
+            if env["seen"]:
+                assert "oh_full" not in env
+                continue
+            assert env["oh_full"] == theirs[cell]["envs"][name]["oh_full"]
+            assert env["kstep"]["oh_full"] == theirs[cell]["envs"][name]["kstep"]["oh_full"]
+            assert env["oh_full_from"] == str(first)
+    figures = json.loads(got.stdout.strip().splitlines()[-1])["figures"]
+    assert "unseen_to_oh_full" in figures["2"] and "targets_one_step_to_oh_full" in figures["1"]
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    theirs["M2-s0"]["envs"]["unseen00"]["copy_last"] *= 1.5  # scored on other trajectories
+    (bad / "rows.json").write_text(json.dumps(theirs))
+    fresh = tmp_path / "fresh"
+    refused = subprocess.run(
+        [*base, "--cores", str(first), "--oh-full-from", str(bad), "--out", str(fresh)],
+        capture_output=True, text=True, timeout=600, cwd=HERE.parent,
+    )  # fmt: skip
+    assert refused.returncode != 0
+    assert "M2-s0 unseen00 was scored otherwise there (copy_last" in refused.stderr
+
+
 def test_a_palette_fitted_to_one_frame_paints_it_and_falls_back_to_its_mean_colour() -> None:
     """benchmarks/decoder_probe.py's closed-form palette: with one-hot class maps and a small
     ridge it recovers the colours that painted the frame exactly; a class the frame does not
