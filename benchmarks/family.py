@@ -308,8 +308,9 @@ def core_for(p: Protocol, family: EnvironmentFamily, out: Path, key: str) -> tup
         return checkpoint.load(path, TEM), 0.0
     source = p.source.name  # the data first (replaying M - 1 looks is not training time)
     looks, obs, d_t = family.look_frames(), family.observations(source), family.transitions(source)
+    wider = family.localiser_frames() if p.model.localiser == "edges" else None
     t = time.perf_counter()
-    model = TEMTrainer(p, progress=True).train_source(obs, d_t, looks)
+    model = TEMTrainer(p, progress=True).train_source(obs, d_t, looks, wider)
     seconds = time.perf_counter() - t
     checkpoint.save(model, path)
     return model, seconds

@@ -1,6 +1,7 @@
 # protocols/quick-family-pose.yaml (the main job) with an edge localiser (issue 12; docs/results.md
 # section 12, "A core that localises by edges"): after the family pass, a key of each frame's
-# Sobel edges is trained over the family's pose pairs (8000 steps of the cosine InfoNCE), and
+# Sobel edges is trained over the pose pairs of 128 looks (the family's 16 and 112 more of its
+# draw; 8000 steps of the cosine InfoNCE), and
 # the pose core localises every context by those keys while z, drawn by the look's head, is what
 # it renders. Everything else is the main job's.
 name: quick-family-pose-edges
@@ -49,7 +50,8 @@ training:
   # the source pass (3 epochs of 5000 frames), then 3 passes over the family's 16 x 500
   # (look, pose) pairs
   phase1: {epochs: 3, batch_size: 32, lr: 0.002, kl_weight: 0.1, family_epochs: 3,
-           localiser_steps: 8000, localiser_lr: 0.0003, localiser_batch: 32}
+           localiser_steps: 8000, localiser_lr: 0.0003, localiser_batch: 32,
+           localiser_looks: 128}
   phase2: {epochs: 20, batch_size: 32, lr: 0.002, beta: 0.1, unroll: 3}
 baseline:
   channels: [16, 32, 32, 32]

@@ -114,6 +114,27 @@ class EnvironmentFamily:
         n = min(n, fam.transitions or n) if fam is not None else n
         return torch.stack([source.obs[:n], *(o[:n] for o in others)])
 
+    def localiser_frames(self) -> torch.Tensor:
+        """Pose-paired frames (L, N, S, S, 3) uint8 an edge localiser trains on
+        (``training.phase1.localiser_looks``): the family's own (0), else a family of L drawn
+        with its seed, the source D_T replayed in each look as the family's are, so its first
+        looks are :meth:`look_frames`' and the rest never reach the core's other parts."""
+        p, wanted = self.protocol, self.protocol.training.phase1.localiser_looks
+        if p.family is None or wanted in (0, p.family.looks):
+            return self.look_frames()
+        wider = replace(p, family=replace(p.family, looks=wanted))
+        source = self.transitions(p.source.name)
+        others = [
+            load_or_replay_transitions(
+                spec, source, p.family.transitions, cache_dir=self.cache_dir,
+                progress=self.progress,
+            ).obs
+            for spec in family_looks(wider)
+        ]  # fmt: skip
+        n = min([len(source), *(len(o) for o in others)])
+        n = min(n, p.family.transitions or n)
+        return torch.stack([source.obs[:n], *(o[:n] for o in others)])
+
     def index(self, name: str) -> int:
         """Sequence position (its data seed); the extra looks come after the sequence."""
         if name in self._extra:

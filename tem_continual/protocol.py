@@ -213,7 +213,7 @@ class ModelConfig:
 #: ModelConfig keys only a pose core reads (left out of other cores' settings hashes)
 POSE_KEYS = ("pose_frequencies", "pose_candidates", "pose_hypotheses", "pose_map", "localiser")
 #: Phase1Config keys only an edge localiser reads (left out of other cores' settings hashes)
-LOCALISER_KEYS = ("localiser_steps", "localiser_lr", "localiser_batch")
+LOCALISER_KEYS = ("localiser_steps", "localiser_lr", "localiser_batch", "localiser_looks")
 
 
 @dataclass(frozen=True)
@@ -302,6 +302,15 @@ class Phase1Config:
         min=2,
         limit=65_536,
         help="model.localiser edges: pose pairs per step (batch - 1 negatives each)",
+    )
+    localiser_looks: int = field(
+        0,
+        min=0,
+        limit=4096,
+        help="model.localiser edges: the looks its pose pairs come from: 0, the family's own; "
+        "L >= 2, a family of L drawn with the family's seed and transitions (its first looks "
+        "are the family's own, so L above family.looks adds looks the core's other parts never "
+        "see)",
     )
     family_partner: Literal["any", "source"] = field(
         "any",
@@ -782,6 +791,11 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
             f"sequence[0].family), got dynamics {raw.model.dynamics}, look_dim "
             f"{raw.model.look_dim} and "
             + (f"a family of {family.looks}" if family is not None else "no source family")
+        )
+    if raw.training.phase1.localiser_looks == 1:
+        raise ProtocolError(
+            f"{source}: training.phase1.localiser_looks: 1 look has no pose pairs; use 0 (the "
+            "family's own looks) or at least 2"
         )
     names = [e.name for e in raw.sequence]
     for i, n in enumerate(names):

@@ -419,7 +419,9 @@ class ContinualRunner:
                 # one shared head under randomisation: phase I sees every look's frames
                 obs = looks.flatten(0, 1)
             with resumable(self.out / "resume" / "tem-source"):  # a kill loses an epoch at most
-                model = self.tem_trainer.train_source(obs, transitions, looks)
+                keyed = self.protocol.model.localiser == "edges"
+                wider = self.family.localiser_frames() if keyed else None
+                model = self.tem_trainer.train_source(obs, transitions, looks, wider)
             seconds["tem_source"] = round(time.perf_counter() - t, 3)
             core_id = self.store.save_core(model, key=key, tags=self.core_provenance())
             version = self.store.save_head(

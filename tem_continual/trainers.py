@@ -51,12 +51,18 @@ class TEMTrainer:
         self.progress = progress
 
     def train_source(
-        self, observations: torch.Tensor, transitions: object, looks: torch.Tensor | None = None
+        self,
+        observations: torch.Tensor,
+        transitions: object,
+        looks: torch.Tensor | None = None,
+        localiser_looks: torch.Tensor | None = None,
     ) -> TEM:
         """Phase I then II. A look-conditioned core (``model.look_dim``) follows phase I on the
         source (unless ``family_start: scratch``) with the family pass over the pose-paired
         frames ``looks`` (M, N, S, S, 3) (the source's observations alone when there is none),
-        and its source head is the one it makes for the source's first frames."""
+        and its source head is the one it makes for the source's first frames. An edge
+        localiser trains on ``localiser_looks`` (L, N', S, S, 3) (default: ``looks``;
+        ``EnvironmentFamily.localiser_frames``)."""
         p = self.protocol
         seed_torch(seed_for("tem_init", p.seed))
         model = TEM.build(p.model, len(ACTIONS), p.data.frame_size).to(resolve_device(p.device))
@@ -90,7 +96,7 @@ class TEMTrainer:
             if model.core.localiser is not None:
                 train_localiser(
                     model,
-                    frames,
+                    frames if localiser_looks is None else localiser_looks,
                     cfg1,
                     seed=seed_for("phase1_localiser", p.seed),
                     progress=self.progress,

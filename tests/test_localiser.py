@@ -43,11 +43,30 @@ def keyed() -> SimpleNamespace:
     p = load_protocol(EDGES)
     family = EnvironmentFamily(p, progress=False)
     source = p.source.name
-    looks = family.look_frames()
+    looks, wider = family.look_frames(), family.localiser_frames()
     model = TEMTrainer(p, progress=False).train_source(
-        family.observations(source), family.transitions(source), looks
+        family.observations(source), family.transitions(source), looks, wider
     )
-    return SimpleNamespace(p=p, family=family, looks=looks, model=model)
+    return SimpleNamespace(p=p, family=family, looks=looks, wider=wider, model=model)
+
+
+def test_the_localiser_looks_are_the_familys_and_more_of_its_draw(keyed) -> None:
+    """localiser_looks 5 over a family of 3: the family's own pose-paired frames first, then
+    two more looks of the same draw with the same poses."""
+    looks, wider = keyed.looks, keyed.wider
+    assert wider.shape == (5, *looks.shape[1:])
+    assert torch.equal(wider[:3], looks)
+    five = dataclasses.replace(keyed.p.family, looks=5)
+    bigger = EnvironmentFamily(dataclasses.replace(keyed.p, family=five), progress=False)
+    assert torch.equal(bigger.look_frames(), wider)  # the first 5 looks of the family's draw
+    assert not torch.equal(wider[3], wider[4]) and not torch.equal(wider[3], looks[1])
+    own = dataclasses.replace(
+        keyed.p, training=dataclasses.replace(
+            keyed.p.training,
+            phase1=dataclasses.replace(keyed.p.training.phase1, localiser_looks=0),
+        ),
+    )  # fmt: skip
+    assert torch.equal(EnvironmentFamily(own, progress=False).localiser_frames(), looks)
 
 
 def test_edges_keep_where_a_frame_changes_and_drop_its_colour_and_light(keyed) -> None:
@@ -196,6 +215,10 @@ def test_the_localiser_key_is_checked_and_off_by_default_in_the_hash() -> None:
         bad["adapt"] = {"method": "paper"}  # zero-shot asks for a look vector of its own
         with pytest.raises(ProtocolError, match=match):
             protocol_from_mapping(bad, "edges.yaml")
+    single = json.loads(json.dumps(raw))
+    single["training"]["phase1"]["localiser_looks"] = 1
+    with pytest.raises(ProtocolError, match="localiser_looks: 1 look has no pose pairs"):
+        protocol_from_mapping(single, "edges.yaml")
     one = json.loads(json.dumps(raw))
     one["sequence"][0]["family"]["looks"] = 1
     with pytest.raises(ProtocolError, match="a family of 1"):

@@ -69,5 +69,7 @@ class EdgeLocaliser(nn.Module):
         self.encoder.load_state_dict(encoder.state_dict())
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        """Unit keys: the InfoNCE trains their cosines, so the Euclidean distances the pose core
+        localises by rank as the cosines do (a raw key's norm is free and misleads them)."""
         e = edges(frames)
-        return self.encoder(self.looks.encode(e, self.looks.look(e)))[0]
+        return F.normalize(self.encoder(self.looks.encode(e, self.looks.look(e)))[0], dim=1)

@@ -1,4 +1,5 @@
-# tiny_family_pose.yaml with the edge localiser (tests only): 20 steps of its InfoNCE, 8 pairs a step.
+# tiny_family_pose.yaml with the edge localiser (tests only): 20 steps of its InfoNCE, 8 pairs a step,
+# over 5 looks (the family's 3 and 2 more).
 name: tiny_family_pose_edges
 seed: 0
 sequence:
@@ -19,7 +20,8 @@ data:
 model: {latent_dim: 8, head_channels: 4, core_channels: [8, 16], predictor_hidden: 16, predictor_factors: 16, look_dim: 6,
         dynamics: pose, pose_map: 48, pose_hypotheses: 2, localiser: edges}
 training:
-  phase1: {epochs: 1, batch_size: 16, family_epochs: 1, localiser_steps: 20, localiser_batch: 8}
+  phase1: {epochs: 1, batch_size: 16, family_epochs: 1, localiser_steps: 20, localiser_batch: 8,
+           localiser_looks: 5}
   phase2: {epochs: 1, batch_size: 16}
 baseline:
   channels: [8, 8]
