@@ -14,6 +14,8 @@ image on the same frames:
 Per context it prints how far the localised pose lies from the truth and whether the true
 path's render error (summed over the context, the search's own score) is lower than the chosen
 path's: where it is not, the objective prefers the wrong pose and more candidates cannot help.
+A keyed core (``model.localiser: edges``) is scored as it localises: by the context frames'
+keys against r_k.
 
     python benchmarks/pose_error_budget.py PROTOCOL OUT [--env source] [--hypotheses 1 2 4 8]
     python benchmarks/pose_error_budget.py PROTOCOL --store STORE --env target2
@@ -76,10 +78,12 @@ def rendered(pred: PosePredictor, poses: torch.Tensor, d: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def path_error(pred: PosePredictor, path: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-    """The search's score of poses (N, C, 3) against context latents (N, C, d)."""
-    r = pred.rendered(path.flatten(0, 1)).view(*z.shape)
-    return (r - z).pow(2).sum(dim=(1, 2))
+def path_error(pred: PosePredictor, path: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """The search's score of poses (N, C, 3) against the context's queries (N, C, d): its
+    latents, or a keyed core's keys (rendered by r_k)."""
+    render = pred.rendered_key if pred.keyed else pred.rendered
+    r = render(path.flatten(0, 1)).view(*q.shape)
+    return (r - q).pow(2).sum(dim=(1, 2))
 
 
 def ratios(e: np.ndarray, mean: np.ndarray) -> dict[str, float]:
@@ -129,6 +133,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         x = to_float(torch.as_tensor(frames).flatten(0, 1))
         z = torch.cat([model.encode(x[i : i + 256]) for i in range(0, len(x), 256)])
         z = z.view(n, length, -1)
+        keys = model.localiser_keys(x)  # a keyed core localises by these (None: by z)
+        keys = keys.view(n, length, -1) if keys is not None else None
     mean = errors(torch.as_tensor(MeanImage(d_t.obs).predict(frames[:, 0], ahead.numpy())), truth)
     d = z.shape[-1]
     from_truth = carried(pred, poses[:, c - 1], ahead)  # m from the true pose, no localising
@@ -149,9 +155,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     finally:
         pred.hypotheses = kept
     with torch.no_grad():
-        chosen = pred.localise_path(z[:, :c], past)
-        true_score = path_error(pred, poses[:, :c], z[:, :c])
-        chosen_score = path_error(pred, chosen, z[:, :c])
+        q = z[:, :c] if keys is None else keys[:, :c]
+        chosen = pred.localise_path(z[:, :c], past, None if keys is None else q)
+        true_score = path_error(pred, poses[:, :c], q)
+        chosen_score = path_error(pred, chosen, q)
     off_position = (chosen[:, -1, :2] - poses[:, c - 1, :2]).norm(dim=1)
     off_heading = wrap_degrees(chosen[:, -1, 2] - poses[:, c - 1, 2]).abs()
     seconds = time.perf_counter() - t0

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -202,6 +204,16 @@ def test_a_keyed_run_stores_its_core_and_forgets_nothing(tmp_path: Path) -> None
         model = s.load("target1")
         assert model.core.localiser is not None and model.core.predictor.keyed
         assert float(model.core.predictor.map_key.abs().sum()) > 0  # the map's keys came back
+    # the error budget localises a keyed core by its keys: its last stage is the run's score
+    root = HERE.parent
+    cmd = [sys.executable, str(root / "benchmarks" / "pose_error_budget.py"), str(EDGES)]
+    cmd += ["--store", str(store), "--env", "target1", "--hypotheses", "2", "--threads", "1"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    budget = json.loads(done.stdout.strip().splitlines()[-1])
+    scored = report["transfer"]["target1"]["mean_kstep"]["tem"]
+    assert abs(budget["stages"]["localised_h2"]["mse"] - scored) <= 1e-6 + 1e-4 * scored
+    assert 0 <= budget["lost_where_the_wrong_path_scores_better"] <= budget["lost"] <= 2
 
 
 def test_the_localiser_key_is_checked_and_off_by_default_in_the_hash() -> None:
