@@ -699,6 +699,50 @@ def test_oh_full_from_another_run_is_taken_only_for_the_looks_it_scored_alike(
     assert "M2-s0 unseen00 was scored otherwise there (copy_last" in refused.stderr
 
 
+@pytest.mark.slow
+def test_compare_rows_puts_runs_side_by_side_only_on_the_same_yardsticks(
+    scaling_run, tmp_path: Path
+) -> None:
+    """benchmarks/compare_rows.py on the scaling run's rows: a run against itself gives equal
+    figures and a picture; a run whose look was scored against another copy-last, a cell it
+    lacks or a spec without a label stop with a message naming it."""
+    _, first, done = scaling_run
+    assert done.returncode == 0, done.stderr[-2000:]
+    bench = _bench("compare_rows")
+    png = tmp_path / "curves.png"
+    line = bench.main(
+        [f"a={first}", f"b={first / 'rows.json'}", "--cell", "M2-s0", "--plot", str(png)]
+    )
+    assert line["runs"]["a"] == line["runs"]["b"] and png.stat().st_size > 0
+    assert set(line["per_look"]) == {"target1", "unseen00"}  # the new looks, not the seen one
+    assert line["runs"]["a"]["looks"] == 2 and 0 <= line["runs"]["a"]["within_oh_full"] <= 2
+    rows = json.loads((first / "rows.json").read_text())
+    rows["M2-s0"]["envs"]["unseen00"]["copy_last"] *= 2.0
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(rows))
+    for argv, message in (
+        ([f"a={first}", f"b={other}", "--cell", "M2-s0"], "b: unseen00's copy_last"),
+        ([f"a={first}", "--cell", "M9-s0"], "a: "),
+        ([str(first)], "give a run as LABEL=DIR"),
+        ([f"a={tmp_path / 'none'}"], "a: no rows.json"),
+    ):
+        with pytest.raises(SystemExit, match=message):
+            bench.main(argv)
+
+
+@settings(max_examples=60, deadline=None)
+@given(spec=st.text(max_size=40), cell=st.text(max_size=12))
+def test_compare_rows_reads_any_run_spec_or_says_what_is_wrong(spec: str, cell: str) -> None:
+    """Whatever LABEL=DIR and cell a user types: a run's cell, or SystemExit with a message."""
+    bench = _bench("compare_rows")
+    try:
+        label, row = bench.read_cell(spec, cell)
+    except SystemExit as exc:
+        assert isinstance(exc.code, str) and exc.code
+    else:
+        assert label and isinstance(row, dict)
+
+
 def test_a_palette_fitted_to_one_frame_paints_it_and_falls_back_to_its_mean_colour() -> None:
     """benchmarks/decoder_probe.py's closed-form palette: with one-hot class maps and a small
     ridge it recovers the colours that painted the frame exactly; a class the frame does not
