@@ -11,6 +11,7 @@ Prints, per run: TEM / copy-last and / oh_full (mean over the new looks, the bar
 one step / oh_full, latent (and a keyed core's key) alignment and retrieval, the source error;
 per look, each run's TEM / oh_full; writes ``--plot`` (error per step, mean over the new looks:
 each run's TEM beside copy-last, the unadapted Oh model and oh_full) and ends with one JSON line.
+``--over M16-s0,M16-s1,M16-s2`` adds every figure over those cells (mean ± std; counts summed).
 
     python benchmarks/compare_rows.py plain=docs/figures/family-pose-30 \\
         edges=/root/tem-runs/edges/M16-L128 --cell M16-s0 --plot curves.png
@@ -119,11 +120,47 @@ def plot(runs: dict[str, dict[str, Any]], names: list[str], cell: str, path: Pat
     save_figure(fig, path)
 
 
+#: the figures that are counts of looks: summed over cells, not averaged
+COUNTS = ("below_copy_last", "within_oh_full", "looks")
+
+
+def over_cells(specs: list[str], cells: list[str]) -> dict[str, dict[str, Any]]:
+    """Per run, each figure over ``cells`` (seeds, say; every one checked as one cell is): the
+    mean ± std over cells of the ratios, the sums of the counts."""
+    per: dict[str, list[dict[str, float]]] = {}
+    for cell in cells:
+        runs = dict(read_cell(s, cell) for s in specs)
+        names = check_same_looks(runs)
+        for label, c in runs.items():
+            per.setdefault(label, []).append(figures(c, names))
+    out: dict[str, dict[str, Any]] = {}
+    for label, rows in per.items():
+        out[label] = {}
+        for k in rows[0]:
+            values = [r[k] for r in rows if k in r]
+            if k in COUNTS:
+                out[label][k] = int(sum(values))
+            else:
+                std = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+                out[label][k] = {"mean": float(np.mean(values)), "std": std, "n": len(values)}
+        shown = ", ".join(
+            f"{k} {v}" if k in COUNTS else f"{k} {v['mean']:.3f} ± {v['std']:.3f}"
+            for k, v in out[label].items()
+        )
+        print(f"{label} over {','.join(cells)}: {shown}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("runs", nargs="+", help="LABEL=DIR, a family.py --out folder or its rows file")
     ap.add_argument("--cell", default="M16-s0", help="the rows.json cell (M and seed)")
     ap.add_argument("--plot", default=None, help="write the error-per-step figure here")
+    ap.add_argument(
+        "--over", default=None,
+        help="also these cells (M16-s0,M16-s1,...): each figure's mean ± std over them, the "
+        "counts summed",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     runs = dict(read_cell(s, args.cell) for s in args.runs)
     if len(runs) != len(args.runs):
@@ -152,6 +189,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.plot:
         plot(runs, names, args.cell, Path(args.plot))
     line = {"benchmark": "compare_rows", "cell": args.cell, "runs": result, "per_look": per_look}
+    if args.over:
+        line["over"] = over_cells(args.runs, args.over.split(","))
     print(json.dumps(line))
     return line
 

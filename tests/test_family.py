@@ -711,9 +711,13 @@ def test_compare_rows_puts_runs_side_by_side_only_on_the_same_yardsticks(
     bench = _bench("compare_rows")
     png = tmp_path / "curves.png"
     line = bench.main(
-        [f"a={first}", f"b={first / 'rows.json'}", "--cell", "M2-s0", "--plot", str(png)]
-    )
+        [f"a={first}", f"b={first / 'rows.json'}", "--cell", "M2-s0", "--plot", str(png),
+         "--over", "M1-s0,M2-s0"]
+    )  # fmt: skip
     assert line["runs"]["a"] == line["runs"]["b"] and png.stat().st_size > 0
+    pooled = line["over"]["a"]
+    assert pooled == line["over"]["b"] and pooled["looks"] == 4  # two new looks in each cell
+    assert pooled["to_copy_last"]["n"] == 2 and pooled["to_copy_last"]["std"] >= 0.0
     assert set(line["per_look"]) == {"target1", "unseen00"}  # the new looks, not the seen one
     assert line["runs"]["a"]["looks"] == 2 and 0 <= line["runs"]["a"]["within_oh_full"] <= 2
     rows = json.loads((first / "rows.json").read_text())
