@@ -107,12 +107,7 @@ class EnvironmentFamily:
     def look_frames(self) -> torch.Tensor:
         """Pose-paired frames of the whole family (M, N, S, S, 3) uint8: look 0 is the source;
         N is ``family.transitions`` (or all of D_T)."""
-        source = self.transitions(self.protocol.source.name)
-        others = [self.look_transitions(n).obs for n in self.look_names]
-        fam = self.protocol.family
-        n = min([len(source), *(len(o) for o in others)])
-        n = min(n, fam.transitions or n) if fam is not None else n
-        return torch.stack([source.obs[:n], *(o[:n] for o in others)])
+        return self._paired_frames(family_looks(self.protocol))
 
     def localiser_frames(self) -> torch.Tensor:
         """Pose-paired frames (L, N, S, S, 3) uint8 an edge localiser trains on
@@ -122,17 +117,22 @@ class EnvironmentFamily:
         p, wanted = self.protocol, self.protocol.training.phase1.localiser_looks
         if p.family is None or wanted in (0, p.family.looks):
             return self.look_frames()
-        wider = replace(p, family=replace(p.family, looks=wanted))
-        source = self.transitions(p.source.name)
+        return self._paired_frames(family_looks(replace(p, family=replace(p.family, looks=wanted))))
+
+    def _paired_frames(self, looks: list[EnvSpec]) -> torch.Tensor:
+        """The source's D_T frames and the same transitions replayed in each of ``looks``
+        (``family.transitions`` of them), stacked look by look."""
+        source = self.transitions(self.protocol.source.name)
+        fam = self.protocol.family
+        count = fam.transitions if fam is not None else None
         others = [
             load_or_replay_transitions(
-                spec, source, p.family.transitions, cache_dir=self.cache_dir,
-                progress=self.progress,
+                spec, source, count, cache_dir=self.cache_dir, progress=self.progress
             ).obs
-            for spec in family_looks(wider)
-        ]  # fmt: skip
+            for spec in looks
+        ]
         n = min([len(source), *(len(o) for o in others)])
-        n = min(n, p.family.transitions or n)
+        n = min(n, count or n)
         return torch.stack([source.obs[:n], *(o[:n] for o in others)])
 
     def index(self, name: str) -> int:

@@ -103,17 +103,12 @@ def key_alignment(model: TEM, x_frames: Any, y_frames: Any, seed: int = 0) -> di
         raise ValueError(
             f"key alignment: paired frames differ in shape: {tuple(x.shape)} vs {tuple(y.shape)}"
         )
-    localiser = model.core.localiser
-    if localiser is None:
+    if model.core.localiser is None:
         raise ValueError("key alignment: the core localises by z (model.localiser: latents)")
     model.eval()
-
-    def keys(frames: torch.Tensor) -> torch.Tensor:
-        return torch.cat(
-            [localiser(to_float(frames[i : i + 256])) for i in range(0, len(frames), 256)]
-        )
-
-    return _pairing(x, keys(x), keys(y), seed)
+    kx, ky = model.localiser_keys(to_float(x)), model.localiser_keys(to_float(y))
+    assert kx is not None and ky is not None
+    return _pairing(x, kx, ky, seed)
 
 
 @torch.no_grad()

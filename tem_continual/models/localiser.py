@@ -10,9 +10,10 @@ chance, 46 % retrieval on held-out poses). So a keyed pose core splits the two j
 module's *key* of a frame is what localises (map, proposals and path scores), and z, drawn by
 the look's head, is what the core renders and decodes.
 
-The key is the posterior mean of a look-conditioned encoder (the family core's look
-conditioner and f_S, copied and trained on). A frame conditions it with its own look vector,
-so a key is a function of one frame and needs nothing stored with a look's head.
+The key is the posterior mean, scaled to unit length, of a look-conditioned encoder (the
+family core's look conditioner and f_S, copied and trained on). A frame conditions it with
+its own look vector, so a key is a function of one frame and needs nothing stored with a
+look's head.
 """
 
 from __future__ import annotations
@@ -24,10 +25,8 @@ from torch.nn import functional as F
 from tem_continual.models.abstractor import SharedEncoder
 from tem_continual.models.looks import LookConditioner
 
-__all__ = ["LOCALISERS", "EdgeLocaliser", "edges"]
+__all__ = ["EdgeLocaliser", "edges"]
 
-#: what a pose core localises with (model.localiser)
-LOCALISERS = ("latents", "edges")
 #: a frame whose largest edge magnitude is below this is flat: its edges stay near 0
 EDGE_FLOOR = 0.05
 
