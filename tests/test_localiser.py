@@ -178,6 +178,28 @@ def test_one_step_scoring_of_a_keyed_core_is_each_windows_prediction(keyed) -> N
     assert np.abs(shared.astype(int) - each.astype(int)).max() <= 1  # float rounding only
 
 
+def test_a_keyed_core_adapts_by_dynamics_localising_each_frame_by_its_key(keyed) -> None:
+    """adapt.method dynamics steps the frozen predictor from single target frames: a keyed core
+    localises each by its key, as one keyed warm-up of that frame would, and the head trains."""
+    from tem_continual.protocol import AdaptConfig
+    from tem_continual.training.adapt import adapt
+
+    model, data = keyed.model, keyed.family.transitions("target1")
+    obs = to_float(torch.as_tensor(data.obs[:6]))
+    acts = torch.as_tensor(data.actions[:6])
+    with torch.no_grad():
+        z, keys = model.encode(obs), model.localiser_keys(obs)
+        pred = model.core.predictor
+        pose = pred.localise(z[:, None], acts.new_zeros((6, 0)), keys[:, None])
+        assert torch.equal(model.step_latent(z, acts, keys), pred.rendered(pred.moved(pose, acts)))
+    with pytest.raises(TemContinualError, match="keys"):
+        model.step_latent(z, acts)
+    cfg = AdaptConfig(method="dynamics", transitions=6, epochs=1, batch_size=4)
+    frames = keyed.family.observations("target1")[:1]
+    result = adapt(model, frames, frames, cfg, progress=False, target_transitions=data)
+    assert result.transitions == 6 and len(result.history.steps) > 0
+
+
 def test_key_alignment_scores_the_keys_and_a_look_against_itself_is_aligned(keyed) -> None:
     model = keyed.model
     frames = keyed.looks[0, :16]

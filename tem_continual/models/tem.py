@@ -167,9 +167,16 @@ class TEM(EnvironmentModel):
         frames = self.decode(z.flatten(0, 1))
         return torch.einsum("bh,bh...->b...", state.weights, frames.view(b, h, *frames.shape[1:]))
 
-    def step_latent(self, z: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """p_ω(z, a) from one latent (a recurrent core starts from its zero state)."""
-        return self.core.predictor(z, action)
+    def step_latent(
+        self, z: torch.Tensor, action: torch.Tensor, keys: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """p_ω(z, a) from one latent (a recurrent core starts from its zero state); a keyed
+        pose core localises that frame by its key (``keys`` (B, k), :meth:`localiser_keys`)."""
+        if keys is None:
+            return self.core.predictor(z, action)
+        pred = self.core.predictor
+        pose = pred.localise(z[:, None], action.new_zeros((len(z), 0)), keys[:, None])
+        return pred.step(z, action, pose)[0]
 
     def step(
         self, z: torch.Tensor, action: torch.Tensor, state: State

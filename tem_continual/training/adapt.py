@@ -256,7 +256,9 @@ def dynamics_loss(
     z = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
     l_rec, _ = abstractor_loss(both, model.decode(z, head_y), mean, logvar, kl_weight, free_nats)
     z_o, z_next = mean[: len(o)], mean[len(o) :]
-    z_hat = model.step_latent(z_o, a)
+    with torch.no_grad():  # a keyed pose core localises o by its key (no gradient either way)
+        keys = model.localiser_keys(o)
+    z_hat = model.step_latent(z_o, a, keys)
     l_raw = reconstruction_error(model.decode(z_hat, head_y), o_next).mean()
     l_lat = (z_hat - z_next).pow(2).sum(dim=1).mean()
     loss = 2 * l_rec + l_raw + latent_weight * l_lat
