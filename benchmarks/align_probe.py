@@ -19,7 +19,7 @@ each): whether more looks make the alignment reach looks the probe never saw.
     python benchmarks/align_probe.py protocols/quick-family.yaml CORE.safetensors \\
         [--steps 2000] [--lr 3e-4] [--batch 32] [--held 100] [--every 200] [--looks M] \\
         [--unseen U] [--align cosine|centred] [--joint W] [--jitter] [--input edges]
-        [--save PATH]
+        [--depth W] [--save PATH]
 
 ``--joint W`` trains with the family pass's whole loss instead (every look's reconstruction
 and KL, the translation term, and the cosine term at weight W; f_S, g_S and the look
@@ -37,6 +37,14 @@ Scoring is on the frames as they are.
 ``--input edges`` gives the encoder each frame's Sobel edges instead of its colours, in
 training and in scoring: is what an unseen look shares with the family its geometry's edges?
 
+``--depth W`` adds a geometry term at weight W beside the InfoNCE (not with ``--joint``): a
+small head (two linear layers) reads each side's latent and regresses the depth of its pose
+(the engine's depth buffer of the source's frame, the same in every look: the pose alone fixes
+it), pooled to 16 x 16 on a log scale. Depth is a dense target every look shares; the InfoNCE
+alone sees one bit per negative. Every split then also scores the head's depth error over the
+error of the split's mean depth map, and ``depth_retrieval``: each look's predicted depth map
+against the source frames' true ones (localising by geometry itself).
+
 ``--steps 0`` scores a stored core as it is (``before`` and ``after`` are then the same).
 
 ``CORE`` is a family core saved by `benchmarks/family.py` (its ``cores/`` folder) for that
@@ -53,7 +61,10 @@ import time
 from collections.abc import Callable
 
 import torch
+from torch import nn
+from torch.nn import functional as F
 
+from tem_continual.data.datasets import replay_depth
 from tem_continual.device import matmul_gflops
 from tem_continual.errors import TemContinualError
 from tem_continual.family import EnvironmentFamily
@@ -72,14 +83,38 @@ from tem_continual.training.family import (
 
 #: D_T is trajectories end to end, so poses within NEAR indices are mostly NEAR steps apart
 NEAR = 3
+#: --depth's target: the depth map pooled to DEPTH_SIZE**2, log(1 + d) / log(1 + DEPTH_FAR)
+DEPTH_SIZE = 16
+DEPTH_FAR = 64.0
+
+
+def depth_target(depth: torch.Tensor) -> torch.Tensor:
+    """uint8 depth buffers (N, S, S) -> (N, DEPTH_SIZE**2) in [0, 1]: pooled, then a log scale
+    (the buffer's units are nearly all below 20; far walls would dominate a linear MSE)."""
+    pooled = F.adaptive_avg_pool2d(depth.float()[:, None], DEPTH_SIZE).flatten(1)
+    return (pooled.log1p() / math.log1p(DEPTH_FAR)).clamp(0.0, 1.0)
+
+
+def depth_head(latent_dim: int, width: int = 256) -> nn.Module:
+    """Latent -> depth map (DEPTH_SIZE**2): --depth's reading of the geometry a latent holds."""
+    return nn.Sequential(nn.Linear(latent_dim, width), nn.ReLU(), nn.Linear(width, DEPTH_SIZE**2))
 
 
 @torch.no_grad()
-def pose_pairing(model: TEM, looks: torch.Tensor, poses: slice) -> dict[str, float]:
+def pose_pairing(
+    model: TEM,
+    looks: torch.Tensor,
+    poses: slice,
+    reader: nn.Module | None = None,
+    depth: torch.Tensor | None = None,
+) -> dict[str, float]:
     """Retrieval and alignment / chance of looks 1..M-1 against look 0 (the source) over the
     frames ``looks[:, poses]``, each look's head from its first frame of the split; and the
     retrieval within ``NEAR`` poses, which tells a latent that confuses neighbouring steps
-    from one that sends a frame elsewhere in the maze."""
+    from one that sends a frame elsewhere in the maze. With --depth's ``reader`` and the true
+    ``depth`` targets (N, DEPTH_SIZE**2) of every pose, also the head's depth error over the
+    split's mean depth map's and the retrieval of each frame by its predicted depth map among
+    the source frames' true ones."""
     model.eval()
     z, recon = [], []
     for m in range(looks.shape[0]):
@@ -106,6 +141,26 @@ def pose_pairing(model: TEM, looks: torch.Tensor, poses: slice) -> dict[str, flo
         "alignment_to_chance": round(sum(ratio) / len(ratio), 3),
         # every look's head (look 0 the source's too): its reconstruction / the mean image
         "recon_to_mean_image": round(sum(recon) / len(recon), 3),
+        **({} if reader is None or depth is None else _depth_figures(z, reader, depth[poses])),
+    }
+
+
+def _depth_figures(
+    z: list[torch.Tensor], reader: nn.Module, truth: torch.Tensor
+) -> dict[str, float]:
+    """--depth's figures over looks 1.. (look 0, the source, is where the map's truth lives)."""
+    reader.eval()
+    base = (truth - truth.mean(dim=0, keepdim=True)).pow(2).mean().clamp_min(1e-12)
+    errors, hits = [], []
+    for zm in z[1:]:
+        guess = reader(zm)
+        errors.append(float((guess - truth).pow(2).mean() / base))
+        offset = torch.cdist(guess, truth).argmin(1) - torch.arange(len(truth))
+        hits.append(float((offset == 0).double().mean()))
+    reader.train()
+    return {
+        "depth_to_mean": round(sum(errors) / len(errors), 3),
+        "depth_retrieval": round(sum(hits) / len(hits), 4),
     }
 
 
@@ -199,10 +254,19 @@ def main() -> None:
         help="what the encoder sees, in training and scoring alike: the frames, or their "
         "Sobel edges (colour and light removed)",
     )  # fmt: skip
+    ap.add_argument(
+        "--depth", type=float, default=None, metavar="W",
+        help="also regress each pose's depth map (the engine's depth buffer) from the latent, "
+        "at weight W beside the InfoNCE (not with --joint)",
+    )  # fmt: skip
     ap.add_argument("--save", default=None, help="keep the trained core here (safetensors)")
     args = ap.parse_args()
     if args.joint is not None and not args.joint >= 0:
         raise SystemExit(f"error: --joint must be a weight of at least 0, got {args.joint}")
+    if args.depth is not None and not args.depth > 0:
+        raise SystemExit(f"error: --depth must be a weight above 0, got {args.depth}")
+    if args.depth is not None and args.joint is not None:
+        raise SystemExit("error: --depth trains beside the term alone; it does not go with --joint")
     if args.jitter and args.joint is not None:
         raise SystemExit("error: --jitter trains the term alone; it does not go with --joint")
     started = time.perf_counter()
@@ -220,6 +284,9 @@ def main() -> None:
         unseen = torch.stack(
             [looks[0], *(family.look_transitions(u).obs[:n] for u in family.unseen_names)]
         )
+        depth = None
+        if args.depth is not None:  # the source's poses' depth: every look's, pose by pose
+            depth = depth_target(replay_depth(p.source, family.transitions(p.source.name), n))
     except TemContinualError as exc:
         raise SystemExit(f"error: {exc}") from None
     if args.input == "edges":
@@ -229,17 +296,24 @@ def main() -> None:
         raise SystemExit(f"error: --held must leave training poses: {n} poses, {m_looks} looks")
     train, held = slice(0, n - args.held), slice(n - args.held, n)
 
+    torch.manual_seed(args.seed)
+    reader = None if depth is None else depth_head(p.model.latent_dim)
+
     def pairing() -> dict[str, dict[str, float]]:
-        out = {"train": pose_pairing(model, looks, train), "held": pose_pairing(model, looks, held)}
+        out = {
+            "train": pose_pairing(model, looks, train, reader, depth),
+            "held": pose_pairing(model, looks, held, reader, depth),
+        }
         if len(unseen) > 1:
-            out["unseen_train"] = pose_pairing(model, unseen, train)
-            out["unseen_held"] = pose_pairing(model, unseen, held)
+            out["unseen_train"] = pose_pairing(model, unseen, train, reader, depth)
+            out["unseen_held"] = pose_pairing(model, unseen, held, reader, depth)
         return out
 
     before = pairing()
     print("before", json.dumps(before), flush=True)
     torch.manual_seed(args.seed)
     b, kept = args.batch, n - args.held
+    depth_curve: list[float] = []
     term = INFONCE[args.align]
 
     def batch_loss() -> torch.Tensor:
@@ -248,7 +322,14 @@ def main() -> None:
         look = torch.randint(0, m_looks, (b,))
         other = (look + torch.randint(1, m_looks, (b,))) % m_looks
         recolour = palette() if args.jitter else None
-        return term(*pair_means(model, looks, look, other, pose, kept, recolour))
+        a, c = pair_means(model, looks, look, other, pose, kept, recolour)
+        loss = term(a, c)
+        if reader is not None and depth is not None and torch.is_grad_enabled():
+            truth = depth[pose]
+            geometry = 0.5 * (F.mse_loss(reader(a), truth) + F.mse_loss(reader(c), truth))
+            depth_curve.append(float(geometry.detach()))
+            loss = loss + args.depth * geometry
+        return loss
 
     with torch.no_grad():  # where the stored core leaves the term: log(batch) is a guess
         start = sum(float(batch_loss()) for _ in range(10)) / 10
@@ -258,7 +339,7 @@ def main() -> None:
             p.training.phase1, align=args.align, align_weight=args.joint, align_freeze=False
         )
         joint = family_loss_fn(model, looks[:, :kept].contiguous(), cfg)
-    params = family_parameters(model)
+    params = family_parameters(model) + ([] if reader is None else list(reader.parameters()))
     opt = torch.optim.Adam(params, lr=args.lr)
     curve, recon_curve = [], []
     model.train()
@@ -280,6 +361,8 @@ def main() -> None:
             rec = (
                 f", reconstruction MSE {sum(recon_curve[-args.every :]) / args.every:.5f}"
                 if recon_curve
+                else f", depth MSE {sum(depth_curve[-args.every :]) / args.every:.5f}"
+                if depth_curve
                 else ""
             )
             print(
@@ -305,6 +388,7 @@ def main() -> None:
                 "joint": args.joint,
                 "jitter": args.jitter,
                 "input": args.input,
+                "depth": args.depth,
                 "batch": args.batch,
                 "looks": m_looks,
                 "core_seed": p.seed,
@@ -323,6 +407,11 @@ def main() -> None:
                 "recon_curve": [
                     round(sum(recon_curve[i : i + every]) / len(recon_curve[i : i + every]), 5)
                     for i in range(0, len(recon_curve), every)
+                ],
+                # --depth's MSE on the training batches, on the same steps
+                "depth_curve": [
+                    round(sum(depth_curve[i : i + every]) / len(depth_curve[i : i + every]), 5)
+                    for i in range(0, len(depth_curve), every)
                 ],
                 "seconds": round(time.perf_counter() - started, 1),
                 "matmul_gflops": round(rate, 1),

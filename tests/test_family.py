@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
@@ -23,7 +24,9 @@ from tem_continual.data import (
     episode_bounds,
     load_or_replay_transitions,
     replay,
+    replay_depth,
     replay_transitions,
+    train_seed,
 )
 from tem_continual.envs import check_appearance, make_env
 from tem_continual.envs.looks import UNSEEN_STREAM, draw_looks, texture_slots
@@ -133,6 +136,43 @@ def test_replayed_transitions_follow_the_source_poses_in_another_look() -> None:
         load_or_replay_transitions(look, other, 30)
     with pytest.raises(DatasetError, match="no trajectories"):
         replay(look, [], torch.zeros((0, 3), dtype=torch.int64))
+
+
+def test_the_depth_of_a_pose_is_the_same_in_every_look_and_replays_with_d_t() -> None:
+    """The engine's depth buffer (``make_env(..., depth=True)``) is the geometry a look-invariant
+    key can learn from: two looks of one pose differ in colour, not in depth; replay_depth
+    gives D_T's observations' depth, in order, and refuses a D_T whose poses it leaves."""
+    spec = EnvSpec(name="source", frame_size=32)
+    look = replace(spec, name="look", appearance=draw_looks("my_way_home", 2, seed=0)[1])
+    seen = []
+    for s in (spec, look):
+        env = make_env(s, depth=True)
+        try:
+            obs, info = env.reset(seed=5)
+            obs, _, _, _, info = env.step(0)
+            seen.append((obs, info["depth"]))
+        finally:
+            env.close()
+    (a, da), (b, db) = seen
+    assert da.shape == (32, 32) and da.dtype == np.uint8 and da.max() > da.min()
+    assert np.array_equal(da, db) and np.abs(a.astype(int) - b.astype(int)).mean() > 5
+    plain = make_env(spec)
+    try:
+        assert "depth" not in plain.reset(seed=5)[1]
+    finally:
+        plain.close()
+    source = collect_transitions(spec, 40, 3, ExploreConfig(episode_steps=16), progress=False)
+    depth = replay_depth(look, source, 20)
+    assert depth.shape == (20, 32, 32) and depth.dtype == torch.uint8
+    env = make_env(spec, depth=True)
+    try:
+        _, info = env.reset(seed=int(train_seed(3, 0)))
+        assert np.array_equal(info["depth"], depth[0].numpy())
+    finally:
+        env.close()
+    moved = replace(source, poses=source.poses + 100.0)
+    with pytest.raises(DatasetError, match="depth replay of episode 0"):
+        replay_depth(spec, moved, 5)
 
 
 @pytest.mark.parametrize(
@@ -1005,6 +1045,21 @@ def test_align_probe_scores_identical_looks_as_aligned_and_trains_a_stored_core(
     )  # fmt: skip
     assert edges.returncode == 0, edges.stderr[-2000:]
     assert json.loads(edges.stdout.strip().splitlines()[-1])["input"] == "edges"
+    # --depth: the geometry head trains beside the term and scores every split
+    depth = subprocess.run(
+        [*cmd, "--depth", "5", "--steps", "2", "--every", "1", "--held", "8", "--batch", "8"],
+        capture_output=True, text=True, timeout=300, cwd=HERE.parent,
+    )  # fmt: skip
+    assert depth.returncode == 0, depth.stderr[-2000:]
+    line = json.loads(depth.stdout.strip().splitlines()[-1])
+    assert line["depth"] == 5.0 and len(line["depth_curve"]) == 2
+    after = line["after"].values()
+    assert all(0 <= v["depth_retrieval"] <= 1 and v["depth_to_mean"] > 0 for v in after)
+    for wrong in (["--depth", "0"], ["--depth", "1", "--joint", "1"]):
+        bad = subprocess.run([*cmd, *wrong], capture_output=True, text=True, timeout=60)
+        assert bad.returncode != 0 and "--depth" in bad.stderr
+    target = bench.depth_target(torch.tensor([[[0, 255], [3, 64]]], dtype=torch.uint8))
+    assert target.shape == (1, bench.DEPTH_SIZE**2) and target.min() >= 0 and target.max() <= 1
 
 
 def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tmp_path) -> None:

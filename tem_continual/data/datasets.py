@@ -509,6 +509,35 @@ def replay_transitions(
     )
 
 
+def replay_depth(spec: EnvSpec, source: Transitions, count: int | None = None) -> torch.Tensor:
+    """The depth (N, S, S) uint8 of the first ``count`` observations of D_T ``source``,
+    rendered again in ``spec``'s scenario with the engine's depth buffer (one engine, in
+    order). The pose alone fixes a frame's depth whatever its look, so this is the geometry
+    of every look's pose-paired frame i; a replay whose poses leave the source's raises."""
+    n = len(source) if count is None else min(_check_count("count", count), len(source))
+    seed = int(source.meta.get("seed", "0"))
+    out: list[np.ndarray] = []
+    env = make_env(spec, max_episode_steps=None, depth=True)
+    try:
+        for j, (a, b) in enumerate(episode_bounds(source)):
+            if a >= n:
+                break
+            b = min(b, n)
+            _, info = env.reset(seed=train_seed(seed, j))
+            for i in range(a, b):
+                if not np.allclose(info["pose"], source.poses[i].numpy(), atol=1e-3):
+                    raise DatasetError(
+                        f"{spec.name}: the depth replay of episode {j} (engine seed "
+                        f"{train_seed(seed, j)}) leaves the source's poses at transition {i}"
+                    )
+                out.append(info["depth"])
+                if i + 1 < b:
+                    _, _, _, _, info = env.step(int(source.actions[i]))
+    finally:
+        env.close()
+    return torch.from_numpy(np.stack(out))
+
+
 def load_or_replay_transitions(
     spec: EnvSpec,
     source: Transitions,

@@ -31,12 +31,15 @@ __all__ = [
 
 
 def make_env(
-    spec: EnvSpec, seed: int | None = None, max_episode_steps: int | None = 1000
+    spec: EnvSpec,
+    seed: int | None = None,
+    max_episode_steps: int | None = 1000,
+    depth: bool = False,
 ) -> VizdoomEnv:
     """The Gymnasium environment for ``spec``; ``seed`` is the engine seed of the first reset().
 
     Later ``reset()`` calls without a seed use the previous seed + 1; ``reset(seed=s)`` uses
     ``s``. Raises :class:`~tem_continual.errors.EnvironmentSpecError` for an unknown scenario
-    or texture name.
+    or texture name. ``depth`` renders the depth buffer too (``info["depth"]``).
     """
-    return VizdoomEnv(spec, seed=seed, max_episode_steps=max_episode_steps)
+    return VizdoomEnv(spec, seed=seed, max_episode_steps=max_episode_steps, depth=depth)

@@ -93,11 +93,12 @@ def _close_game(game: vzd.DoomGame, folder: str) -> None:
 
 
 def _start_game(
-    spec: EnvSpec, buttons: tuple[vzd.Button, ...] = _BUTTONS
+    spec: EnvSpec, buttons: tuple[vzd.Button, ...] = _BUTTONS, depth: bool = False
 ) -> tuple[vzd.DoomGame, str]:
     """A configured, initialised DoomGame whose engine runs in a private temporary folder.
 
-    ``buttons`` exists for the benchmark that compares against Doom's ordinary held keys.
+    ``buttons`` exists for the benchmark that compares against Doom's ordinary held keys;
+    ``depth`` turns the engine's depth buffer on (:class:`VizdoomEnv`'s ``depth``).
     """
     cfg = scenario_cfg(spec.scenario)
     wad_path = appearance_wad(spec.scenario, spec.appearance)
@@ -113,7 +114,7 @@ def _start_game(
         game.set_mode(vzd.Mode.PLAYER)
         game.set_screen_resolution(_RESOLUTION)
         game.set_screen_format(vzd.ScreenFormat.RGB24)
-        game.set_depth_buffer_enabled(False)
+        game.set_depth_buffer_enabled(depth)
         game.set_labels_buffer_enabled(False)
         game.set_automap_buffer_enabled(False)
         game.set_render_hud(False)
@@ -166,6 +167,10 @@ class VizdoomEnv(gym.Env):
     """One environment of the family: a scenario (layout, dynamics) plus an appearance.
 
     ``max_episode_steps`` truncates episodes (``truncated=True``); ``None`` never truncates.
+    ``depth=True`` also renders the engine's depth buffer: ``info["depth"]`` is the frame's
+    depth (S, S) uint8, resized as the frame is. The pose alone fixes it, whatever the look
+    (textures and light move no surface), so it is the geometry a look-invariant key can be
+    taught from (``benchmarks/align_probe.py --depth``).
     ``terminated`` is True when the scenario ends the episode (``my_way_home``: the agent
     picked up the armour); the returned observation then repeats the last one.
     """
@@ -178,6 +183,7 @@ class VizdoomEnv(gym.Env):
         seed: int | None = None,
         max_episode_steps: int | None = 1000,
         render_mode: str | None = None,
+        depth: bool = False,
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise EnvironmentSpecError(
@@ -192,7 +198,9 @@ class VizdoomEnv(gym.Env):
         self._turn = float(spec.turn_degrees)
         self._skip = int(spec.frame_skip)
         self._next_seed = _check_seed(seed) if seed is not None else None
-        self._game, self._folder = _start_game(spec)
+        self._depth_on = bool(depth)
+        self._depth: np.ndarray | None = None
+        self._game, self._folder = _start_game(spec, depth=self._depth_on)
         self._finalizer = weakref.finalize(self, _close_game, self._game, self._folder)
         self._vars = np.zeros(len(_VARIABLES))
         self._screen: np.ndarray | None = None
@@ -336,6 +344,8 @@ class VizdoomEnv(gym.Env):
         self._screen = state.screen_buffer
         size = self.env_spec.frame_size
         self._obs = cv2.resize(self._screen, (size, size), interpolation=cv2.INTER_AREA)
+        if self._depth_on:
+            self._depth = cv2.resize(state.depth_buffer, (size, size), interpolation=cv2.INTER_AREA)
 
     def _info(self, tics: int) -> dict[str, Any]:
         v = self._vars
@@ -346,6 +356,7 @@ class VizdoomEnv(gym.Env):
             "idle_tics": self._idle_tics,
             "seed": self._episode_seed,
             "step": self._steps,
+            **({"depth": self._depth} if self._depth_on else {}),
         }
 
 
