@@ -19,7 +19,7 @@ each): whether more looks make the alignment reach looks the probe never saw.
     python benchmarks/align_probe.py protocols/quick-family.yaml CORE.safetensors \\
         [--steps 2000] [--lr 3e-4] [--batch 32] [--held 100] [--every 200] [--looks M] \\
         [--unseen U] [--align cosine|centred] [--joint W] [--jitter] [--input edges]
-        [--depth W] [--save PATH]
+        [--depth W] [--transitions P] [--save PATH]
 
 ``--joint W`` trains with the family pass's whole loss instead (every look's reconstruction
 and KL, the translation term, and the cosine term at weight W; f_S, g_S and the look
@@ -44,6 +44,10 @@ it), pooled to 16 x 16 on a log scale. Depth is a dense target every look shares
 alone sees one bit per negative. Every split then also scores the head's depth error over the
 error of the split's mean depth map, and ``depth_retrieval``: each look's predicted depth map
 against the source frames' true ones (localising by geometry itself).
+
+``--transitions P`` trains and scores on the first P transitions of the source's D_T in every
+look (default: the family's ``family.transitions``): do more poses per look carry the key to
+poses it never trained on?
 
 ``--steps 0`` scores a stored core as it is (``before`` and ``after`` are then the same).
 
@@ -199,11 +203,17 @@ def edge_frames(frames: torch.Tensor, batch: int = 4096) -> torch.Tensor:
 
 
 def probe_protocol(
-    p: Protocol, looks: int | None, unseen: int, core_seed: int | None = None
+    p: Protocol,
+    looks: int | None,
+    unseen: int,
+    core_seed: int | None = None,
+    transitions: int | None = None,
 ) -> Protocol:
     """``p`` with a family of ``looks`` looks (None: its own) and ``unseen`` unseen looks;
     with ``core_seed`` S, as benchmarks/family.py's cell of seed S (the protocol's seed S, so
-    the source's D_T is that core's, and its family drawn with S)."""
+    the source's D_T is that core's, and its family drawn with S); with ``transitions`` P,
+    the first P transitions of the source's D_T replayed in every look (the poses the probe
+    trains and scores on; None: the family's own ``family.transitions``)."""
     if p.family is None:
         raise TemContinualError(f"{p.name}: the protocol has no source family")
     if looks is not None and looks < 2:
@@ -212,7 +222,11 @@ def probe_protocol(
         raise TemContinualError(f"--unseen must be at least 0, got {unseen}")
     if core_seed is not None and core_seed < 0:
         raise TemContinualError(f"--core-seed must be at least 0, got {core_seed}")
+    if transitions is not None and transitions < 2:
+        raise TemContinualError(f"--transitions must be at least 2, got {transitions}")
     fam = p.family if looks is None else dataclasses.replace(p.family, looks=looks)
+    if transitions is not None:
+        fam = dataclasses.replace(fam, transitions=transitions)
     if core_seed is not None:
         p, fam = p.for_seed(core_seed), dataclasses.replace(fam, seed=core_seed)
     ev = dataclasses.replace(p.evaluation, unseen_looks=unseen)
@@ -231,6 +245,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--looks", type=int, default=None, help="train on M looks")
     ap.add_argument("--unseen", type=int, default=0, help="also score U looks nobody trains on")
+    ap.add_argument(
+        "--transitions", type=int, default=None, metavar="P",
+        help="the first P transitions of the source's D_T in every look: the poses trained "
+        "and scored on (default: the protocol's family.transitions)",
+    )  # fmt: skip
     ap.add_argument(
         "--align", choices=("cosine", "centred"), default="cosine", help="phase1.align's term"
     )
@@ -276,7 +295,7 @@ def main() -> None:
         model = checkpoint.load(args.core, TEM)
         if model.core.looks is None:
             raise TemContinualError(f"{args.core}: not a family core (model.look_dim is 0)")
-        p = probe_protocol(p, args.looks, args.unseen, args.core_seed)
+        p = probe_protocol(p, args.looks, args.unseen, args.core_seed, args.transitions)
         family = EnvironmentFamily(p, progress=True)
         looks = family.look_frames()
         n = looks.shape[1]

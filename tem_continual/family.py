@@ -113,18 +113,22 @@ class EnvironmentFamily:
         """Pose-paired frames (L, N, S, S, 3) uint8 an edge localiser trains on
         (``training.phase1.localiser_looks``): the family's own (0), else a family of L drawn
         with its seed, the source D_T replayed in each look as the family's are, so its first
-        looks are :meth:`look_frames`' and the rest never reach the core's other parts."""
-        p, wanted = self.protocol, self.protocol.training.phase1.localiser_looks
-        if p.family is None or wanted in (0, p.family.looks):
+        looks are :meth:`look_frames`' and the rest never reach the core's other parts; N' is
+        ``localiser_transitions`` (0: ``family.transitions``)."""
+        p, cfg = self.protocol, self.protocol.training.phase1
+        wanted, poses = cfg.localiser_looks, cfg.localiser_transitions or None
+        if p.family is None or (wanted in (0, p.family.looks) and poses is None):
             return self.look_frames()
-        return self._paired_frames(family_looks(replace(p, family=replace(p.family, looks=wanted))))
+        drawn = p.family if wanted == 0 else replace(p.family, looks=wanted)
+        return self._paired_frames(family_looks(replace(p, family=drawn)), poses)
 
-    def _paired_frames(self, looks: list[EnvSpec]) -> torch.Tensor:
+    def _paired_frames(self, looks: list[EnvSpec], count: int | None = None) -> torch.Tensor:
         """The source's D_T frames and the same transitions replayed in each of ``looks``
-        (``family.transitions`` of them), stacked look by look."""
+        (``count`` of them, default ``family.transitions``), stacked look by look."""
         source = self.transitions(self.protocol.source.name)
         fam = self.protocol.family
-        count = fam.transitions if fam is not None else None
+        if count is None:
+            count = fam.transitions if fam is not None else None
         others = [
             load_or_replay_transitions(
                 spec, source, count, cache_dir=self.cache_dir, progress=self.progress

@@ -213,7 +213,10 @@ class ModelConfig:
 #: ModelConfig keys only a pose core reads (left out of other cores' settings hashes)
 POSE_KEYS = ("pose_frequencies", "pose_candidates", "pose_hypotheses", "pose_map", "localiser")
 #: Phase1Config keys only an edge localiser reads (left out of other cores' settings hashes)
-LOCALISER_KEYS = ("localiser_steps", "localiser_lr", "localiser_batch", "localiser_looks")
+LOCALISER_KEYS = (
+    "localiser_steps", "localiser_lr", "localiser_batch", "localiser_looks",
+    "localiser_transitions",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -311,6 +314,15 @@ class Phase1Config:
         "L >= 2, a family of L drawn with the family's seed and transitions (its first looks "
         "are the family's own, so L above family.looks adds looks the core's other parts never "
         "see)",
+    )
+    localiser_transitions: int = field(
+        0,
+        min=0,
+        limit=10_000_000,
+        help="model.localiser edges: the poses its pose pairs come from: 0, the family's "
+        "family.transitions; P >= 2, the first P transitions of the source's D_T replayed in "
+        "each of its looks (more poses than the family pass sees, for a key that holds on poses "
+        "it never trained on)",
     )
     family_partner: Literal["any", "source"] = field(
         "any",
@@ -732,6 +744,8 @@ class Protocol:
             d["model"].pop("localiser", None)
             for key in LOCALISER_KEYS:
                 d["training"]["phase1"].pop(key, None)
+        if d["training"]["phase1"].get("localiser_transitions") == 0:  # the default: as before
+            d["training"]["phase1"].pop("localiser_transitions", None)
         if d["training"]["phase1"].get("pose_weight") == 0.0:  # off, the default: as before it
             d["training"]["phase1"].pop("pose_weight", None)
         if d["training"]["phase1"].get("family_partner") == "any":  # the default: as before it
@@ -791,6 +805,11 @@ def protocol_from_mapping(data: Any, source: str = "") -> Protocol:
             f"sequence[0].family), got dynamics {raw.model.dynamics}, look_dim "
             f"{raw.model.look_dim} and "
             + (f"a family of {family.looks}" if family is not None else "no source family")
+        )
+    if raw.training.phase1.localiser_transitions == 1:
+        raise ProtocolError(
+            f"{source}: training.phase1.localiser_transitions: 1 pose is no set to tell poses "
+            "apart in; use 0 (the family's family.transitions) or at least 2"
         )
     if raw.training.phase1.localiser_looks == 1:
         raise ProtocolError(

@@ -269,3 +269,29 @@ def test_the_localiser_key_is_checked_and_off_by_default_in_the_hash() -> None:
     assert protocol_from_mapping(fewer, "e.yaml").settings_hash("training") != edged.settings_hash(
         "training"
     )
+
+
+def test_the_localiser_can_train_on_more_poses_than_the_family_pass(keyed) -> None:
+    """localiser_transitions P: the first P transitions of the source's D_T in each of the
+    localiser's looks (more poses than family.transitions), the family's poses first; 0 is the
+    family's and stays out of the settings hash; 1 pose is refused."""
+    raw = yaml.safe_load(EDGES.read_text())
+    more = json.loads(json.dumps(raw))
+    more["training"]["phase1"]["localiser_transitions"] = 48
+    p = protocol_from_mapping(more, "more.yaml")
+    wider = EnvironmentFamily(p, progress=False).localiser_frames()
+    assert wider.shape == (5, 48, *keyed.wider.shape[2:])
+    assert torch.equal(wider[:, :32], keyed.wider)  # the same looks, the same first poses
+    source = keyed.family.transitions(keyed.p.source.name)
+    assert torch.equal(wider[0], source.obs[:48])
+    zero = json.loads(json.dumps(raw))
+    zero["training"]["phase1"]["localiser_transitions"] = 0
+    edged = protocol_from_mapping(raw, "edges.yaml")
+    assert protocol_from_mapping(zero, "z.yaml").settings_hash("training") == edged.settings_hash(
+        "training"
+    )
+    assert p.settings_hash("training") != edged.settings_hash("training")
+    one = json.loads(json.dumps(raw))
+    one["training"]["phase1"]["localiser_transitions"] = 1
+    with pytest.raises(ProtocolError, match="localiser_transitions: 1 pose"):
+        protocol_from_mapping(one, "one.yaml")
