@@ -74,7 +74,7 @@ from tem_continual.errors import TemContinualError
 from tem_continual.family import EnvironmentFamily
 from tem_continual.models import TEM, checkpoint
 from tem_continual.models.base import to_float, to_uint8
-from tem_continual.models.localiser import edges
+from tem_continual.models.localiser import depth_reader, depth_target, edges
 from tem_continual.protocol import Protocol, load_protocol
 from tem_continual.trainers import LOOK_FRAMES
 from tem_continual.training.family import (
@@ -87,21 +87,6 @@ from tem_continual.training.family import (
 
 #: D_T is trajectories end to end, so poses within NEAR indices are mostly NEAR steps apart
 NEAR = 3
-#: --depth's target: the depth map pooled to DEPTH_SIZE**2, log(1 + d) / log(1 + DEPTH_FAR)
-DEPTH_SIZE = 16
-DEPTH_FAR = 64.0
-
-
-def depth_target(depth: torch.Tensor) -> torch.Tensor:
-    """uint8 depth buffers (N, S, S) -> (N, DEPTH_SIZE**2) in [0, 1]: pooled, then a log scale
-    (the buffer's units are nearly all below 20; far walls would dominate a linear MSE)."""
-    pooled = F.adaptive_avg_pool2d(depth.float()[:, None], DEPTH_SIZE).flatten(1)
-    return (pooled.log1p() / math.log1p(DEPTH_FAR)).clamp(0.0, 1.0)
-
-
-def depth_head(latent_dim: int, width: int = 256) -> nn.Module:
-    """Latent -> depth map (DEPTH_SIZE**2): --depth's reading of the geometry a latent holds."""
-    return nn.Sequential(nn.Linear(latent_dim, width), nn.ReLU(), nn.Linear(width, DEPTH_SIZE**2))
 
 
 @torch.no_grad()
@@ -316,7 +301,7 @@ def main() -> None:
     train, held = slice(0, n - args.held), slice(n - args.held, n)
 
     torch.manual_seed(args.seed)
-    reader = None if depth is None else depth_head(p.model.latent_dim)
+    reader = None if depth is None else depth_reader(p.model.latent_dim)
 
     def pairing() -> dict[str, dict[str, float]]:
         out = {

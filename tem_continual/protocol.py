@@ -215,7 +215,7 @@ POSE_KEYS = ("pose_frequencies", "pose_candidates", "pose_hypotheses", "pose_map
 #: Phase1Config keys only an edge localiser reads (left out of other cores' settings hashes)
 LOCALISER_KEYS = (
     "localiser_steps", "localiser_lr", "localiser_batch", "localiser_looks",
-    "localiser_transitions",
+    "localiser_transitions", "localiser_depth",
 )  # fmt: skip
 
 
@@ -323,6 +323,14 @@ class Phase1Config:
         "family.transitions; P >= 2, the first P transitions of the source's D_T replayed in "
         "each of its looks (more poses than the family pass sees, for a key that holds on poses "
         "it never trained on)",
+    )
+    localiser_depth: float = field(
+        0.0,
+        min=0.0,
+        help="model.localiser edges: weight of a geometry term beside its InfoNCE: a reader "
+        "(two linear layers, dropped after training) regresses each pose's depth map (the "
+        "engine's depth buffer, the same in every look: the pose alone fixes it) from the key; "
+        "0, off",
     )
     family_partner: Literal["any", "source"] = field(
         "any",
@@ -746,6 +754,8 @@ class Protocol:
                 d["training"]["phase1"].pop(key, None)
         if d["training"]["phase1"].get("localiser_transitions") == 0:  # the default: as before
             d["training"]["phase1"].pop("localiser_transitions", None)
+        if d["training"]["phase1"].get("localiser_depth") == 0.0:  # off, the default: as before
+            d["training"]["phase1"].pop("localiser_depth", None)
         if d["training"]["phase1"].get("pose_weight") == 0.0:  # off, the default: as before it
             d["training"]["phase1"].pop("pose_weight", None)
         if d["training"]["phase1"].get("family_partner") == "any":  # the default: as before it

@@ -12,10 +12,12 @@ import dataclasses
 
 import torch
 
-from tem_continual.data import Transitions, first_observations
+from tem_continual.data import Transitions, first_observations, replay_depth
 from tem_continual.device import resolve_device
 from tem_continual.envs import ACTIONS
+from tem_continual.errors import DatasetError
 from tem_continual.models.base import to_float
+from tem_continual.models.localiser import depth_target
 from tem_continual.models.oh import OhModel
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import Protocol
@@ -94,12 +96,14 @@ class TEMTrainer:
                 poses=_family_poses(transitions, frames.shape[1]) if looks is not None else None,
             )
             if model.core.localiser is not None:
+                pairs = frames if localiser_looks is None else localiser_looks
                 train_localiser(
                     model,
-                    frames if localiser_looks is None else localiser_looks,
+                    pairs,
                     cfg1,
                     seed=seed_for("phase1_localiser", p.seed),
                     progress=self.progress,
+                    depth=self._depth(transitions, pairs.shape[1]),
                 )
             device = next(model.parameters()).device
             source = torch.as_tensor(observations)[:LOOK_FRAMES].to(device)
@@ -113,6 +117,18 @@ class TEMTrainer:
             context=p.phase2_context,
         )
         return model.cpu().eval()
+
+    def _depth(self, transitions: object, n: int) -> torch.Tensor | None:
+        """The depth targets of D_T's first ``n`` poses for the localiser's geometry term
+        (``localiser_depth`` > 0), rendered again from the source's scenario; else None."""
+        if self.protocol.training.phase1.localiser_depth <= 0:
+            return None
+        if not isinstance(transitions, Transitions):
+            raise DatasetError(
+                "training.phase1.localiser_depth: the depth term replays the source's D_T, "
+                f"which needs its transitions (got {type(transitions).__name__})"
+            )
+        return depth_target(replay_depth(self.protocol.source, transitions, n))
 
     def adapt(
         self,

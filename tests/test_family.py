@@ -1058,8 +1058,6 @@ def test_align_probe_scores_identical_looks_as_aligned_and_trains_a_stored_core(
     for wrong in (["--depth", "0"], ["--depth", "1", "--joint", "1"]):
         bad = subprocess.run([*cmd, *wrong], capture_output=True, text=True, timeout=60)
         assert bad.returncode != 0 and "--depth" in bad.stderr
-    target = bench.depth_target(torch.tensor([[[0, 255], [3, 64]]], dtype=torch.uint8))
-    assert target.shape == (1, bench.DEPTH_SIZE**2) and target.min() >= 0 and target.max() <= 1
 
 
 def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tmp_path) -> None:

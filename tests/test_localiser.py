@@ -19,11 +19,13 @@ from click.testing import CliRunner
 
 from tem_continual import HeadStore, load_protocol
 from tem_continual.cli import main
-from tem_continual.errors import ProtocolError, TemContinualError
+from tem_continual.data import replay_depth
+from tem_continual.errors import DatasetError, ProtocolError, TemContinualError
 from tem_continual.evaluation.alignment import alignment, key_alignment
 from tem_continual.family import EnvironmentFamily
+from tem_continual.models import TEM
 from tem_continual.models.base import to_float
-from tem_continual.models.localiser import edges
+from tem_continual.models.localiser import DEPTH_SIZE, depth_target, edges
 from tem_continual.protocol import protocol_from_mapping
 from tem_continual.trainers import TEMTrainer
 from tem_continual.training.localiser import train_localiser
@@ -295,3 +297,46 @@ def test_the_localiser_can_train_on_more_poses_than_the_family_pass(keyed) -> No
     one["training"]["phase1"]["localiser_transitions"] = 1
     with pytest.raises(ProtocolError, match="localiser_transitions: 1 pose"):
         protocol_from_mapping(one, "one.yaml")
+
+
+def test_the_depth_term_trains_the_key_to_read_the_geometry_and_stores_nothing(keyed) -> None:
+    """localiser_depth W: a reader regresses each pose's depth map (the engine's depth buffer
+    of D_T, replayed) from the keys; its term is logged, it moves the key away from the
+    InfoNCE-only one, nothing of it reaches the stored core, and a missing target is an error."""
+    p, model = keyed.p, keyed.model
+    data = keyed.family.transitions(p.source.name)
+    n = keyed.looks.shape[1]
+    depth = depth_target(replay_depth(p.source, data, n))
+    assert depth.shape == (n, DEPTH_SIZE**2) and float(depth.min()) >= 0 and float(depth.max()) <= 1
+    assert float(depth.std()) > 0
+
+    def copied() -> TEM:
+        c = type(model)(model.arch, head=model.clone_head(), core=None)
+        c.core.load_state_dict(model.core.state_dict())
+        return c
+
+    plain_cfg = dataclasses.replace(p.training.phase1, localiser_steps=12, localiser_batch=8)
+    cfg = dataclasses.replace(plain_cfg, localiser_depth=5.0)
+    plain, geometric = copied(), copied()
+    train_localiser(plain, keyed.looks, plain_cfg, seed=1, progress=False)
+    history = train_localiser(geometric, keyed.looks, cfg, seed=1, progress=False, depth=depth)
+    assert "depth" in history.epochs[-1] and history.epochs[-1]["depth"] > 0
+    a, b = (m.core.localiser.encoder.state_dict() for m in (plain, geometric))
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+    assert set(geometric.core.state_dict()) == set(model.core.state_dict())  # no reader kept
+    with pytest.raises(DatasetError, match="a depth target per pose"):
+        train_localiser(copied(), keyed.looks, cfg, progress=False)
+    with pytest.raises(DatasetError, match="a depth target per pose"):
+        train_localiser(copied(), keyed.looks, cfg, progress=False, depth=depth[:-1])
+    raw = yaml.safe_load(EDGES.read_text())
+    zero = json.loads(json.dumps(raw))
+    zero["training"]["phase1"]["localiser_depth"] = 0.0
+    edged = protocol_from_mapping(raw, "edges.yaml")
+    off = protocol_from_mapping(zero, "z.yaml").settings_hash("training")
+    assert off == edged.settings_hash("training")
+    # the trainer hands the term D_T's depth when the protocol asks for it, and only then
+    on = dataclasses.replace(p, training=dataclasses.replace(p.training, phase1=cfg))
+    assert torch.equal(TEMTrainer(on, progress=False)._depth(data, n), depth)
+    assert TEMTrainer(p, progress=False)._depth(data, n) is None
+    with pytest.raises(DatasetError, match="needs its transitions"):
+        TEMTrainer(on, progress=False)._depth(data.obs, n)

@@ -18,6 +18,8 @@ look's head.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -25,10 +27,14 @@ from torch.nn import functional as F
 from tem_continual.models.abstractor import SharedEncoder
 from tem_continual.models.looks import LookConditioner
 
-__all__ = ["EdgeLocaliser", "edges"]
+__all__ = ["DEPTH_SIZE", "EdgeLocaliser", "depth_reader", "depth_target", "edges"]
 
 #: a frame whose largest edge magnitude is below this is flat: its edges stay near 0
 EDGE_FLOOR = 0.05
+
+#: a depth target is the depth buffer pooled to DEPTH_SIZE**2, log(1 + d) / log(1 + DEPTH_FAR)
+DEPTH_SIZE = 16
+DEPTH_FAR = 64.0
 
 _SOBEL_X = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]])
 
@@ -44,6 +50,21 @@ def edges(frames: torch.Tensor) -> torch.Tensor:
     out = torch.cat([g, g.pow(2).sum(dim=1, keepdim=True).sqrt()], dim=1)
     top = out[:, 2:].amax(dim=(1, 2, 3), keepdim=True).clamp_min(EDGE_FLOOR)
     return (out / top).clamp(0.0, 1.0)
+
+
+def depth_target(depth: torch.Tensor) -> torch.Tensor:
+    """The engine's uint8 depth buffers (N, S, S) -> (N, DEPTH_SIZE**2) in [0, 1]: pooled,
+    then a log scale (the buffer's units are nearly all below 20 in these mazes; far walls
+    would rule a linear squared error). A pose fixes its depth in every look, so this is a
+    dense target every look of a pose shares (``training.phase1.localiser_depth``)."""
+    pooled = F.adaptive_avg_pool2d(depth.float()[:, None], DEPTH_SIZE).flatten(1)
+    return (pooled.log1p() / math.log1p(DEPTH_FAR)).clamp(0.0, 1.0)
+
+
+def depth_reader(latent_dim: int, width: int = 256) -> nn.Module:
+    """Key or latent -> depth map (DEPTH_SIZE**2): two linear layers that read the geometry a
+    key holds. It exists only while the key trains: nothing stored needs it."""
+    return nn.Sequential(nn.Linear(latent_dim, width), nn.ReLU(), nn.Linear(width, DEPTH_SIZE**2))
 
 
 class EdgeLocaliser(nn.Module):

@@ -6,8 +6,15 @@ cosine``'s term), over the family's pose-paired frames:
 
     L = InfoNCE(k(o_m,p), k(o_m',p))   with the batch's other poses as negatives
 
-at a constant rate for ``training.phase1.localiser_steps`` steps. Nothing else of the core
-moves: the heads draw from z as before; phase II then fits r_k to the keys of D_T.
+at a constant rate for ``training.phase1.localiser_steps`` steps. With
+``localiser_depth`` W > 0 a reader R (two linear layers, dropped afterwards) also regresses the
+pose's depth map d_p (the engine's depth buffer, the same in every look) from both keys:
+
+    L += W * (||R(k(o_m,p)) - d_p||² + ||R(k(o_m',p)) - d_p||²) / 2
+
+a dense target every look of a pose shares, where the InfoNCE sees one comparison per negative.
+Nothing else of the core moves: the heads draw from z as before; phase II then fits r_k to the
+keys of D_T.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ from tem_continual.device import model_device
 from tem_continual.errors import DatasetError, TemContinualError
 from tem_continual.models import TEM
 from tem_continual.models.base import to_float
+from tem_continual.models.localiser import depth_reader
 from tem_continual.protocol import Phase1Config
 from tem_continual.training.family import cosine_alignment
 from tem_continual.training.loop import History, Terms, train
@@ -36,9 +44,12 @@ def train_localiser(
     seed: int = 0,
     progress: bool = True,
     desc: str = "phase I (edge localiser over the family)",
+    depth: torch.Tensor | None = None,
 ) -> History:
     """Train ``model.core.localiser`` on pose-paired frames (M, N, S, S, 3) uint8, look 0 the
-    source's, from the core's conditioner and f_S as they are now."""
+    source's, from the core's conditioner and f_S as they are now; with
+    ``cfg.localiser_depth`` > 0, ``depth`` (N, DEPTH_SIZE**2) is every pose's depth target
+    (models.localiser.depth_target)."""
     localiser = model.core.localiser
     if localiser is None or model.core.looks is None:
         raise TemContinualError(
@@ -49,10 +60,24 @@ def train_localiser(
             "the edge localiser trains on pose pairs of at least two looks: expected frames "
             f"(M >= 2, N, S, S, 3), got {tuple(looks.shape)}"
         )
-    localiser.start_from(model.core.looks, model.core.encoder)
     m_looks, n = looks.shape[:2]
+    weight = cfg.localiser_depth
+    if weight > 0 and (depth is None or depth.ndim != 2 or len(depth) != n):
+        raise DatasetError(
+            f"the edge localiser's depth term (localiser_depth {weight}) needs a depth target "
+            f"per pose: expected ({n}, D), got "
+            + ("none" if depth is None else str(tuple(depth.shape)))
+        )
+    localiser.start_from(model.core.looks, model.core.encoder)
     device = model_device(model)
     pairs = m_looks * n
+    params = list(localiser.parameters())
+    reader = None
+    if weight > 0 and depth is not None:
+        torch.manual_seed(seed)  # the reader's start, from the localiser's own seed
+        reader = depth_reader(localiser.encoder.fc.out_features // 2).to(device)
+        params += list(reader.parameters())
+        depth = depth.to(device)
 
     def loss_fn(idx: torch.Tensor) -> tuple[torch.Tensor, Terms]:
         # a batch of (look, pose) pairs drawn anew, so every look is drawn whatever the steps
@@ -62,7 +87,15 @@ def train_localiser(
         keys = localiser(to_float(looks[look, pose].to(device)))
         partners = localiser(to_float(looks[other, pose].to(device)))
         loss = cosine_alignment(keys, partners)
-        return loss, {"infonce": loss.detach()}
+        terms: Terms = {"infonce": loss.detach()}
+        if reader is not None and depth is not None:
+            truth = depth[pose.to(device)]
+            geometry = 0.5 * (
+                (reader(keys) - truth).pow(2).mean() + (reader(partners) - truth).pow(2).mean()
+            )
+            terms["depth"] = geometry.detach()
+            loss = loss + weight * geometry
+        return loss, terms
 
     # equal epochs of at most STEPS_PER_EPOCH steps (the last rounds the count up by < epochs)
     epochs = math.ceil(cfg.localiser_steps / STEPS_PER_EPOCH)
@@ -70,7 +103,7 @@ def train_localiser(
     model.train()
     return train(
         loss_fn,
-        list(localiser.parameters()),
+        params,
         per_epoch,
         epochs=epochs,
         batch_size=cfg.localiser_batch,
