@@ -83,6 +83,7 @@ from tem_continual.models.oh import OhModel
 from tem_continual.models.tem import TEM
 from tem_continual.protocol import EnvSpec, FamilyConfig, Protocol, load_protocol
 from tem_continual.seeds import seed_for
+from tem_continual.single_env import USE_ONLY, use_as
 from tem_continual.trainers import OhTrainer, TEMTrainer
 
 #: The unseen looks' draw: one fixed seed, the unseen stream (never a family's).
@@ -133,6 +134,7 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
         look_dim=p.model.look_dim or 32,
         look_film=args.look_film or p.model.look_film,
         head_input=args.head_input or p.model.head_input,
+        pose_offset=bool(args.pose_offset) or p.model.pose_offset,
     )
     adapt = dataclasses.replace(
         p.adapt,
@@ -160,7 +162,7 @@ CORE_SETTINGS = (
 )  # fmt: skip
 ROW_SETTINGS = (
     *CORE_SETTINGS, "method", "unseen", "oh_full", "seen", "localise", "look_steps", "adapt_lr",
-    "transitions", "target_horizon", "test_trajectories",
+    "transitions", "target_horizon", "test_trajectories", "pose_offset",
 )  # fmt: skip
 
 
@@ -304,8 +306,12 @@ def oh_full(p: Protocol, look: ScoredLook, out: Path, seed: int) -> OhModel:
 
 def core_for(p: Protocol, family: EnvironmentFamily, out: Path, key: str) -> tuple[TEM, float]:
     path = out / "cores" / f"{key}.safetensors"
-    if path.exists():
-        return checkpoint.load(path, TEM), 0.0
+    if path.exists():  # scored as the protocol says it is used (single_env.USE_ONLY)
+        model = checkpoint.load(path, TEM)
+        use_as(model, dataclasses.replace(
+            model.arch.model, **{k: getattr(p.model, k) for k in USE_ONLY}
+        ))  # fmt: skip
+        return model, 0.0
     source = p.source.name  # the data first (replaying M - 1 looks is not training time)
     looks, obs, d_t = family.look_frames(), family.observations(source), family.transitions(source)
     wider = family.localiser_frames() if p.model.localiser == "edges" else None
@@ -727,6 +733,13 @@ def parser() -> argparse.ArgumentParser:
         choices=("any", "source"),
         default=None,
         help="training.phase1.family_partner: pair each look with any other or with the source",
+    )
+    ap.add_argument(
+        "--pose-offset",
+        action="store_true",
+        default=None,
+        help="model.pose_offset on (a pose core; how a stored core is used, so --cores serves): "
+        "every render takes the context's mean z - r(p) along its hypothesis's path",
     )
     ap.add_argument(
         "--localise",

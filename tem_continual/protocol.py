@@ -174,6 +174,12 @@ class ModelConfig:
         "last poses differ); the predicted frame is the mean of their decoded frames. 1: the "
         "single best path",
     )
+    pose_offset: bool = field(
+        False,
+        help="pose: add to every render r(p) the mean over the context frames of z - r(p) along "
+        "each hypothesis's path: where the look's latents of a pose lie from the source's, read "
+        "from the context (no parameter; how a trained core is used)",
+    )
     pose_map: int = field(
         5000,
         min=1,
@@ -211,7 +217,10 @@ class ModelConfig:
 
 
 #: ModelConfig keys only a pose core reads (left out of other cores' settings hashes)
-POSE_KEYS = ("pose_frequencies", "pose_candidates", "pose_hypotheses", "pose_map", "localiser")
+POSE_KEYS = (
+    "pose_frequencies", "pose_candidates", "pose_hypotheses", "pose_offset", "pose_map",
+    "localiser",
+)  # fmt: skip
 #: Phase1Config keys only an edge localiser reads (left out of other cores' settings hashes)
 LOCALISER_KEYS = (
     "localiser_steps", "localiser_lr", "localiser_batch", "localiser_looks",
@@ -748,6 +757,8 @@ class Protocol:
             d["model"].pop("look_film", None)
         if d["model"].get("head_input") == "raw":  # the default: every core as before it
             d["model"].pop("head_input", None)
+        if d["model"].get("pose_offset") is False:  # off, the default: as before it
+            d["model"].pop("pose_offset", None)
         if d["model"].get("localiser", "latents") == "latents":  # the default: as before it
             d["model"].pop("localiser", None)
             for key in LOCALISER_KEYS:

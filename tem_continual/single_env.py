@@ -70,8 +70,9 @@ def load_trained(out: Path, name: str, expected: Any = None) -> TEM | OhModel:
 
 
 #: ModelConfig keys that say how a trained core is used, not what it learnt: a pose core's
-#: localisation candidates and hypotheses. ``--reuse`` re-scores a core with other values.
-USE_ONLY = ("pose_candidates", "pose_hypotheses")
+#: localisation candidates and hypotheses, and whether its renders take the context's offset.
+#: ``--reuse`` re-scores a core with other values.
+USE_ONLY = ("pose_candidates", "pose_hypotheses", "pose_offset")
 
 
 def use_as(model: TEM, wanted: ModelConfig) -> None:
@@ -82,6 +83,7 @@ def use_as(model: TEM, wanted: ModelConfig) -> None:
     if isinstance(model.core.predictor, PosePredictor):
         model.core.predictor.candidates = wanted.pose_candidates
         model.core.predictor.hypotheses = wanted.pose_hypotheses
+        model.core.predictor.offset = wanted.pose_offset
 
 
 def _learnt(arch: JsonObject) -> JsonObject:

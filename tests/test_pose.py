@@ -162,7 +162,7 @@ def test_hypotheses_are_the_best_poses_that_lie_apart_with_equal_weights() -> No
         [[0, 0, 350], [1, 1, 5], [2, 0, 0], [0, 2, 355], [9, 0, 20]],  # all one hypothesis
     ], dtype=torch.float32)  # fmt: skip
     score = torch.tensor([[1.0, 2, 3, 4, 5], [2.0, 1, 3, 4, 5]])
-    poses, weights = pred.distinct(ends, score)
+    poses, weights, _ = pred.distinct(ends, score)
     assert torch.equal(poses[0], ends[0, [0, 2, 3]])
     assert torch.allclose(weights[0], torch.full((3,), 1 / 3))
     assert torch.equal(poses[1], ends[1, [1, 1, 1]])  # the best, at weight 1
@@ -332,3 +332,118 @@ def test_a_protocol_whose_pose_map_outgrows_its_d_t_is_refused() -> None:
     assert ok.model.dynamics == "pose" and ok.model.pose_map == 300
     with pytest.raises(ProtocolError, match=r"model\.pose_map: 301 map entries"):
         protocol_from_mapping({**base, "model": {"dynamics": "pose", "pose_map": 301}})
+
+
+def test_the_offset_recovers_a_looks_constant_displacement_of_z() -> None:
+    """``model.pose_offset``: a keyed core that localises a context exactly (exact moves, an
+    exact key render) on a look whose latents are the source's renders shifted by a constant
+    δ measures δ from the context and adds it to every render it predicts."""
+    g = torch.Generator().manual_seed(1)
+    pred = PosePredictor(
+        latent_dim=6, n_actions=3, hidden=8, frequencies=2, candidates=3, map_size=202,
+        hypotheses=2, key_dim=8, offset=True,
+    )  # fmt: skip
+    wz = torch.randn(pred.features.size, 6, generator=g)
+    wk = torch.randn(pred.features.size, 8, generator=g)
+    pred.moved = kinematics
+    pred.rendered = lambda pose: pred.features(pose) @ wz
+    pred.rendered_key = lambda pose: pred.features(pose) @ wk
+    actions = torch.tensor([[0, 1, 0, 0, 2], [2, 0, 0, 1, 0]])
+    paths = []
+    for start, acts in zip(([40.0, 50.0, 10.0], [20.0, 70.0, 200.0]), actions, strict=True):
+        path = [torch.tensor([start])]
+        for a in acts:
+            path.append(kinematics(path[-1], a[None]))
+        paths.append(torch.cat(path))
+    paths = torch.stack(paths)  # (2, 6, 3)
+    others = torch.cat(
+        [torch.rand(200, 2, generator=g) * 100, torch.rand(200, 1, generator=g) * 360], 1
+    )
+    poses = torch.cat([others, paths[:, 2]])
+    box = torch.cat([poses, paths.flatten(0, 1)])
+    pred.features.set_box(box)
+    pred.set_map(
+        pred.rendered(poses), poses, torch.ones(1, 3), box=box, keys=pred.rendered_key(poses)
+    )
+    delta = torch.tensor([[0.5, -1.0, 2.0, 0.0, 0.3, -0.7], [-2.0, 0.1, 0.0, 1.5, -0.4, 0.9]])
+    z = pred.rendered(paths.flatten(0, 1)).view(2, 6, -1) + delta[:, None]
+    keys = pred.rendered_key(paths.flatten(0, 1)).view(2, 6, -1)
+    last, hyp = pred.warm(z, actions, keys)
+    assert torch.allclose(hyp.poses[:, 0], paths[:, -1], atol=1e-3)
+    assert torch.allclose(hyp.offsets[:, 0], delta, atol=1e-3)
+    nxt = kinematics(paths[:, -1], torch.tensor([0, 1]))
+    z_next, moved = pred.step(last, torch.tensor([0, 1]), hyp)
+    assert torch.allclose(z_next[:, 0], pred.rendered(nxt) + delta, atol=1e-3)
+    assert torch.equal(moved.offsets, hyp.offsets)  # the offset stays with its hypothesis
+    pred.offset = False
+    _, plain = pred.warm(z, actions, keys)
+    assert plain.offsets is None
+    z_plain, _ = pred.step(last, torch.tensor([0, 1]), plain)
+    assert torch.allclose(z_plain[:, 0], pred.rendered(nxt), atol=1e-3)
+
+
+def test_with_the_offset_every_window_scores_as_it_would_alone(source) -> None:
+    """With ``pose_offset`` (and one hypothesis, so the state is still :class:`Hypotheses`),
+    the shared windows measure each window's offset from that window's own frames: poses and
+    offsets as warming each window alone gives, and the one-step frames of ``predict``."""
+    from tem_continual.evaluation.metrics import trajectory_contexts
+
+    model, data = source.model, source.data
+    pred = model.core.predictor
+    steps, c = 9, 4
+    starts = windows_from_transitions(data, steps).index[::40, 0][:3]
+    idx = starts[:, None] + torch.arange(steps + 1)[None]
+    frames, actions = data.obs[idx].numpy(), data.actions[idx[:, :-1]].numpy()
+    z = encode_frames(model, data.obs[idx.flatten()]).view(len(idx), steps + 1, -1)
+    a = torch.as_tensor(actions)
+    ctx, past, acts, _ = trajectory_contexts(frames, actions, c)
+    plain = model.predict(ctx, acts[:, None], context_actions=past)[:, 0]
+    try:
+        pred.offset = True
+        _, hyp = pred.warm_windows(z[:, :steps], a[:, : steps - 1], c)
+        for w in range(steps - c + 1):
+            _, alone = pred.warm(z[:, w : w + c], a[:, w : w + c - 1])
+            assert torch.allclose(hyp.poses[:, w], alone.poses, atol=1e-4)
+            assert torch.allclose(hyp.offsets[:, w], alone.offsets, atol=1e-4)
+        each = model.predict(ctx, acts[:, None], context_actions=past)[:, 0]
+        shared = model.one_step_windows(frames, actions, c)
+    finally:
+        pred.offset = False
+    assert np.abs(shared.astype(int) - each.astype(int)).max() <= 1  # float rounding only
+    assert not np.array_equal(each, plain)  # the offset moves the source's predictions too
+
+
+def test_the_offset_is_how_a_core_is_used_kept_through_the_store(source, tmp_path: Path) -> None:
+    """``pose_offset`` learns nothing: off it leaves every settings hash as it was, on it
+    travels with the core's architecture through the store, and ``use_as`` (``--reuse``,
+    ``benchmarks/family.py --cores``) turns it on for a core trained without it."""
+    from tem_continual.protocol import protocol_from_mapping
+    from tem_continual.single_env import use_as
+
+    base = {"name": "p", "sequence": [{"name": "source"}], "data": {"transitions": 300},
+            "model": {"dynamics": "pose", "pose_map": 300}}  # fmt: skip
+    off = protocol_from_mapping(base)
+    explicit = protocol_from_mapping({**base, "model": {**base["model"], "pose_offset": False}})
+    on = protocol_from_mapping({**base, "model": {**base["model"], "pose_offset": True}})
+    assert off.settings_hash("model") == explicit.settings_hash("model")
+    assert off.settings_hash("model") != on.settings_hash("model")
+    shifted = TEM.build(dataclasses.replace(POSE_TEM, pose_offset=True), len(ACTIONS), SIZE)
+    shifted.load_state_dict(source.model.state_dict())
+    shifted.eval()
+    store = HeadStore(tmp_path / "store", create=True)
+    try:
+        store.save_core(shifted)
+        loaded = store.load("source", store.save_head("source", shifted))
+    finally:
+        store.close()
+    assert loaded.core.predictor.offset and loaded.arch.model.pose_offset
+    obs = source.data.obs[:8].numpy().reshape(2, 4, SIZE, SIZE, 3)
+    past, actions = [[0, 1, 0], [2, 0, 0]], [[0, 0, 1], [1, 2, 0]]
+    want = shifted.predict(obs, actions, context_actions=past)
+    assert np.array_equal(loaded.predict(obs, actions, context_actions=past), want)
+    plain = TEM.build(POSE_TEM, len(ACTIONS), SIZE)
+    plain.load_state_dict(source.model.state_dict())
+    plain.eval()
+    assert not np.array_equal(plain.predict(obs, actions, context_actions=past), want)
+    use_as(plain, dataclasses.replace(plain.arch.model, pose_offset=True))
+    assert np.array_equal(plain.predict(obs, actions, context_actions=past), want)

@@ -45,15 +45,19 @@ SAME_HEADING = 20.0
 
 
 class Hypotheses(NamedTuple):
-    """A pose core's state when it keeps H localisations: poses (..., H, 3) and their weights
-    (..., H), summing to 1 over H; a prediction is the weighted mean of their decoded frames."""
+    """A pose core's state when it keeps H localisations (or offsets its renders): poses
+    (..., H, 3) and their weights (..., H), summing to 1 over H; a prediction is the weighted
+    mean of their decoded frames. ``offsets`` (..., H, d), with ``model.pose_offset``, is what
+    each hypothesis adds to its renders: the look's displacement of z read from the context."""
 
     poses: torch.Tensor
     weights: torch.Tensor
+    offsets: torch.Tensor | None = None
 
     def flat(self) -> Hypotheses:
         """The first two batch dimensions merged (windows of trajectories -> one batch)."""
-        return Hypotheses(self.poses.flatten(0, 1), self.weights.flatten(0, 1))
+        offsets = None if self.offsets is None else self.offsets.flatten(0, 1)
+        return Hypotheses(self.poses.flatten(0, 1), self.weights.flatten(0, 1), offsets)
 
 
 def wrap_degrees(d: torch.Tensor) -> torch.Tensor:
@@ -117,11 +121,15 @@ class PosePredictor(nn.Module):
         map_size: int,
         hypotheses: int = 1,
         key_dim: int = 0,
+        offset: bool = False,
     ) -> None:
         super().__init__()
         self.n_actions = n_actions
         self.candidates = candidates
         self.hypotheses = hypotheses
+        # model.pose_offset: add the context's mean z - r(p) to every render (how a trained core
+        # is used, not what it learnt: nothing here is a parameter)
+        self.offset = offset
         self.features = PoseFeatures(frequencies)
         self.render = pose_mlp(self.features.size, hidden, latent_dim)
         self.move = pose_mlp(self.features.size + n_actions, hidden, 3)
@@ -221,7 +229,10 @@ class PosePredictor(nn.Module):
         if isinstance(state, Hypotheses):
             b, h = state.weights.shape
             pose = self.moved(state.poses.flatten(0, 1), action.repeat_interleave(h))
-            return self.rendered(pose).view(b, h, -1), Hypotheses(pose.view(b, h, 3), state.weights)
+            z_next = self.rendered(pose).view(b, h, -1)
+            if state.offsets is not None:
+                z_next = z_next + state.offsets
+            return z_next, Hypotheses(pose.view(b, h, 3), state.weights, state.offsets)
         if state is None:  # a keyed core needs the frame's key: warm from the context instead
             state = self.localise(z[:, None], action.new_zeros((len(z), 0)))
         pose = self.moved(state, action)
@@ -234,11 +245,35 @@ class PosePredictor(nn.Module):
         self, z: torch.Tensor, actions: torch.Tensor, keys: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | Hypotheses]:
         """Context latents (B, C, d) and their C - 1 actions -> (last latent, its pose), or its
-        :class:`Hypotheses` when the core keeps more than one; a keyed core localises by the
-        context frames' ``keys`` (B, C, k)."""
+        :class:`Hypotheses` when the core keeps more than one or offsets its renders; a keyed
+        core localises by the context frames' ``keys`` (B, C, k)."""
+        if self.offset:
+            found = self.localise_hypotheses(z, actions, keys)
+            return z[:, -1], found._replace(offsets=self.context_offsets(z, actions, found.poses))
         if self.hypotheses > 1:
             return z[:, -1], self.localise_hypotheses(z, actions, keys)
         return z[:, -1], self.localise(z, actions, keys)
+
+    @torch.no_grad()
+    def context_offsets(
+        self, z: torch.Tensor, actions: torch.Tensor, poses: torch.Tensor
+    ) -> torch.Tensor:
+        """``model.pose_offset``: for each hypothesis pose (B, H, 3) at the last of C context
+        latents z (B, C, d), the mean over the context of z_t - r(p_t), p_t carried back from
+        it by m⁻¹ along the C - 1 actions (B, C - 1): (B, H, d).
+
+        r renders the source's latent of a pose. A look nobody trained on puts its frames of
+        that pose elsewhere in z (at chance against the source's, docs/results.md section 12),
+        and the context measures where: adding the offset renders the pose in the look's own
+        part of z, which its head draws. On the source the offset is the render's residual."""
+        b, h, _ = poses.shape
+        c = z.shape[1]
+        pose = poses.flatten(0, 1)
+        total = z[:, -1].repeat_interleave(h, dim=0) - self.rendered(pose)
+        for t in range(c - 2, -1, -1):
+            pose = self.moved(pose, actions[:, t].repeat_interleave(h), inverse=True)
+            total = total + z[:, t].repeat_interleave(h, dim=0) - self.rendered(pose)
+        return (total / c).view(b, h, -1)
 
     @torch.no_grad()
     def localise(
@@ -277,7 +312,7 @@ class PosePredictor(nn.Module):
         h = self.hypotheses
 
         def keep(path: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
-            poses, weights = self.distinct(path[:, :, -1], score)
+            poses, weights, _ = self.distinct(path[:, :, -1], score)
             return torch.cat([poses.flatten(1), weights], dim=1)
 
         found = self._over_chunks(z, actions, keep, keys)
@@ -394,15 +429,22 @@ class PosePredictor(nn.Module):
             dim=2,
         ).view(n, windows, c * m)  # ordered as localise_path's proposals: frame-major
         w = torch.arange(windows, device=z.device)
-        if self.hypotheses > 1:  # every proposal's pose at frame w + c - 1, then the distinct
+        if self.hypotheses > 1 or self.offset:  # every proposal's pose at w + c - 1, the distinct
             j = torch.arange(c * m, device=z.device)
             frame, cand = j // m, j % m
             ends = carried[torch.arange(n, device=z.device)[:, None, None],
                            (w[:, None] + frame[None])[None], cand, 2 * c - 2 - frame]  # fmt: skip
             found = self.distinct(ends.flatten(0, 1), score.flatten(0, 1))
             h = self.hypotheses
+            look_offsets = None
+            if self.offset:  # each window's own context: frames w .. w + c - 1
+                frames = w[:, None] + torch.arange(c, device=z.device)  # (W, c)
+                steps = frames[:, :-1]  # a_{w + i}, taken between frames w + i and w + i + 1
+                look_offsets = self.context_offsets(
+                    z[:, frames].flatten(0, 1), actions[:, steps].flatten(0, 1), found.poses
+                ).view(n, windows, h, -1)
             return z[:, c - 1 :], Hypotheses(
-                found.poses.view(n, windows, h, 3), found.weights.view(n, windows, h)
+                found.poses.view(n, windows, h, 3), found.weights.view(n, windows, h), look_offsets
             )
         best = score.argmin(dim=2)
         frame, cand = best // m, best % m
