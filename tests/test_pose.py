@@ -118,6 +118,27 @@ def kinematics(pose: torch.Tensor, action: torch.Tensor, inverse: bool = False) 
     )  # fmt: skip
 
 
+def exact_paths(
+    actions: torch.Tensor, mapped: int, g: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Two contexts walked by :func:`kinematics` from fixed starts along ``actions`` (2, C - 1):
+    their paths (2, C, 3), a map's poses (200 random ones, then each path's pose at frame
+    ``mapped``, the only context frame in the map) and a pose box holding them all (inside
+    [-1, 1] after scaling: no Fourier aliases)."""
+    paths = []
+    for start, acts in zip(([40.0, 50.0, 10.0], [20.0, 70.0, 200.0]), actions, strict=True):
+        path = [torch.tensor([start])]
+        for a in acts:
+            path.append(kinematics(path[-1], a[None]))
+        paths.append(torch.cat(path))
+    out = torch.stack(paths)
+    others = torch.cat(
+        [torch.rand(200, 2, generator=g) * 100, torch.rand(200, 1, generator=g) * 360], 1
+    )
+    poses = torch.cat([others, out[:, mapped]])
+    return out, poses, torch.cat([poses, out.flatten(0, 1)])
+
+
 def test_localising_carries_proposals_back_and_forward_along_each_samples_actions() -> None:
     """With an exact renderer and exact moves, contexts whose only frame in the map is the
     middle one are localised exactly at every frame: the proposal is carried back (m⁻¹) and
@@ -130,18 +151,7 @@ def test_localising_carries_proposals_back_and_forward_along_each_samples_action
     pred.moved = kinematics
     pred.rendered = lambda pose: pred.features(pose) @ w
     actions = torch.tensor([[0, 1, 0, 0, 2, 0], [2, 0, 0, 1, 0, 0]])
-    paths = []
-    for start, acts in zip(([40.0, 50.0, 10.0], [20.0, 70.0, 200.0]), actions, strict=True):
-        path = [torch.tensor([start])]
-        for a in acts:
-            path.append(kinematics(path[-1], a[None]))
-        paths.append(torch.cat(path))
-    paths = torch.stack(paths)  # (2, 7, 3)
-    others = torch.cat(
-        [torch.rand(200, 2, generator=g) * 100, torch.rand(200, 1, generator=g) * 360], 1
-    )
-    poses = torch.cat([others, paths[:, 3]])
-    box = torch.cat([poses, paths.flatten(0, 1)])  # inside [-1, 1]: no Fourier aliases
+    paths, poses, box = exact_paths(actions, 3, g)  # (2, 7, 3)
     pred.features.set_box(box)  # rendered() below needs it before set_map sets it
     pred.set_map(pred.rendered(poses), poses, torch.ones(1, 3), box=box)
     z = pred.rendered(paths.flatten(0, 1)).view(2, 7, -1)
@@ -282,16 +292,23 @@ def test_a_pose_core_is_stored_with_its_map_and_predicts_the_same_loaded(
         assert torch.equal(loaded.decode(loaded.step_latent(z, a)), first[:, 0])
 
 
-def test_a_pose_core_keeps_its_hypotheses_through_the_store(source, tmp_path: Path) -> None:
-    three = TEM.build(dataclasses.replace(POSE_TEM, pose_hypotheses=3), len(ACTIONS), SIZE)
-    three.load_state_dict(source.model.state_dict())
-    three.eval()
+def stored_as(source, tmp_path: Path, **used: object) -> tuple[TEM, TEM]:
+    """The trained pose core with other use-only settings (``used``), and it loaded back from
+    a real store."""
+    model = TEM.build(dataclasses.replace(POSE_TEM, **used), len(ACTIONS), SIZE)
+    model.load_state_dict(source.model.state_dict())
+    model.eval()
     store = HeadStore(tmp_path / "store", create=True)
     try:
-        store.save_core(three)
-        loaded = store.load("source", store.save_head("source", three))
+        store.save_core(model)
+        loaded = store.load("source", store.save_head("source", model))
     finally:
         store.close()
+    return model, loaded
+
+
+def test_a_pose_core_keeps_its_hypotheses_through_the_store(source, tmp_path: Path) -> None:
+    three, loaded = stored_as(source, tmp_path, pose_hypotheses=3)
     assert loaded.core.predictor.hypotheses == 3
     obs = source.data.obs[:8].numpy().reshape(2, 4, SIZE, SIZE, 3)
     past, actions = [[0, 1, 0], [2, 0, 0]], [[0, 0, 1], [1, 2, 0]]
@@ -349,18 +366,7 @@ def test_the_offset_recovers_a_looks_constant_displacement_of_z() -> None:
     pred.rendered = lambda pose: pred.features(pose) @ wz
     pred.rendered_key = lambda pose: pred.features(pose) @ wk
     actions = torch.tensor([[0, 1, 0, 0, 2], [2, 0, 0, 1, 0]])
-    paths = []
-    for start, acts in zip(([40.0, 50.0, 10.0], [20.0, 70.0, 200.0]), actions, strict=True):
-        path = [torch.tensor([start])]
-        for a in acts:
-            path.append(kinematics(path[-1], a[None]))
-        paths.append(torch.cat(path))
-    paths = torch.stack(paths)  # (2, 6, 3)
-    others = torch.cat(
-        [torch.rand(200, 2, generator=g) * 100, torch.rand(200, 1, generator=g) * 360], 1
-    )
-    poses = torch.cat([others, paths[:, 2]])
-    box = torch.cat([poses, paths.flatten(0, 1)])
+    paths, poses, box = exact_paths(actions, 2, g)  # (2, 6, 3)
     pred.features.set_box(box)
     pred.set_map(
         pred.rendered(poses), poses, torch.ones(1, 3), box=box, keys=pred.rendered_key(poses)
@@ -427,15 +433,7 @@ def test_the_offset_is_how_a_core_is_used_kept_through_the_store(source, tmp_pat
     on = protocol_from_mapping({**base, "model": {**base["model"], "pose_offset": True}})
     assert off.settings_hash("model") == explicit.settings_hash("model")
     assert off.settings_hash("model") != on.settings_hash("model")
-    shifted = TEM.build(dataclasses.replace(POSE_TEM, pose_offset=True), len(ACTIONS), SIZE)
-    shifted.load_state_dict(source.model.state_dict())
-    shifted.eval()
-    store = HeadStore(tmp_path / "store", create=True)
-    try:
-        store.save_core(shifted)
-        loaded = store.load("source", store.save_head("source", shifted))
-    finally:
-        store.close()
+    shifted, loaded = stored_as(source, tmp_path, pose_offset=True)
     assert loaded.core.predictor.offset and loaded.arch.model.pose_offset
     obs = source.data.obs[:8].numpy().reshape(2, 4, SIZE, SIZE, 3)
     past, actions = [[0, 1, 0], [2, 0, 0]], [[0, 0, 1], [1, 2, 0]]
