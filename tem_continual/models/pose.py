@@ -247,12 +247,12 @@ class PosePredictor(nn.Module):
         """Context latents (B, C, d) and their C - 1 actions -> (last latent, its pose), or its
         :class:`Hypotheses` when the core keeps more than one or offsets its renders; a keyed
         core localises by the context frames' ``keys`` (B, C, k)."""
+        if self.hypotheses == 1 and not self.offset:
+            return z[:, -1], self.localise(z, actions, keys)
+        found = self.localise_hypotheses(z, actions, keys)
         if self.offset:
-            found = self.localise_hypotheses(z, actions, keys)
-            return z[:, -1], found._replace(offsets=self.context_offsets(z, actions, found.poses))
-        if self.hypotheses > 1:
-            return z[:, -1], self.localise_hypotheses(z, actions, keys)
-        return z[:, -1], self.localise(z, actions, keys)
+            found = found._replace(offsets=self.context_offsets(z, actions, found.poses))
+        return z[:, -1], found
 
     @torch.no_grad()
     def context_offsets(
