@@ -135,6 +135,9 @@ def family_protocol(p: Protocol, looks: int, seed: int, args: argparse.Namespace
         look_film=args.look_film or p.model.look_film,
         head_input=args.head_input or p.model.head_input,
         pose_offset=bool(args.pose_offset) or p.model.pose_offset,
+        pose_offset_decay=p.model.pose_offset_decay
+        if args.pose_offset_decay is None
+        else args.pose_offset_decay,
     )
     adapt = dataclasses.replace(
         p.adapt,
@@ -163,6 +166,7 @@ CORE_SETTINGS = (
 ROW_SETTINGS = (
     *CORE_SETTINGS, "method", "unseen", "oh_full", "seen", "localise", "look_steps", "adapt_lr",
     "transitions", "target_horizon", "test_trajectories", "pose_offset",
+    "pose_offset_decay",
 )  # fmt: skip
 
 
@@ -675,6 +679,14 @@ def plot_curves(curves: dict[str, dict[str, Any]], path: Path) -> None:
     save_figure(fig, path)
 
 
+def _unit(text: str) -> float:
+    """An argparse type: a number in [0, 1]."""
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not in [0, 1]")
+    return value
+
+
 def parser() -> argparse.ArgumentParser:
     """The benchmark's options; benchmarks/decoder_probe.py takes the same ones to rebuild a
     cell's protocol and check a ``--cores`` folder's settings."""
@@ -740,6 +752,13 @@ def parser() -> argparse.ArgumentParser:
         default=None,
         help="model.pose_offset on (a pose core; how a stored core is used, so --cores serves): "
         "every render takes the context's mean z - r(p) along its hypothesis's path",
+    )
+    ap.add_argument(
+        "--pose-offset-decay",
+        type=_unit,
+        default=None,
+        help="model.pose_offset_decay (use-only): the context frame k steps before the last "
+        "weighs decay^k in the offset's mean (1: the plain mean)",
     )
     ap.add_argument(
         "--localise",

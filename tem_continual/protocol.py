@@ -180,6 +180,14 @@ class ModelConfig:
         "each hypothesis's path: where the look's latents of a pose lie from the source's, read "
         "from the context (no parameter; how a trained core is used)",
     )
+    pose_offset_decay: float = field(
+        1.0,
+        min=0.0,
+        max=1.0,
+        help="pose, with pose_offset: the weight of the context frame k steps before the last "
+        "in that mean is decay^k (1: every frame alike; lower: the frames whose poses lie "
+        "nearest the ones predicted next count most, since a look's offset changes with the pose)",
+    )
     pose_map: int = field(
         5000,
         min=1,
@@ -218,8 +226,8 @@ class ModelConfig:
 
 #: ModelConfig keys only a pose core reads (left out of other cores' settings hashes)
 POSE_KEYS = (
-    "pose_frequencies", "pose_candidates", "pose_hypotheses", "pose_offset", "pose_map",
-    "localiser",
+    "pose_frequencies", "pose_candidates", "pose_hypotheses", "pose_offset",
+    "pose_offset_decay", "pose_map", "localiser",
 )  # fmt: skip
 #: Phase1Config keys only an edge localiser reads (left out of other cores' settings hashes)
 LOCALISER_KEYS = (
@@ -759,6 +767,8 @@ class Protocol:
             d["model"].pop("head_input", None)
         if d["model"].get("pose_offset") is False:  # off, the default: as before it
             d["model"].pop("pose_offset", None)
+        if d["model"].get("pose_offset_decay") == 1.0:  # the plain mean, the default: as before
+            d["model"].pop("pose_offset_decay", None)
         if d["model"].get("localiser", "latents") == "latents":  # the default: as before it
             d["model"].pop("localiser", None)
             for key in LOCALISER_KEYS:

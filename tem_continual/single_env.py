@@ -72,7 +72,7 @@ def load_trained(out: Path, name: str, expected: Any = None) -> TEM | OhModel:
 #: ModelConfig keys that say how a trained core is used, not what it learnt: a pose core's
 #: localisation candidates and hypotheses, and whether its renders take the context's offset.
 #: ``--reuse`` re-scores a core with other values.
-USE_ONLY = ("pose_candidates", "pose_hypotheses", "pose_offset")
+USE_ONLY = ("pose_candidates", "pose_hypotheses", "pose_offset", "pose_offset_decay")
 
 
 def use_as(model: TEM, wanted: ModelConfig) -> None:
@@ -84,6 +84,7 @@ def use_as(model: TEM, wanted: ModelConfig) -> None:
         model.core.predictor.candidates = wanted.pose_candidates
         model.core.predictor.hypotheses = wanted.pose_hypotheses
         model.core.predictor.offset = wanted.pose_offset
+        model.core.predictor.offset_decay = wanted.pose_offset_decay
 
 
 def _learnt(arch: JsonObject) -> JsonObject:

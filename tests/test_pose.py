@@ -388,6 +388,40 @@ def test_the_offset_recovers_a_looks_constant_displacement_of_z() -> None:
     assert torch.allclose(z_plain[:, 0], pred.rendered(nxt), atol=1e-3)
 
 
+@pytest.mark.parametrize("decay", [1.0, 0.5, 0.0])
+def test_the_offsets_decay_weighs_the_frames_nearest_the_last(decay: float) -> None:
+    """``model.pose_offset_decay`` λ: on a look whose displacement of z drifts along the
+    context (δ_t = δ_0 + t v), an exactly localising core measures the mean of δ_t weighted
+    λ^(C - 1 - t): the plain mean at λ = 1, the last frame's δ at λ = 0."""
+    g = torch.Generator().manual_seed(2)
+    pred = PosePredictor(
+        latent_dim=6, n_actions=3, hidden=8, frequencies=2, candidates=3, map_size=202,
+        hypotheses=1, key_dim=8, offset=True, offset_decay=decay,
+    )  # fmt: skip
+    wz = torch.randn(pred.features.size, 6, generator=g)
+    wk = torch.randn(pred.features.size, 8, generator=g)
+    pred.moved = kinematics
+    pred.rendered = lambda pose: pred.features(pose) @ wz
+    pred.rendered_key = lambda pose: pred.features(pose) @ wk
+    actions = torch.tensor([[0, 1, 0, 0, 2], [2, 0, 0, 1, 0]])
+    paths, poses, box = exact_paths(actions, 2, g)  # (2, 6, 3)
+    pred.features.set_box(box)
+    pred.set_map(
+        pred.rendered(poses), poses, torch.ones(1, 3), box=box, keys=pred.rendered_key(poses)
+    )
+    drift = torch.randn(2, 1, 6, generator=g) + torch.arange(6.0)[None, :, None] * torch.randn(
+        2, 1, 6, generator=g
+    )  # (2, 6, 6): δ_t per context frame t
+    z = pred.rendered(paths.flatten(0, 1)).view(2, 6, -1) + drift
+    keys = pred.rendered_key(paths.flatten(0, 1)).view(2, 6, -1)
+    _, hyp = pred.warm(z, actions, keys)
+    weights = decay ** torch.arange(5.0, -1.0, -1.0)  # frame t weighs λ^(5 - t); 0^0 is 1
+    want = (drift * (weights / weights.sum())[None, :, None]).sum(dim=1)
+    assert torch.allclose(hyp.offsets[:, 0], want, atol=1e-3)
+    if decay == 0.0:
+        assert torch.allclose(hyp.offsets[:, 0], drift[:, -1], atol=1e-3)
+
+
 def test_with_the_offset_every_window_scores_as_it_would_alone(source) -> None:
     """With ``pose_offset`` (and one hypothesis, so the state is still :class:`Hypotheses`),
     the shared windows measure each window's offset from that window's own frames: poses and
@@ -431,10 +465,15 @@ def test_the_offset_is_how_a_core_is_used_kept_through_the_store(source, tmp_pat
     off = protocol_from_mapping(base)
     explicit = protocol_from_mapping({**base, "model": {**base["model"], "pose_offset": False}})
     on = protocol_from_mapping({**base, "model": {**base["model"], "pose_offset": True}})
+    decay = {**base, "model": {**base["model"], "pose_offset_decay": 0.5}}
+    plain_mean = {**base, "model": {**base["model"], "pose_offset_decay": 1.0}}
     assert off.settings_hash("model") == explicit.settings_hash("model")
     assert off.settings_hash("model") != on.settings_hash("model")
-    shifted, loaded = stored_as(source, tmp_path, pose_offset=True)
+    assert off.settings_hash("model") == protocol_from_mapping(plain_mean).settings_hash("model")
+    assert off.settings_hash("model") != protocol_from_mapping(decay).settings_hash("model")
+    shifted, loaded = stored_as(source, tmp_path, pose_offset=True, pose_offset_decay=0.5)
     assert loaded.core.predictor.offset and loaded.arch.model.pose_offset
+    assert loaded.core.predictor.offset_decay == 0.5 == loaded.arch.model.pose_offset_decay
     obs = source.data.obs[:8].numpy().reshape(2, 4, SIZE, SIZE, 3)
     past, actions = [[0, 1, 0], [2, 0, 0]], [[0, 0, 1], [1, 2, 0]]
     want = shifted.predict(obs, actions, context_actions=past)
@@ -444,4 +483,6 @@ def test_the_offset_is_how_a_core_is_used_kept_through_the_store(source, tmp_pat
     plain.eval()
     assert not np.array_equal(plain.predict(obs, actions, context_actions=past), want)
     use_as(plain, dataclasses.replace(plain.arch.model, pose_offset=True))
+    assert not np.array_equal(plain.predict(obs, actions, context_actions=past), want)
+    use_as(plain, dataclasses.replace(plain.arch.model, pose_offset=True, pose_offset_decay=0.5))
     assert np.array_equal(plain.predict(obs, actions, context_actions=past), want)

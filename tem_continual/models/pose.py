@@ -122,6 +122,7 @@ class PosePredictor(nn.Module):
         hypotheses: int = 1,
         key_dim: int = 0,
         offset: bool = False,
+        offset_decay: float = 1.0,
     ) -> None:
         super().__init__()
         self.n_actions = n_actions
@@ -130,6 +131,8 @@ class PosePredictor(nn.Module):
         # model.pose_offset: add the context's mean z - r(p) to every render (how a trained core
         # is used, not what it learnt: nothing here is a parameter)
         self.offset = offset
+        # model.pose_offset_decay: the context frame k steps before the last weighs decay^k
+        self.offset_decay = offset_decay
         self.features = PoseFeatures(frequencies)
         self.render = pose_mlp(self.features.size, hidden, latent_dim)
         self.move = pose_mlp(self.features.size + n_actions, hidden, 3)
@@ -260,20 +263,27 @@ class PosePredictor(nn.Module):
     ) -> torch.Tensor:
         """``model.pose_offset``: for each hypothesis pose (B, H, 3) at the last of C context
         latents z (B, C, d), the mean over the context of z_t - r(p_t), p_t carried back from
-        it by m⁻¹ along the C - 1 actions (B, C - 1): (B, H, d).
+        it by m⁻¹ along the C - 1 actions (B, C - 1): (B, H, d). With ``offset_decay`` λ < 1
+        the frame k steps before the last weighs λ^k.
 
         r renders the source's latent of a pose. A look nobody trained on puts its frames of
         that pose elsewhere in z (at chance against the source's, docs/results.md section 12),
         and the context measures where: adding the offset renders the pose in the look's own
-        part of z, which its head draws. On the source the offset is the render's residual."""
+        part of z, which its head draws. How far a look's latents lie from the source's changes
+        with the pose, so the frames whose poses are nearest the coming ones say most about it
+        (λ). On the source the offset is the render's residual."""
         b, h, _ = poses.shape
         c = z.shape[1]
         pose = poses.flatten(0, 1)
+        weight = 1.0
         total = z[:, -1].repeat_interleave(h, dim=0) - self.rendered(pose)
+        norm = 1.0
         for t in range(c - 2, -1, -1):
+            weight *= self.offset_decay
             pose = self.moved(pose, actions[:, t].repeat_interleave(h), inverse=True)
-            total = total + z[:, t].repeat_interleave(h, dim=0) - self.rendered(pose)
-        return (total / c).view(b, h, -1)
+            total = total + weight * (z[:, t].repeat_interleave(h, dim=0) - self.rendered(pose))
+            norm += weight
+        return (total / norm).view(b, h, -1)
 
     @torch.no_grad()
     def localise(

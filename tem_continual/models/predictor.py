@@ -125,6 +125,7 @@ def build_predictor(
     pose_hypotheses: int = 1,
     key_dim: int = 0,
     pose_offset: bool = False,
+    pose_offset_decay: float = 1.0,
 ) -> nn.Module:
     """The core's predictor for ``model.dynamics`` (``pose``: :mod:`tem_continual.models.pose`;
     ``key_dim`` > 0: one that localises by keys of that size, ``model.localiser: edges``)."""
@@ -133,7 +134,7 @@ def build_predictor(
 
         return PosePredictor(
             latent_dim, n_actions, hidden, pose_frequencies, pose_candidates, pose_map,
-            pose_hypotheses, key_dim, pose_offset,
+            pose_hypotheses, key_dim, pose_offset, pose_offset_decay,
         )  # fmt: skip
     if dynamics == "recurrent":
         return RecurrentPredictor(latent_dim, n_actions, factors, hidden, state_dim)

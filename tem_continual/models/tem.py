@@ -111,6 +111,7 @@ class Core(nn.Module):
             m.pose_hypotheses,
             m.latent_dim if keyed else 0,
             m.pose_offset,
+            m.pose_offset_decay,
         )
         # A family core (model.look_dim > 0) also makes a look's head from one of its frames.
         self.looks = (
