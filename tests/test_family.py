@@ -1208,3 +1208,25 @@ def test_the_joint_probe_chain_runs_on_a_pose_core(tmp_path: Path) -> None:
     (cell,) = line["cells"]  # phase II refitted the map: the stale one predicted otherwise
     assert cell["before"]["new"]["tem_to_copy_last"] != cell["after"]["new"]["tem_to_copy_last"]
     assert checkpoint.load(joint, TEM).core.predictor.map_z.shape == (48, 8)
+    # the offset's decay, chosen on validation looks of another seed than the scored ones
+    decay = ran(
+        str(bench / "offset_decay.py"), str(pose), "--looks", "2", *TINY_CELL, "--cores", str(out),
+        "--decays", "1,0", "--valid-looks", "1", "--out", str(tmp_path / "decay"),
+    )  # fmt: skip
+    figures = decay["figures"]
+    assert figures["ratio_to_plain_mean"][0] == 1.0 and figures["chosen"] in (1.0, 0.0)
+    errors = json.loads((tmp_path / "decay" / "offset_decay.json").read_text())["errors"]
+    (valid,) = errors["M2-s0"].values()  # one validation look: λ = 0 reads the last frame only
+    assert list(errors["M2-s0"]) == ["valid00"] and valid[0] != valid[1]
+    scored = subprocess.run(
+        [sys.executable, str(bench / "offset_decay.py"), str(pose), "--cores", str(out),
+         "--valid-seed", "1000"], capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert scored.returncode != 0 and "draws the scored looks" in scored.stderr
+    centred = ran(
+        str(bench / "centred_alignment.py"), str(pose), "--looks", "2", *TINY_CELL,
+        "--cores", str(out),
+    )  # fmt: skip
+    looks = centred["rows"]["M2-s0"]
+    assert set(looks) == {"target1", "unseen00"}
+    assert all(0.0 <= r["centred_retrieval"] <= 1.0 for r in looks.values())

@@ -71,14 +71,14 @@ def alignment(
     translation = float((translated - xf).pow(2).mean())
     identity = float((to_float(y) - xf).pow(2).mean())
     return {
-        **_pairing(x, zx, zy, seed),
+        **pairing(x, zx, zy, seed),
         "translation": translation,
         "translation_identity": identity,
         "pairs": float(n),
     }
 
 
-def _pairing(x: torch.Tensor, zx: torch.Tensor, zy: torch.Tensor, seed: int) -> dict[str, float]:
+def pairing(x: torch.Tensor, zx: torch.Tensor, zy: torch.Tensor, seed: int) -> dict[str, float]:
     """Alignment (with its chance) and retrieval of codes zy against zx of frames x."""
     n = len(x)
     norm = zx.pow(2).sum().clamp_min(1e-12)
@@ -108,7 +108,7 @@ def key_alignment(model: TEM, x_frames: Any, y_frames: Any, seed: int = 0) -> di
     model.eval()
     kx, ky = model.localiser_keys(to_float(x)), model.localiser_keys(to_float(y))
     assert kx is not None and ky is not None
-    return _pairing(x, kx, ky, seed)
+    return pairing(x, kx, ky, seed)
 
 
 @torch.no_grad()
