@@ -72,11 +72,10 @@ def main() -> None:
                 ))  # fmt: skip
             rows[f"M{m}-s{seed}"] = cell
     every = [row for cell in rows.values() for row in cell.values()]
-    figures = {
-        k: {"mean": float(np.mean(v)), "std": float(np.std(v))}
-        for k, v in ((k, [r[k] for r in every]) for k in every[0])
-        for k in every[0]
-    }
+    figures = {}
+    for key in every[0]:
+        values = [r[key] for r in every]
+        figures[key] = {"mean": float(np.mean(values)), "std": float(np.std(values))}
     for k, f in figures.items():
         print(f"{k}: {f['mean']:.3f} ± {f['std']:.3f} over {len(every)} (seed, look) pairs")
     print(json.dumps({

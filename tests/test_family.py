@@ -1230,3 +1230,6 @@ def test_the_joint_probe_chain_runs_on_a_pose_core(tmp_path: Path) -> None:
     looks = centred["rows"]["M2-s0"]
     assert set(looks) == {"target1", "unseen00"}
     assert all(0.0 <= r["centred_retrieval"] <= 1.0 for r in looks.values())
+    for key in ("alignment", "centred_alignment", "retrieval", "centred_retrieval"):
+        mean = sum(r[key] for r in looks.values()) / len(looks)
+        assert centred["figures"][key]["mean"] == pytest.approx(mean)
