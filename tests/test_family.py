@@ -1073,6 +1073,29 @@ def test_source_transitions_collects_a_larger_d_t_for_the_source_and_no_other(tm
     assert len(family.observations("source")) == 96  # D_O: every o_t of the source's D_T
 
 
+def test_the_keyed_protocol_is_the_cell_its_results_section_scored() -> None:
+    """protocols/quick-family-keyed.yaml is benchmarks/family.py's seed-0 cell of docs/results.md
+    section 12 ("The offset's decay"): the same core, data and use, so its continual run is of
+    that core; only its name, the device and the unseen looks' count differ."""
+    fb = _bench("family")
+    figure = HERE.parent / "docs" / "figures" / "family-edges" / "quick-family-pose-edges-5k.yaml"
+    args = fb.parser().parse_args([
+        str(figure), "--looks", "64", "--seeds", "0", "--unseen", "8", "--per-look", "500",
+        "--images", "64000", "--transitions", "5000", "--target-horizon", "30",
+        "--test-trajectories", "10", "--pose-offset", "--pose-offset-decay", "0.5",
+    ])  # fmt: skip
+    args.light = fb._list(args.light, int)
+    cell = fb.family_protocol(load_protocol(figure), 64, 0, args)
+    keyed = load_protocol(HERE.parent / "protocols" / "quick-family-keyed.yaml")
+    assert keyed.model.pose_offset and keyed.model.pose_offset_decay == 0.5
+    assert keyed.evaluation.unseen_looks == 8
+    same = replace(
+        keyed, name=cell.name, source_file=cell.source_file, device=cell.device,
+        evaluation=replace(keyed.evaluation, unseen_looks=cell.evaluation.unseen_looks),
+    )  # fmt: skip
+    assert same == cell
+
+
 def test_the_family_benchmarks_score_after_the_protocols_context(tmp_path: Path) -> None:
     """benchmarks/family.py (and decoder_probe.py through it) scores as the runner does: after
     ``evaluation.context`` observed frames, so a pose core localises on its 8 frames and not on
