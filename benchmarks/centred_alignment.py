@@ -32,7 +32,6 @@ import family as fb
 
 from tem_continual.device import matmul_gflops
 from tem_continual.evaluation.alignment import encode_frames, pairing
-from tem_continual.family import EnvironmentFamily
 
 
 def main() -> None:
@@ -45,32 +44,26 @@ def main() -> None:
     base = fb.load_protocol(args.protocol)
     started, gflops = time.perf_counter(), matmul_gflops(1024, 8)
     rows: dict[str, dict[str, dict[str, float]]] = {}
-    for seed in fb._list(args.seeds, int):
-        for m in fb._list(args.looks, int):
-            p = fb.family_protocol(base, m, seed, args)
-            family = EnvironmentFamily(p, progress=False)
-            model, _ = fb.core_for(p, family, Path(args.cores), f"M{m}-s{seed}")
-            model.eval()
-            cell: dict[str, dict[str, float]] = {}
-            for look in fb.cell_looks(p, base, family, args.unseen, 0):
-                tem = model.with_head(fb.head_for(p, model, family, look, "zero-shot"))
-                x = torch.as_tensor(np.asarray(fb.paired_source(p, family, look).frames))
-                y = torch.as_tensor(np.asarray(look.test.frames))
-                x, y = x.reshape(-1, *x.shape[-3:]), y.reshape(-1, *y.shape[-3:])
-                with torch.no_grad():
-                    zx, zy = encode_frames(model, x), encode_frames(tem, y)
-                raw = pairing(x, zx, zy, seed)
-                centred = pairing(x, zx - zx.mean(dim=0), zy - zy.mean(dim=0), seed)
-                cell[look.spec.name] = {
-                    "alignment": raw["latent"] / raw["latent_chance"],
-                    "retrieval": raw["retrieval"],
-                    "centred_alignment": centred["latent"] / centred["latent_chance"],
-                    "centred_retrieval": centred["retrieval"],
-                }
-                print(f"M{m}-s{seed} {look.spec.name}: " + ", ".join(
-                    f"{k} {v:.3f}" for k, v in cell[look.spec.name].items()
-                ))  # fmt: skip
-            rows[f"M{m}-s{seed}"] = cell
+    for key, p, family, model in fb.stored_cells(base, args):
+        cell: dict[str, dict[str, float]] = {}
+        for look in fb.cell_looks(p, base, family, args.unseen, 0):
+            tem = model.with_head(fb.head_for(p, model, family, look, "zero-shot"))
+            x = torch.as_tensor(np.asarray(fb.paired_source(p, family, look).frames))
+            y = torch.as_tensor(np.asarray(look.test.frames))
+            x, y = x.reshape(-1, *x.shape[-3:]), y.reshape(-1, *y.shape[-3:])
+            with torch.no_grad():
+                zx, zy = encode_frames(model, x), encode_frames(tem, y)
+            raw = pairing(x, zx, zy, p.seed)
+            centred = pairing(x, zx - zx.mean(dim=0), zy - zy.mean(dim=0), p.seed)
+            cell[look.spec.name] = {
+                "alignment": raw["latent"] / raw["latent_chance"],
+                "retrieval": raw["retrieval"],
+                "centred_alignment": centred["latent"] / centred["latent_chance"],
+                "centred_retrieval": centred["retrieval"],
+            }
+            each = ", ".join(f"{k} {v:.3f}" for k, v in cell[look.spec.name].items())
+            print(f"{key} {look.spec.name}: {each}")
+        rows[key] = cell
     every = [row for cell in rows.values() for row in cell.values()]
     figures = {}
     for key in every[0]:

@@ -55,7 +55,7 @@ import dataclasses
 import functools
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -324,6 +324,20 @@ def core_for(p: Protocol, family: EnvironmentFamily, out: Path, key: str) -> tup
     seconds = time.perf_counter() - t
     checkpoint.save(model, path)
     return model, seconds
+
+
+def stored_cells(
+    base: Protocol, args: argparse.Namespace
+) -> Iterator[tuple[str, Protocol, EnvironmentFamily, TEM]]:
+    """Every (seed, M) cell of ``args`` whose core ``args.cores`` holds, in eval mode, for the
+    probes that re-score stored cores: (its key, its protocol, its family, its core)."""
+    for seed in _list(args.seeds, int):
+        for m in _list(args.looks, int):
+            p = family_protocol(base, m, seed, args)
+            family = EnvironmentFamily(p, progress=False)
+            model, _ = core_for(p, family, Path(args.cores), f"M{m}-s{seed}")
+            model.eval()
+            yield f"M{m}-s{seed}", p, family, model
 
 
 def scored(p: Protocol, model: Any, test: Trajectories) -> EnvScore:

@@ -119,14 +119,9 @@ def main() -> None:
     base = fb.load_protocol(args.protocol)
     started, gflops = time.perf_counter(), matmul_gflops(1024, 8)
     errors: dict[str, dict[str, list[float]]] = {}
-    for seed in fb._list(args.seeds, int):
-        for m in fb._list(args.looks, int):
-            p = fb.family_protocol(base, m, seed, args)
-            family = EnvironmentFamily(p, progress=False)
-            model, _ = fb.core_for(p, family, Path(args.cores), f"M{m}-s{seed}")
-            model.eval()
-            looks = validation_looks(p, args.valid_looks, args.valid_seed)
-            errors[f"M{m}-s{seed}"] = errors_over_decays(p, model, family, looks, decays)
+    for key, p, family, model in fb.stored_cells(base, args):
+        looks = validation_looks(p, args.valid_looks, args.valid_seed)
+        errors[key] = errors_over_decays(p, model, family, looks, decays)
     ratios = {  # per cell: the mean over its looks of error / λ = 1's error
         cell: [float(np.mean([e[i] / e[0] for e in rows.values()])) for i in range(len(decays))]
         for cell, rows in errors.items()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -351,14 +352,17 @@ def test_a_protocol_whose_pose_map_outgrows_its_d_t_is_refused() -> None:
         protocol_from_mapping({**base, "model": {"dynamics": "pose", "pose_map": 301}})
 
 
-def test_the_offset_recovers_a_looks_constant_displacement_of_z() -> None:
-    """``model.pose_offset``: a keyed core that localises a context exactly (exact moves, an
-    exact key render) on a look whose latents are the source's renders shifted by a constant
-    δ measures δ from the context and adds it to every render it predicts."""
-    g = torch.Generator().manual_seed(1)
+def exact_keyed_core(
+    seed: int, **kw: Any
+) -> tuple[PosePredictor, torch.Tensor, torch.Tensor, torch.Generator]:
+    """A keyed pose core with the offset (``kw``: its other settings) whose moves are
+    :func:`kinematics` and whose renders of z and of keys are fixed random linear maps of the
+    pose features, mapped so that it localises :func:`exact_paths`' two contexts exactly:
+    (it, their actions (2, 5), their paths (2, 6, 3), the generator, for more draws)."""
+    g = torch.Generator().manual_seed(seed)
     pred = PosePredictor(
         latent_dim=6, n_actions=3, hidden=8, frequencies=2, candidates=3, map_size=202,
-        hypotheses=2, key_dim=8, offset=True,
+        key_dim=8, offset=True, **kw,
     )  # fmt: skip
     wz = torch.randn(pred.features.size, 6, generator=g)
     wk = torch.randn(pred.features.size, 8, generator=g)
@@ -371,6 +375,14 @@ def test_the_offset_recovers_a_looks_constant_displacement_of_z() -> None:
     pred.set_map(
         pred.rendered(poses), poses, torch.ones(1, 3), box=box, keys=pred.rendered_key(poses)
     )
+    return pred, actions, paths, g
+
+
+def test_the_offset_recovers_a_looks_constant_displacement_of_z() -> None:
+    """``model.pose_offset``: a keyed core that localises a context exactly (exact moves, an
+    exact key render) on a look whose latents are the source's renders shifted by a constant
+    δ measures δ from the context and adds it to every render it predicts."""
+    pred, actions, paths, _ = exact_keyed_core(1, hypotheses=2)
     delta = torch.tensor([[0.5, -1.0, 2.0, 0.0, 0.3, -0.7], [-2.0, 0.1, 0.0, 1.5, -0.4, 0.9]])
     z = pred.rendered(paths.flatten(0, 1)).view(2, 6, -1) + delta[:, None]
     keys = pred.rendered_key(paths.flatten(0, 1)).view(2, 6, -1)
@@ -393,22 +405,7 @@ def test_the_offsets_decay_weighs_the_frames_nearest_the_last(decay: float) -> N
     """``model.pose_offset_decay`` λ: on a look whose displacement of z drifts along the
     context (δ_t = δ_0 + t v), an exactly localising core measures the mean of δ_t weighted
     λ^(C - 1 - t): the plain mean at λ = 1, the last frame's δ at λ = 0."""
-    g = torch.Generator().manual_seed(2)
-    pred = PosePredictor(
-        latent_dim=6, n_actions=3, hidden=8, frequencies=2, candidates=3, map_size=202,
-        hypotheses=1, key_dim=8, offset=True, offset_decay=decay,
-    )  # fmt: skip
-    wz = torch.randn(pred.features.size, 6, generator=g)
-    wk = torch.randn(pred.features.size, 8, generator=g)
-    pred.moved = kinematics
-    pred.rendered = lambda pose: pred.features(pose) @ wz
-    pred.rendered_key = lambda pose: pred.features(pose) @ wk
-    actions = torch.tensor([[0, 1, 0, 0, 2], [2, 0, 0, 1, 0]])
-    paths, poses, box = exact_paths(actions, 2, g)  # (2, 6, 3)
-    pred.features.set_box(box)
-    pred.set_map(
-        pred.rendered(poses), poses, torch.ones(1, 3), box=box, keys=pred.rendered_key(poses)
-    )
+    pred, actions, paths, g = exact_keyed_core(2, hypotheses=1, offset_decay=decay)
     drift = torch.randn(2, 1, 6, generator=g) + torch.arange(6.0)[None, :, None] * torch.randn(
         2, 1, 6, generator=g
     )  # (2, 6, 6): δ_t per context frame t
