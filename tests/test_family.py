@@ -1239,8 +1239,11 @@ def test_the_joint_probe_chain_runs_on_a_pose_core(tmp_path: Path) -> None:
     figures = decay["figures"]
     assert figures["ratio_to_plain_mean"][0] == 1.0 and figures["chosen"] in (1.0, 0.0)
     errors = json.loads((tmp_path / "decay" / "offset_decay.json").read_text())["errors"]
-    (valid,) = errors["M2-s0"].values()  # one validation look: λ = 0 reads the last frame only
-    assert list(errors["M2-s0"]) == ["valid00"] and valid[0] != valid[1]
+    (valid,) = errors["M2-s0"].values()  # one validation look, scored at each λ
+    assert list(errors["M2-s0"]) == ["valid00"] and len(valid) == 2 and min(valid) > 0.0
+    ratios = figures["ratio_to_plain_mean"]
+    assert ratios == pytest.approx([1.0, valid[1] / valid[0]])
+    assert figures["chosen"] == [1.0, 0.0][ratios.index(min(ratios))]
     scored = subprocess.run(
         [sys.executable, str(bench / "offset_decay.py"), str(pose), "--cores", str(out),
          "--valid-seed", "1000"], capture_output=True, text=True, timeout=60,
