@@ -21,6 +21,7 @@ set); ``--cores`` is required (stored cores are re-used, never trained here). Wr
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import sys
@@ -109,7 +110,10 @@ def main() -> None:
     ap.add_argument("--valid-seed", type=int, default=2_000)
     args = ap.parse_args()
     args.light = fb._list(args.light, int)
-    decays = [fb._unit(d) for d in fb._list(args.decays)]
+    try:
+        decays = [fb._unit(d) for d in fb._list(args.decays)]
+    except (ValueError, argparse.ArgumentTypeError) as e:
+        ap.error(f"--decays {args.decays!r}: {e}")
     if not args.cores or decays[:1] != [1.0]:
         raise SystemExit("offset_decay.py: --cores is required and --decays must start at 1")
     if args.valid_seed == fb.UNSEEN_SEED:

@@ -275,9 +275,8 @@ class PosePredictor(nn.Module):
         b, h, _ = poses.shape
         c = z.shape[1]
         pose = poses.flatten(0, 1)
-        weight = 1.0
         total = z[:, -1].repeat_interleave(h, dim=0) - self.rendered(pose)
-        norm = 1.0
+        weight = norm = 1.0  # the last frame's, and the sum of the weights so far
         for t in range(c - 2, -1, -1):
             weight *= self.offset_decay
             pose = self.moved(pose, actions[:, t].repeat_interleave(h), inverse=True)
