@@ -1,4 +1,5 @@
-# The main job: protocols/quick-family.yaml (a core trained over a family of 16 random looks, a
+# The main job until 2026-12-24 (since then quick-family-pose-short.yaml, this file trained
+# shorter): protocols/quick-family.yaml (a core trained over a family of 16 random looks, a
 # look encoder, each target's head made from its first observation with no gradient step, four
 # further looks nobody trained on) with the pose core: 5000 source transitions, 8 context frames,
 # 8 localisation hypotheses. On three seeds it is below copy-last on every target and below the

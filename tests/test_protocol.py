@@ -81,6 +81,25 @@ def test_the_aligned_protocol_is_the_main_job_with_the_aligned_core_and_nothing_
     assert same == main
 
 
+def test_the_short_main_job_is_quick_family_pose_with_shorter_training_and_nothing_else() -> None:
+    """So docs/results.md's comparison of the main job with quick-family-pose.yaml (which every
+    earlier section of results 12 calls the main job) is of the training budget only."""
+    full = load_protocol(ROOT / "protocols" / "quick-family-pose.yaml")
+    short = load_protocol(ROOT / "protocols" / "quick-family-pose-short.yaml")
+    p1, p2 = short.training.phase1, short.training.phase2
+    assert (p1.epochs, p1.family_epochs, p2.epochs) == (2, 1, 12)
+    assert "quick-family-pose-short.yaml" in (ROOT / "scripts" / "main.sh").read_text()
+    training = dataclasses.replace(
+        short.training,
+        phase1=dataclasses.replace(p1, epochs=3, family_epochs=3),
+        phase2=dataclasses.replace(p2, epochs=20),
+    )
+    same = dataclasses.replace(
+        short, name=full.name, source_file=full.source_file, training=training
+    )
+    assert same == full
+
+
 def test_quick_is_quick_pose_with_the_fine_tuned_chain_as_oh_full() -> None:
     """So quick-pose.yaml's measured source curve and TEM figures are quick.yaml's: only the
     oh_full reference (one Oh training fewer per target) differs."""
