@@ -27,7 +27,7 @@ def test_shipped_protocols_load_with_the_four_named_environments(name: str) -> N
     assert p.env("target2").appearance.textures
 
 
-@pytest.mark.parametrize("name", ["paper", "quick", "quick-markov"])
+@pytest.mark.parametrize("name", ["paper", "quick", "quick-markov", "quick-family-pose-short"])
 def test_three_seed_protocols_are_their_one_seed_protocol_over_seeds_0_1_2(name: str) -> None:
     """So a three-seed table measures the same settings as the one-seed rows beside it."""
     one = load_protocol(ROOT / "protocols" / f"{name}.yaml")
