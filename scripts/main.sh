@@ -5,7 +5,7 @@
 # stays within 5 minutes on 2 cores) into ./store and runs/quick-family-pose-short/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+bash scripts/setup.sh --bare
 mkdir -p runs/quick-family-pose-short
 .venv/bin/tem-continual envs show protocols/quick-family-pose-short.yaml \
   --out runs/quick-family-pose-short/family.png
